@@ -1,0 +1,75 @@
+"""A goal-reaching point mass defined here, straight from an MJCF model with `mujoco.mjx`.
+
+It uses no Brax env class and is the template for adding your own task: write the MJCF, load it with
+`mujoco.MjModel.from_xml_string`, move it to the device with `mjx.put_model`, and give pure
+`reset`/`step` functions over `mjx.Data`. The mass slides in a 0.6 m square towards a goal drawn
+uniformly at reset. Observation (8): position (2), velocity (2), goal (2), goal - position (2).
+Reward: -|goal - position| - 0.01 |a|^2. Episodes never terminate; the time limit truncates them.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from envs.core import EnvFns
+from rl_core.types import EnvSpec
+
+POINT_MASS_XML = """
+<mujoco model="point_mass">
+  <option timestep="0.02"/>
+  <worldbody>
+    <geom name="floor" type="plane" size=".4 .4 .1" contype="0" conaffinity="0"/>
+    <body name="mass" pos="0 0 .02">
+      <joint name="x" type="slide" axis="1 0 0" limited="true" range="-.3 .3" damping="1"/>
+      <joint name="y" type="slide" axis="0 1 0" limited="true" range="-.3 .3" damping="1"/>
+      <geom name="mass" type="sphere" size=".02" mass=".3" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" gear="1" ctrllimited="true" ctrlrange="-1 1"/>
+    <motor joint="y" gear="1" ctrllimited="true" ctrlrange="-1 1"/>
+  </actuator>
+</mujoco>
+"""
+
+GOAL_RANGE = 0.25
+FRAME_SKIP = 2
+
+
+@struct.dataclass
+class PointMassState:
+    data: mjx.Data
+    goal: jax.Array  # [2]
+
+
+def observation(data: mjx.Data, goal: jax.Array) -> jax.Array:
+    """[pos(2), vel(2), goal(2), goal - pos(2)]."""
+    pos, vel = data.qpos[:2], data.qvel[:2]
+    return jnp.concatenate([pos, vel, goal, goal - pos])
+
+
+def point_mass_fns() -> EnvFns:
+    """Pure single-env functions of the point-mass reaching task."""
+    mj_model = mujoco.MjModel.from_xml_string(POINT_MASS_XML)
+    model = mjx.put_model(mj_model)
+    data0 = mjx.make_data(model)
+
+    def reset(key):
+        k_pos, k_goal = jax.random.split(key)
+        qpos = jax.random.uniform(k_pos, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        data = mjx.forward(model, data0.replace(qpos=qpos, qvel=jnp.zeros(2)))
+        return PointMassState(data, goal), observation(data, goal)
+
+    def step(state, action):
+        data = state.data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
+        data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(model, d), data)
+        obs = observation(data, state.goal)
+        reward = -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
+        return state.replace(data=data), obs, reward, jnp.zeros((), bool)
+
+    spec = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
+    return EnvFns(reset=reset, step=step, spec=spec)

@@ -1,0 +1,113 @@
+"""A device-resident trajectory replay buffer as pure functions, usable inside `lax.scan`.
+
+Storage is time-major: every leaf has shape [capacity, num_envs, ...], row `t` holding the
+transitions that all environments produced at one vectorised step. Keeping that structure (rather
+than a flat ring) means column `e` is environment e's trajectory in time order, so contiguous
+segments of one episode can be sampled; preference learning needs that. Each item also stores its
+`episode_step` (index within its episode). Deliberately left out: prioritised sampling.
+
+    buffer = make_trajectory_buffer(capacity, num_envs)
+    state = buffer.init(example_transition)       # example has no batch axes
+    state = buffer.add(state, transitions)        # leaves [num_envs, ...]
+    batch = buffer.sample(state, key, batch_size) # leaves [batch_size, ...]
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class BufferState:
+    """Ring storage [capacity, num_envs, ...] plus the write position and the number of rows filled."""
+
+    data: Any
+    episode_step: jax.Array  # [capacity, num_envs] int32, step of the item within its episode
+    insert_row: jax.Array  # [] int32, row the next add writes
+    rows_filled: jax.Array  # [] int32, min(rows added, capacity)
+
+
+class Segments(NamedTuple):
+    """Contiguous pieces of single trajectories, leaves [batch, length, ...]."""
+
+    data: Any
+    mask: jax.Array  # [batch, length] bool, False after the episode ended inside the segment
+    env_index: jax.Array  # [batch] int32
+    start_step: jax.Array  # [batch] int32 episode_step of the first item
+
+
+class TrajectoryBuffer(NamedTuple):
+    init: Callable[[Any], BufferState]
+    add: Callable[..., BufferState]
+    sample: Callable[[BufferState, jax.Array, int], Any]
+    sample_segments: Callable[[BufferState, jax.Array, int, int], Segments]
+    can_sample: Callable[[BufferState, int], jax.Array]
+    size: Callable[[BufferState], jax.Array]
+
+
+def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
+    """Build the pure functions of a buffer holding `capacity` vectorised steps of `num_envs` envs."""
+    if capacity <= 0 or num_envs <= 0:
+        raise ValueError(f"capacity and num_envs must be positive, got capacity={capacity}, num_envs={num_envs}")
+
+    def init(example: Any) -> BufferState:
+        data = jax.tree.map(lambda x: jnp.zeros((capacity, num_envs) + jnp.shape(x), jnp.asarray(x).dtype), example)
+        return BufferState(data=data, episode_step=jnp.zeros((capacity, num_envs), jnp.int32),
+                           insert_row=jnp.zeros((), jnp.int32), rows_filled=jnp.zeros((), jnp.int32))
+
+    def add(state: BufferState, items: Any, episode_step: jax.Array | None = None) -> BufferState:
+        """Write one vectorised step (leaves [num_envs, ...]) at the insert row, overwriting the oldest."""
+        row = state.insert_row
+        data = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), row, 0),
+                            state.data, items)
+        if episode_step is None:
+            episode_step = jnp.zeros((num_envs,), jnp.int32)
+        steps = jax.lax.dynamic_update_index_in_dim(state.episode_step, episode_step.astype(jnp.int32), row, 0)
+        return BufferState(data=data, episode_step=steps, insert_row=(row + 1) % capacity,
+                           rows_filled=jnp.minimum(state.rows_filled + 1, capacity))
+
+    def size(state: BufferState) -> jax.Array:
+        return state.rows_filled * num_envs
+
+    def can_sample(state: BufferState, batch_size: int) -> jax.Array:
+        return size(state) >= batch_size
+
+    def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
+        """Uniform sample with replacement over the filled items."""
+        flat = jax.random.randint(key, (batch_size,), 0, jnp.maximum(size(state), 1))
+        rows, envs = flat // num_envs, flat % num_envs
+        return jax.tree.map(lambda x: x[rows, envs], state.data)
+
+    def sample_segments(state: BufferState, key: jax.Array, batch_size: int, length: int) -> Segments:
+        """Sample `batch_size` windows of `length` consecutive steps of one environment each.
+
+        A window never crosses the ring's write position. `mask` is False after the first item
+        whose `done` is set, so segments that run into a new episode can be cut by the caller.
+        """
+        k_row, k_env = jax.random.split(key)
+        oldest = jnp.where(state.rows_filled < capacity, 0, state.insert_row)
+        num_starts = jnp.maximum(state.rows_filled - length + 1, 1)
+        offset = jax.random.randint(k_row, (batch_size,), 0, num_starts)
+        envs = jax.random.randint(k_env, (batch_size,), 0, num_envs)
+        rows = (oldest + offset[:, None] + jnp.arange(length)[None, :]) % capacity  # [batch, length]
+        seg = jax.tree.map(lambda x: x[rows, envs[:, None]], state.data)
+        if hasattr(seg, "done"):
+            done = seg.done
+            ended_before = jnp.cumsum(done, axis=1) - done  # dones strictly before each position
+            mask = ended_before == 0
+        else:
+            mask = jnp.ones((batch_size, length), bool)
+        return Segments(data=seg, mask=mask, env_index=envs, start_step=state.episode_step[rows[:, 0], envs])
+
+    return TrajectoryBuffer(init=init, add=add, sample=sample, sample_segments=sample_segments,
+                            can_sample=can_sample, size=size)
+
+
+def sample_from_arrays(data: Any, key: jax.Array, batch_size: int) -> Any:
+    """Uniformly sample `batch_size` items (with replacement) from a pytree of flat arrays [N, ...]."""
+    n = jax.tree.leaves(data)[0].shape[0]
+    idx = jax.random.randint(key, (batch_size,), 0, n)
+    return jax.tree.map(lambda x: x[idx], data)

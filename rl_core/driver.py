@@ -1,0 +1,133 @@
+"""The compiled-loop driver: run a pure `step(carry) -> (carry, metrics)` for N iterations.
+
+Iterations run in `lax.scan` chunks of `chunk_size` under one `jax.jit`, so the step compiles
+once however long the run. Between chunks, on the host: a progress bar with throughput, metrics to
+CSV and TensorBoard, periodic evaluation, orbax checkpoints, and a finiteness check that stops the
+run naming the metric and the iteration where a NaN or inf first appeared (parameters are checked
+too). With `resume=True` the run restarts from the newest checkpoint in `log_dir`; checkpoints are
+only taken at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run
+would, and on the CPU its results are bit-identical.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rl_core.checkpoint import Checkpointer
+from rl_core.logging import MetricLogger
+
+
+class NonFiniteError(FloatingPointError):
+    """A metric or parameter became NaN or inf."""
+
+
+class DriverConfig(NamedTuple):
+    num_iterations: int
+    chunk_size: int = 1000
+    log_dir: str | None = None
+    eval_every_chunks: int = 0  # 0: never
+    checkpoint_every_chunks: int = 0  # 0: only at the end (when log_dir is set)
+    resume: bool = False
+    progress: bool = True
+    tensorboard: bool = True
+    check_params_finite: bool = True
+
+
+class RunResult(NamedTuple):
+    carry: Any
+    history: list[dict]  # one row per chunk: chunk means of the step metrics, plus eval metrics
+    trace_count: int  # times the step function was traced (1 = compiled once)
+    start_iteration: int  # 0, or the iteration resumed from
+
+
+def _tree_all_finite(tree: Any) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
+        eval_fn: Callable[[Any], dict] | None = None,
+        params_of: Callable[[Any], Any] = lambda c: c) -> RunResult:
+    """Run `config.num_iterations` steps of `step_fn` from `carry`; see the module docstring."""
+    if config.num_iterations <= 0 or config.chunk_size <= 0:
+        raise ValueError(f"num_iterations and chunk_size must be positive, got {config.num_iterations}, "
+                         f"{config.chunk_size}")
+    chunk = min(config.chunk_size, config.num_iterations)
+    num_chunks = math.ceil(config.num_iterations / chunk)
+    traces = [0]
+
+    def counted_step(c, _):
+        traces[0] += 1  # runs at trace time only
+        return step_fn(c)
+
+    @jax.jit
+    def run_chunk(c):
+        c, metrics = jax.lax.scan(counted_step, c, None, length=chunk)
+        return c, metrics, _tree_all_finite(params_of(c))
+
+    ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir else None
+    start = 0
+    if config.resume and ckpt is not None and ckpt.latest_step() is not None:
+        start, carry = ckpt.restore(carry)
+    logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if config.resume else None) \
+        if config.log_dir else None
+
+    bar = None
+    if config.progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=num_chunks * chunk, initial=start, unit="it", dynamic_ncols=True)
+
+    history: list[dict] = []
+    first_chunk = start // chunk
+    try:
+        for c_idx in range(first_chunk, num_chunks):
+            t0 = time.perf_counter()
+            carry, metrics, params_ok = run_chunk(carry)
+            metrics = jax.device_get(metrics)
+            it_end = (c_idx + 1) * chunk
+            _check_finite(metrics, it_end - chunk, chunk, params_ok)
+            row = {"iteration": it_end, **{k: float(np.mean(v)) for k, v in metrics.items()}}
+            row["iterations_per_s"] = chunk / (time.perf_counter() - t0)
+            is_last = c_idx == num_chunks - 1
+            if eval_fn is not None and config.eval_every_chunks and ((c_idx + 1) % config.eval_every_chunks == 0
+                                                                     or is_last):
+                row.update({f"eval/{k}": float(v) for k, v in eval_fn(carry).items()})
+            history.append(row)
+            if logger:
+                logger.log(it_end, {k: v for k, v in row.items() if k != "iteration"})
+            if ckpt and ((config.checkpoint_every_chunks and (c_idx + 1) % config.checkpoint_every_chunks == 0)
+                         or is_last):
+                ckpt.save(it_end, carry)
+            if bar:
+                bar.update(chunk)
+                bar.set_postfix({k: f"{row[k]:.3g}" for k in list(row)[1:4]}, refresh=False)
+    finally:
+        if bar:
+            bar.close()
+        if logger:
+            logger.close()
+        if ckpt:
+            ckpt.close()
+    return RunResult(carry=carry, history=history, trace_count=traces[0], start_iteration=start)
+
+
+def _check_finite(metrics: dict, first_iteration: int, chunk: int, params_ok) -> None:
+    for name, values in metrics.items():
+        values = np.asarray(values)
+        if not np.issubdtype(values.dtype, np.floating):
+            continue
+        bad = ~np.isfinite(values)
+        if bad.any():
+            where = int(np.argmax(bad.reshape(bad.shape[0], -1).any(axis=1)))
+            raise NonFiniteError(f"metric {name!r} became {values.reshape(values.shape[0], -1)[where][0]} at "
+                                 f"iteration {first_iteration + where + 1}; stopping the run")
+    if not bool(params_ok):
+        raise NonFiniteError(f"parameters contain NaN or inf after iteration {first_iteration + chunk}; "
+                             "stopping the run")

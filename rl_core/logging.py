@@ -1,0 +1,76 @@
+"""Host-side metric sinks: CSV and TensorBoard, written between compiled chunks.
+
+The CSV is appended to and flushed after every row, so an interrupted run keeps what it logged;
+on resume, rows past the resumed iteration are dropped so the file matches an uninterrupted run.
+"""
+from __future__ import annotations
+
+import csv
+import os
+from typing import Mapping
+
+
+class MetricLogger:
+    """Append scalar metrics to `<dir>/metrics.csv` and a TensorBoard event file."""
+
+    def __init__(self, directory: str, tensorboard: bool = True, resume_from: int | None = None):
+        os.makedirs(directory, exist_ok=True)
+        self.path = os.path.join(directory, "metrics.csv")
+        self._fields: list[str] | None = None
+        if resume_from is not None and os.path.exists(self.path):
+            self._truncate_after(resume_from)
+        elif os.path.exists(self.path) and resume_from is None:
+            os.replace(self.path, self.path + ".old")  # a fresh run never appends to an old one's file
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(os.path.join(directory, "tb"))
+
+    def _truncate_after(self, step: int) -> None:
+        with open(self.path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows:
+            return
+        self._fields = list(rows[0].keys())
+        keep = [r for r in rows if int(float(r["step"])) <= step]
+        tmp = self.path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields)
+            w.writeheader()
+            w.writerows(keep)
+        os.replace(tmp, self.path)
+
+    def log(self, step: int, metrics: Mapping[str, float]) -> None:
+        row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
+        new_file = not os.path.exists(self.path)
+        if self._fields is None:
+            self._fields = list(row.keys())
+        extra = [k for k in row if k not in self._fields]
+        if extra:  # a metric appeared later (e.g. evaluation): widen the file
+            self._fields += extra
+            self._rewrite_header()
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields)
+            if new_file:
+                w.writeheader()
+            w.writerow(row)
+        if self._tb is not None:
+            for k, v in row.items():
+                if k != "step":
+                    self._tb.add_scalar(k, v, step)
+
+    def _rewrite_header(self) -> None:
+        if not os.path.exists(self.path):
+            return
+        with open(self.path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        tmp = self.path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.path)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()

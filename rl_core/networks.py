@@ -1,0 +1,160 @@
+"""Flax networks: MLP, critic ensembles built with `nn.vmap`, tanh-squashed Gaussian policy.
+
+The tanh-Gaussian log-density uses the numerically stable correction
+`log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))` (Haarnoja et al. 2018, appendix C).
+Deliberately left out: recurrent and convolutional encoders.
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def orthogonal_init(scale: float = jnp.sqrt(2.0)):
+    """Orthogonal kernel initialiser with the given gain."""
+    return nn.initializers.orthogonal(scale)
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them and optional LayerNorm after each hidden one."""
+
+    hidden_sizes: Sequence[int]
+    output_size: int | None = None
+    activation: Callable = nn.relu
+    layer_norm: bool = False
+    orthogonal: bool = False
+    final_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kinit = orthogonal_init() if self.orthogonal else nn.initializers.lecun_normal()
+        for size in self.hidden_sizes:
+            x = nn.Dense(size, kernel_init=kinit)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = self.activation(x)
+        if self.output_size is not None:
+            final = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
+            x = nn.Dense(self.output_size, kernel_init=final)(x)
+        return x
+
+
+class QNetwork(nn.Module):
+    """Q(s, a) for continuous actions: an MLP over the concatenation [s, a], returning a scalar."""
+
+    hidden_sizes: Sequence[int]
+    layer_norm: bool = False
+    orthogonal: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, orthogonal=self.orthogonal,
+                   final_scale=1e-2 if self.orthogonal else 1.0)(x)[..., 0]
+
+
+class CriticEnsemble(nn.Module):
+    """`num_critics` independent Q networks evaluated in one batched pass.
+
+    Returns q_values of shape [num_critics, *batch]. Parameters get a leading ensemble axis,
+    so every member is one slice of the same matmuls rather than a separate kernel launch.
+    """
+
+    hidden_sizes: Sequence[int]
+    num_critics: int = 2
+    layer_norm: bool = False
+    orthogonal: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            QNetwork,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal)(obs, action)
+
+
+class DiscreteQNetwork(nn.Module):
+    """Q(s, ·) for discrete actions: an MLP from s to one value per action."""
+
+    hidden_sizes: Sequence[int]
+    num_actions: int
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return MLP(self.hidden_sizes, self.num_actions, layer_norm=self.layer_norm)(obs)
+
+
+class TanhGaussianPolicy(nn.Module):
+    """π(a|s) = tanh(N(μ(s), σ(s))), rescaled to [action_low, action_high].
+
+    Returns (mean, log_std) of the pre-tanh Gaussian; use `sample_tanh_gaussian` and
+    `deterministic_action` to get actions.
+    """
+
+    hidden_sizes: Sequence[int]
+    action_size: int
+    layer_norm: bool = False
+    orthogonal: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = MLP(self.hidden_sizes, layer_norm=self.layer_norm, orthogonal=self.orthogonal)(obs)
+        kinit = orthogonal_init(1e-2) if self.orthogonal else nn.initializers.lecun_normal()
+        mean = nn.Dense(self.action_size, kernel_init=kinit)(x)
+        log_std = nn.Dense(self.action_size, kernel_init=kinit)(x)
+        # Soft clamp keeps gradients alive at the bounds, unlike a hard clip.
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1.0)
+        return mean, log_std
+
+
+def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of a diagonal Gaussian, summed over the last axis."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def tanh_log_det_jacobian(u: jax.Array) -> jax.Array:
+    """Σ log(1 - tanh(u)^2), in the stable form 2 (log 2 - u - softplus(-2u))."""
+    return jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def _rescale(a: jax.Array, low: float, high: float) -> jax.Array:
+    return low + 0.5 * (a + 1.0) * (high - low)
+
+
+def sample_tanh_gaussian(key: jax.Array, mean: jax.Array, log_std: jax.Array,
+                         low: float = -1.0, high: float = 1.0) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample a = rescale(tanh(u)) and its log-density log π(a|s).
+
+    The affine rescale to [low, high] adds -Σ log((high-low)/2) to the log-density.
+    """
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    log_prob = gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+    scale = 0.5 * (high - low)
+    log_prob = log_prob - mean.shape[-1] * jnp.log(scale)
+    return _rescale(jnp.tanh(u), low, high), log_prob
+
+
+def tanh_gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Array,
+                           low: float = -1.0, high: float = 1.0, eps: float = 1e-6) -> jax.Array:
+    """log π(a|s) of a given action in [low, high]; used for behaviour cloning on dataset actions."""
+    scale = 0.5 * (high - low)
+    y = jnp.clip((action - low) / scale - 1.0, -1.0 + eps, 1.0 - eps)
+    u = jnp.arctanh(y)
+    return gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u) - mean.shape[-1] * jnp.log(scale)
+
+
+def deterministic_action(mean: jax.Array, low: float = -1.0, high: float = 1.0) -> jax.Array:
+    """The policy's mode-like action rescale(tanh(μ)), used for evaluation."""
+    return _rescale(jnp.tanh(mean), low, high)
