@@ -1,0 +1,110 @@
+"""Goal tasks: a success predicate on observations and a sampler of success examples.
+
+Each `GoalTask` names its environment, gives `success(obs) -> bool` (the true predicate, which
+the goal-classifier work uses to score policies and to answer active queries) and
+`sample_success_examples(key, n) -> obs [n, obs_dim]`: observations of solved states drawn
+broadly over the state space, as a person would photograph "what success looks like".
+Tasks:
+- point_mass: the mass within 3 cm of its goal (easy, defined in this repo on MJX);
+- reacher: the fingertip within 2 cm of the target (Brax reacher);
+- pusher: the object within 5 cm of the goal in the plane (Brax pusher; harder: the arm has to
+  reach the object first, then push it).
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs.point_mass import GOAL_RANGE
+
+
+class GoalTask(NamedTuple):
+    name: str
+    env_name: str
+    success: Callable[[jax.Array], jax.Array]
+    sample_success_examples: Callable[[jax.Array, int], jax.Array]
+    threshold: float
+
+
+POINT_MASS_RADIUS = 0.03
+REACHER_RADIUS = 0.02
+PUSHER_RADIUS = 0.05
+
+
+def _point_mass_task() -> GoalTask:
+    def success(obs):
+        return jnp.linalg.norm(obs[..., 6:8], axis=-1) < POINT_MASS_RADIUS
+
+    def sample(key, n):
+        k_goal, k_off, k_vel = jax.random.split(key, 3)
+        goal = jax.random.uniform(k_goal, (n, 2), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        ang = jax.random.uniform(k_off, (n,), maxval=2 * jnp.pi)
+        rad = 0.9 * POINT_MASS_RADIUS * jnp.sqrt(jax.random.uniform(jax.random.fold_in(k_off, 1), (n,)))
+        pos = goal + rad[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+        vel = 0.05 * jax.random.normal(k_vel, (n, 2))
+        return jnp.concatenate([pos, vel, goal, goal - pos], axis=-1)
+
+    return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS)
+
+
+def _brax_env(name: str, backend: str):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from brax import envs as brax_envs
+        return brax_envs.get_environment(name, backend=backend)
+
+
+def _reacher_task(backend: str) -> GoalTask:
+    env = _brax_env("reacher", backend)
+
+    def success(obs):
+        return jnp.linalg.norm(obs[..., -3:-1], axis=-1) < REACHER_RADIUS
+
+    def one(key):
+        k_q, k_qd, k_off = jax.random.split(key, 3)
+        arm = jax.random.uniform(k_q, (2,), minval=jnp.array([-jnp.pi, -2.8]), maxval=jnp.array([jnp.pi, 2.8]))
+        q = env.sys.init_q.at[:2].set(arm)
+        tip = env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))  # tip - target with target at q[2:]
+        tip_xy = tip[-3:-1] + q[2:]
+        off = 0.5 * REACHER_RADIUS * jax.random.uniform(k_off, (2,), minval=-1.0, maxval=1.0)
+        q = q.at[2:].set(tip_xy + off)
+        qd = jnp.zeros(env.sys.qd_size()).at[:2].set(0.05 * jax.random.normal(k_qd, (2,)))
+        return env._get_obs(env.pipeline_init(q, qd))
+
+    return GoalTask("reacher", "reacher", success, lambda key, n: jax.vmap(one)(jax.random.split(key, n)),
+                    REACHER_RADIUS)
+
+
+def _pusher_task(backend: str) -> GoalTask:
+    env = _brax_env("pusher", backend)
+
+    def success(obs):
+        return jnp.linalg.norm(obs[..., 17:19] - obs[..., 20:22], axis=-1) < PUSHER_RADIUS
+
+    def one(key):
+        k_reset, k_arm, k_off = jax.random.split(key, 3)
+        q = env.reset(k_reset).pipeline_state.q
+        q = q.at[:7].add(jax.random.uniform(k_arm, (7,), minval=-0.4, maxval=0.4))
+        off = 0.5 * PUSHER_RADIUS * jax.random.uniform(k_off, (2,), minval=-1.0, maxval=1.0)
+        q = q.at[-4:-2].set(q[-2:] + off)  # object slides onto the goal
+        return env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))
+
+    return GoalTask("pusher", "pusher", success, lambda key, n: jax.vmap(one)(jax.random.split(key, n)),
+                    PUSHER_RADIUS)
+
+
+GOAL_TASKS = ("point_mass", "reacher", "pusher")
+
+
+def make_goal_task(name: str, backend: str = "mjx") -> GoalTask:
+    """The goal task `name` (one of GOAL_TASKS)."""
+    if name == "point_mass":
+        return _point_mass_task()
+    if name == "reacher":
+        return _reacher_task(backend)
+    if name == "pusher":
+        return _pusher_task(backend)
+    raise ValueError(f"unknown goal task {name!r}; available: {', '.join(GOAL_TASKS)}")

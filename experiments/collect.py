@@ -1,0 +1,136 @@
+"""Generate D4RL-style offline datasets for an environment by training SAC here.
+
+    python -m experiments.collect --env hopper --sac-steps 1000000 --size 1000000 --out data/
+
+Writes <out>/<env>-{random,medium,expert,medium-replay,medium-expert}.h5 (format: rl_core/datasets.py).
+- expert: the final SAC policy (stochastic, as D4RL's were); its evaluation return is ref_max_score.
+- medium: the training snapshot whose evaluation return is closest to R_random + (R_expert - R_random)/3.
+- medium-replay: everything the replay buffer held up to the medium snapshot, random warm-up included.
+- random: uniform actions; its mean episode return is ref_min_score.
+- medium-expert: medium followed by expert.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+import envs
+from agents.sac import SACConfig, SACHparams, make_sac
+from envs.collection import collect_dataset, flatten_time_major, uniform_policy, versions
+from rl_core import datasets, driver
+from rl_core.evaluation import evaluate
+from rl_core.online import OnlineConfig, make_online_step
+
+KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description="Generate D4RL-style datasets with SAC.")
+    p.add_argument("--env", default="hopper", choices=envs.available())
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--sac-steps", type=int, default=1_000_000, help="env steps of SAC training")
+    p.add_argument("--size", type=int, default=1_000_000, help="transitions per rollout dataset")
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--updates-per-step", type=int, default=None, help="default: num_envs (one update per env step)")
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 10k env steps)")
+    p.add_argument("--episode-length", type=int, default=None)
+    p.add_argument("--chunk", type=int, default=None, help="vector steps per compiled chunk / snapshot")
+    p.add_argument("--eval-envs", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="data")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse(argv)
+    t_start = time.time()
+    env = envs.make(args.env, args.num_envs, backend=args.backend, max_episode_steps=args.episode_length)
+    eval_env = envs.make(args.env, args.eval_envs, backend=args.backend, max_episode_steps=args.episode_length)
+    iterations = max(1, args.sac_steps // args.num_envs)
+    upd = args.updates_per_step or args.num_envs
+    warmup = args.warmup if args.warmup is not None else max(1, 10_000 // args.num_envs)
+    chunk = args.chunk or max(1, iterations // 50)
+    agent = make_sac(SACConfig(hidden_sizes=tuple(args.hidden)))
+    init, step = make_online_step(env, agent, OnlineConfig(batch_size=args.batch_size, buffer_rows=iterations,
+                                                           warmup_steps=warmup, updates_per_step=upd))
+    carry = init(jax.random.PRNGKey(args.seed), SACHparams(actor_lr=args.lr, critic_lr=args.lr, alpha_lr=args.lr))
+
+    @jax.jit
+    def eval_return(agent_state, key):
+        return evaluate(eval_env, lambda o, k: agent.act(agent_state, o, k), key).episode_return.mean()
+
+    snapshots: list[tuple[int, float, object]] = []
+
+    def snapshot(c):
+        r = float(eval_return(c.agent, jax.random.PRNGKey(args.seed + 1)))
+        snapshots.append((len(snapshots) + 1, r, jax.device_get(c.agent)))
+        return {"return": r}
+
+    result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
+                                                         eval_every_chunks=1, progress=not args.no_progress),
+                        eval_fn=snapshot, params_of=lambda c: c.agent)
+    final = result.carry
+    chunk_used = min(chunk, iterations)
+
+    key = jax.random.PRNGKey(args.seed + 100)
+    k_rand, k_med, k_exp = jax.random.split(key, 3)
+    base_meta = {"env": args.env, "backend": args.backend, "versions": versions(), "seed": args.seed,
+                 "max_episode_steps": env.max_episode_steps, "sac_env_steps": iterations * args.num_envs}
+    random_ds = collect_dataset(env, uniform_policy(env), k_rand, args.size, {**base_meta, "policy": "uniform random"})
+    r_random = float(random_ds.episode_returns().mean())
+    r_expert = snapshots[-1][1]
+    target = r_random + (r_expert - r_random) / 3.0
+    med_idx = int(np.argmin([abs(r - target) for _, r, _ in snapshots[:-1]] or [0.0]))
+    med_chunk, r_medium, med_state = snapshots[med_idx]
+
+    def stochastic(agent_state):
+        return lambda o, k: agent.act(agent_state, o, k)
+
+    refs = {"ref_min_score": r_random, "ref_max_score": r_expert}
+    out = {
+        "random": random_ds,
+        "medium": collect_dataset(env, stochastic(med_state), k_med, args.size,
+                                  {**base_meta, "policy": f"SAC snapshot after {med_chunk * chunk_used * args.num_envs} "
+                                   f"env steps", "policy_eval_return": r_medium}),
+        "expert": collect_dataset(env, stochastic(final.agent), k_exp, args.size,
+                                  {**base_meta, "policy": "final SAC policy", "policy_eval_return": r_expert}),
+    }
+    replay_rows = med_chunk * chunk_used
+    replay = flatten_time_major(jax.tree.map(np.asarray, final.buffer.data), rows=replay_rows)
+    out["medium-replay"] = datasets.from_transitions(replay, {**base_meta, "policy": "SAC replay buffer up to the "
+                                                              f"medium snapshot ({replay_rows * args.num_envs} transitions)"})
+    out["medium-expert"] = datasets.concatenate([out["medium"], out["expert"]],
+                                                {**base_meta, "policy": "medium followed by expert"})
+    summary = {"env": args.env, "R_random": r_random, "R_medium_eval": r_medium, "R_expert_eval": r_expert,
+               "snapshots": [(i, r) for i, r, _ in snapshots], "files": {}}
+    os.makedirs(args.out, exist_ok=True)
+    for kind in KINDS:
+        ds = out[kind]
+        ds.metadata.update(refs)
+        if "policy_returns" not in ds.metadata:
+            rets = ds.episode_returns()
+            ds.metadata["policy_returns"] = {"mean": float(rets.mean()), "std": float(rets.std()),
+                                             "episodes": int(rets.size)}
+        path = os.path.join(args.out, f"{args.env}-{kind}.h5")
+        datasets.save(path, ds)
+        summary["files"][kind] = {"path": path, "transitions": ds.size,
+                                  "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
+    summary["seconds"] = time.time() - t_start
+    summary["device"] = jax.devices()[0].device_kind
+    with open(os.path.join(args.out, f"{args.env}-summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    print(json.dumps({k: v for k, v in summary.items() if k != "snapshots"}, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,276 @@
+"""Offline datasets: the container, validation, our HDF5 format, and D4RL / Minari loaders.
+
+## Our format (`.h5`, format "rl-offline-v1")
+One HDF5 file. Root datasets use D4RL's keys, one row per transition, in trajectory order:
+  observations [N, obs_dim] float32, actions [N, act_dim] float32 (or [N] int32 for discrete),
+  rewards [N] float32, terminals [N] bool (s' is terminal), timeouts [N] bool (a time limit or the
+  end of collection cut the episode at s'), next_observations [N, obs_dim] float32.
+Root attribute `format` = "rl-offline-v1" and `metadata` = a JSON object with at least: env,
+backend, versions (package -> version), policy (how the data was made), policy_returns, and
+ref_min_score / ref_max_score (random and expert reference returns for the normalised score
+100 (R - R_random) / (R_expert - R_random)).
+
+Files are written to a temporary name beside the target and renamed into place, so a crash never
+leaves a half-written dataset under the final name. Nothing is ever unpickled: HDF5 holds plain
+arrays and the metadata is JSON. D4RL HDF5 files with the same keys load as they are (next_observations
+is rebuilt when absent). Minari datasets stored locally (`<dir>/data/main_data.hdf5` with one group
+per episode) load without the minari package.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rl_core.types import EnvSpec, Transition
+
+FORMAT = "rl-offline-v1"
+KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+
+
+class DatasetError(ValueError):
+    """A dataset is corrupt, mismatched or malformed; the message names the field."""
+
+
+@struct.dataclass
+class OfflineDataset:
+    """Flat transitions [N, ...] plus JSON-serialisable metadata (static)."""
+
+    observations: Any
+    actions: Any
+    rewards: Any
+    terminals: Any
+    timeouts: Any
+    next_observations: Any
+    metadata: dict = struct.field(pytree_node=False, default_factory=dict)
+
+    @property
+    def size(self) -> int:
+        return int(self.rewards.shape[0])
+
+    def as_transitions(self) -> Transition:
+        """The dataset as one batched `Transition` on the device."""
+        return Transition(obs=jnp.asarray(self.observations), action=jnp.asarray(self.actions),
+                          reward=jnp.asarray(self.rewards), next_obs=jnp.asarray(self.next_observations),
+                          terminated=jnp.asarray(self.terminals, bool), truncated=jnp.asarray(self.timeouts, bool))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(getattr(self, k)) for k in KEYS}
+
+    def normalized_score(self, episode_return):
+        """100 (R - R_random) / (R_expert - R_random), from the metadata's reference returns."""
+        lo, hi = self.metadata.get("ref_min_score"), self.metadata.get("ref_max_score")
+        if lo is None or hi is None:
+            raise DatasetError("metadata lacks ref_min_score / ref_max_score, so no normalised score exists")
+        return 100.0 * (np.asarray(episode_return) - lo) / (hi - lo)
+
+    def episode_returns(self) -> np.ndarray:
+        """Undiscounted return of every complete episode (ended by a terminal or timeout)."""
+        ends = np.flatnonzero(np.logical_or(self.terminals, self.timeouts))
+        sums = np.cumsum(np.asarray(self.rewards, np.float64))
+        starts = np.concatenate([[-1], ends[:-1]])
+        return sums[ends] - np.where(starts >= 0, sums[np.maximum(starts, 0)], 0.0)
+
+
+def from_transitions(tr: Transition, metadata: dict | None = None) -> OfflineDataset:
+    """Build a dataset from a flat `Transition` [N, ...]."""
+    return OfflineDataset(observations=np.asarray(tr.obs, np.float32), actions=np.asarray(tr.action),
+                          rewards=np.asarray(tr.reward, np.float32), terminals=np.asarray(tr.terminated, bool),
+                          timeouts=np.asarray(tr.truncated, bool), next_observations=np.asarray(tr.next_obs, np.float32),
+                          metadata=dict(metadata or {}))
+
+
+def concatenate(datasets: list[OfflineDataset], metadata: dict) -> OfflineDataset:
+    """Join datasets end to end (e.g. medium + expert = medium-expert)."""
+    arrs = {k: np.concatenate([d.arrays()[k] for d in datasets]) for k in KEYS}
+    return OfflineDataset(**arrs, metadata=metadata)
+
+
+def validate(ds: OfflineDataset, spec: EnvSpec | None = None, source: str = "dataset") -> OfflineDataset:
+    """Check shapes, dtypes, finiteness and bounds; raise DatasetError naming the field."""
+    arrs = ds.arrays()
+    n = arrs["rewards"].shape[0] if arrs["rewards"].ndim else -1
+    if arrs["rewards"].ndim != 1:
+        raise DatasetError(f"{source}: field 'rewards' must be 1-D [N], got shape {arrs['rewards'].shape}")
+    if n == 0:
+        raise DatasetError(f"{source}: field 'rewards' is empty; the dataset has no transitions")
+    for k in KEYS:
+        a = arrs[k]
+        if a.shape[:1] != (n,):
+            raise DatasetError(f"{source}: field {k!r} has {a.shape[0] if a.ndim else 0} rows, expected {n} "
+                               f"(the length of 'rewards')")
+    for k in ("observations", "next_observations", "rewards"):
+        if not np.issubdtype(arrs[k].dtype, np.floating):
+            raise DatasetError(f"{source}: field {k!r} must be floating point, got dtype {arrs[k].dtype}")
+    for k in ("terminals", "timeouts"):
+        a = arrs[k]
+        if a.ndim != 1 or not (a.dtype == bool or np.isin(a, (0, 1)).all()):
+            raise DatasetError(f"{source}: field {k!r} must be a 1-D array of booleans (0/1)")
+    if arrs["observations"].ndim != 2 or arrs["next_observations"].shape != arrs["observations"].shape:
+        raise DatasetError(f"{source}: fields 'observations' {arrs['observations'].shape} and 'next_observations' "
+                           f"{arrs['next_observations'].shape} must both be [N, obs_dim]")
+    for k in ("observations", "actions", "rewards", "next_observations"):
+        a = arrs[k]
+        if np.issubdtype(a.dtype, np.floating):
+            bad = ~np.isfinite(a)
+            if bad.any():
+                row = int(np.argwhere(bad)[0][0])
+                raise DatasetError(f"{source}: field {k!r} contains NaN or inf (first at row {row})")
+    if spec is not None:
+        if arrs["observations"].shape[1] != spec.observation_size:
+            raise DatasetError(f"{source}: field 'observations' has size {arrs['observations'].shape[1]} but "
+                               f"environment {spec.name!r} observes {spec.observation_size}")
+        a = arrs["actions"]
+        if spec.discrete:
+            if a.ndim != 1 or not np.issubdtype(a.dtype, np.integer):
+                raise DatasetError(f"{source}: field 'actions' must be integer [N] for discrete env {spec.name!r}")
+            if a.min() < 0 or a.max() >= spec.action_size:
+                raise DatasetError(f"{source}: field 'actions' has values outside [0, {spec.action_size})")
+        else:
+            if a.ndim != 2 or a.shape[1] != spec.action_size:
+                raise DatasetError(f"{source}: field 'actions' has shape {a.shape} but environment {spec.name!r} "
+                                   f"takes actions of size {spec.action_size}")
+            tol = 1e-5
+            if a.min() < spec.action_low - tol or a.max() > spec.action_high + tol:
+                raise DatasetError(f"{source}: field 'actions' has values in [{a.min():.4g}, {a.max():.4g}], outside "
+                                   f"the action bounds [{spec.action_low}, {spec.action_high}]")
+    return ds
+
+
+def _atomic_h5(path: str, write) -> None:
+    import h5py
+    path = os.path.abspath(path)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=os.path.dirname(path))
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            write(f)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def save(path: str, ds: OfflineDataset) -> None:
+    """Validate, then write `ds` atomically in our HDF5 format."""
+    validate(ds, source=path)
+
+    def write(f):
+        for k, v in ds.arrays().items():
+            f.create_dataset(k, data=v, compression="gzip", compression_opts=4)
+        f.attrs["format"] = FORMAT
+        f.attrs["metadata"] = json.dumps(ds.metadata)
+    _atomic_h5(path, write)
+
+
+def _open_h5(path: str):
+    import h5py
+    if not os.path.exists(path):
+        raise DatasetError(f"dataset file {path!r} does not exist")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {e}") from e
+
+
+def _read(f, key: str, path: str) -> np.ndarray:
+    if key not in f:
+        raise DatasetError(f"{path}: missing field {key!r}")
+    try:
+        return np.asarray(f[key][()])
+    except (OSError, ValueError, KeyError) as e:
+        raise DatasetError(f"{path}: field {key!r} could not be read (truncated or corrupt?): {e}") from e
+
+
+def load(path: str, spec: EnvSpec | None = None) -> OfflineDataset:
+    """Load our format, a D4RL HDF5 file, or a local Minari dataset folder; then validate."""
+    if os.path.isdir(path):
+        return load_minari(path, spec)
+    with _open_h5(path) as f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if fmt is not None and fmt != FORMAT:
+            raise DatasetError(f"{path}: unknown dataset format {fmt!r}; expected {FORMAT!r}")
+        if fmt is None and any(k.startswith("episode_") for k in f.keys()):
+            return _load_minari_file(f, path, {}, spec)
+        meta: dict = {}
+        if fmt == FORMAT:
+            try:
+                meta = json.loads(f.attrs["metadata"])
+            except (KeyError, json.JSONDecodeError) as e:
+                raise DatasetError(f"{path}: attribute 'metadata' is missing or not valid JSON: {e}") from e
+        else:
+            meta = {"source": "d4rl-hdf5"}
+        arrs = {k: _read(f, k, path) for k in ("observations", "actions", "rewards", "terminals")}
+        arrs["timeouts"] = _read(f, "timeouts", path) if "timeouts" in f else np.zeros_like(arrs["terminals"], bool)
+        if "next_observations" in f:
+            arrs["next_observations"] = _read(f, "next_observations", path)
+        else:  # old D4RL files: s' is the next row; the last row of each episode has no successor
+            obs = arrs["observations"]
+            arrs["next_observations"] = np.concatenate([obs[1:], obs[-1:]])
+            arrs["timeouts"] = np.asarray(arrs["timeouts"], bool)
+            arrs["timeouts"][-1] = True
+    arrs["terminals"] = np.asarray(arrs["terminals"], bool)
+    arrs["timeouts"] = np.asarray(arrs["timeouts"], bool)
+    for k in ("observations", "next_observations", "rewards"):
+        if np.issubdtype(arrs[k].dtype, np.floating):
+            arrs[k] = arrs[k].astype(np.float32)
+    if np.issubdtype(arrs["actions"].dtype, np.floating):
+        arrs["actions"] = arrs["actions"].astype(np.float32)
+    return validate(OfflineDataset(**arrs, metadata=meta), spec, source=path)
+
+
+def load_minari(directory: str, spec: EnvSpec | None = None) -> OfflineDataset:
+    """Load a Minari dataset stored locally: `<directory>/data/main_data.hdf5` (+ metadata.json)."""
+    data_file = os.path.join(directory, "data", "main_data.hdf5")
+    if not os.path.exists(data_file):
+        raise DatasetError(f"{directory}: not a Minari dataset folder (no data/main_data.hdf5)")
+    meta = {"source": "minari"}
+    meta_file = os.path.join(directory, "data", "metadata.json")
+    if os.path.exists(meta_file):
+        try:
+            with open(meta_file) as f:
+                meta.update(json.load(f))
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{meta_file}: not valid JSON: {e}") from e
+    with _open_h5(data_file) as f:
+        return _load_minari_file(f, data_file, meta, spec)
+
+
+def _load_minari_file(f, path: str, meta: dict, spec: EnvSpec | None) -> OfflineDataset:
+    names = sorted((k for k in f.keys() if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
+    if not names:
+        raise DatasetError(f"{path}: Minari file has no episode_* groups")
+    parts = {k: [] for k in KEYS}
+    for name in names:
+        g = f[name]
+        obs = _read(g, "observations", f"{path}:{name}")
+        act = _read(g, "actions", f"{path}:{name}")
+        t = act.shape[0]
+        if obs.ndim != 2 or obs.shape[0] != t + 1:
+            raise DatasetError(f"{path}:{name}: field 'observations' must have {t + 1} rows (actions + 1), "
+                               f"got shape {obs.shape}")
+        parts["observations"].append(obs[:-1])
+        parts["next_observations"].append(obs[1:])
+        parts["actions"].append(act)
+        parts["rewards"].append(_read(g, "rewards", f"{path}:{name}"))
+        parts["terminals"].append(np.asarray(_read(g, "terminations", f"{path}:{name}"), bool))
+        trunc = np.asarray(_read(g, "truncations", f"{path}:{name}"), bool).copy()
+        trunc[-1] = trunc[-1] or not parts["terminals"][-1][-1]  # an episode's last step always ends it
+        parts["timeouts"].append(trunc)
+    arrs = {k: np.concatenate(v) for k, v in parts.items()}
+    for k in ("observations", "next_observations", "rewards"):
+        arrs[k] = arrs[k].astype(np.float32)
+    if np.issubdtype(arrs["actions"].dtype, np.floating):
+        arrs["actions"] = arrs["actions"].astype(np.float32)
+    return validate(OfflineDataset(**arrs, metadata=meta), spec, source=path)

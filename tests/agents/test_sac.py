@@ -1,0 +1,81 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.sac import SACConfig, SACHparams, make_sac
+from rl_core import hparams as hp_lib
+from rl_core import sweep
+from rl_core.types import EnvSpec, Transition
+
+SPEC = EnvSpec("toy", observation_size=3, action_size=2)
+
+
+def _batch(key, n=32):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k1, (n, 3)), action=jax.random.uniform(k2, (n, 2), minval=-1, maxval=1),
+                      reward=jax.random.normal(k3, (n,)), next_obs=jax.random.normal(k4, (n, 3)),
+                      terminated=jnp.zeros(n, bool), truncated=jnp.zeros(n, bool))
+
+
+def test_update_is_jittable_and_vmap_over_seeds_and_lrs_equals_separate_runs():
+    agent = make_sac(SACConfig(hidden_sizes=(32, 32)))
+    configs = sweep.grid(critic_lr=[1e-3, 3e-4], discount=[0.9, 0.99])
+    hp, keys, index = sweep.batch(SACHparams(), configs, seeds=2)
+    batch = _batch(jax.random.PRNGKey(9))
+
+    def train(key, h):
+        s = agent.init(key, SPEC, h)
+        for _ in range(3):
+            s, m = agent.update(s, batch)
+        return s, m
+
+    states, metrics = jax.jit(jax.vmap(train))(keys, hp)
+    for i, (ci, seed) in enumerate(index):
+        h = hp_lib.replace(SACHparams(), **configs[ci])
+        s, m = jax.jit(train)(jax.random.PRNGKey(seed), hp_lib.as_traced(h))
+        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[i], states))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+    # different configurations really differ
+    assert not np.allclose(metrics["critic_loss"][0], metrics["critic_loss"][4])
+
+
+def test_critic_regresses_to_the_soft_bellman_target_of_a_bandit():
+    # One state, terminal transitions with reward 1: every Q(s, a) must go to 1.
+    agent = make_sac(SACConfig(hidden_sizes=(32, 32)))
+    state = agent.init(jax.random.PRNGKey(0), SPEC, SACHparams(critic_lr=3e-3))
+    batch = _batch(jax.random.PRNGKey(1))
+    batch = batch.replace(reward=jnp.ones(32), terminated=jnp.ones(32, bool))
+    step = jax.jit(agent.update)
+    for _ in range(300):
+        state, m = step(state, batch)
+    assert abs(float(m["q_mean"]) - 1.0) < 0.05
+    assert float(m["critic_loss"]) < 1e-2
+
+
+def test_entropy_temperature_moves_toward_target():
+    # With the target entropy far above the policy's, alpha must grow; far below, it must shrink.
+    agent = make_sac(SACConfig(hidden_sizes=(16,)))
+    batch = _batch(jax.random.PRNGKey(2))
+    for scale, direction in [(-50.0, +1), (50.0, -1)]:
+        state = agent.init(jax.random.PRNGKey(0), SPEC, SACHparams(target_entropy_scale=scale, alpha_lr=1e-2))
+        for _ in range(20):
+            state, m = jax.jit(agent.update)(state, batch)
+        assert direction * (float(m["alpha"]) - 1.0) > 0
+
+
+def test_act_respects_bounds_and_discrete_env_is_rejected():
+    agent = make_sac(SACConfig(hidden_sizes=(8,)))
+    spec = SPEC._replace(action_low=-2.0, action_high=0.5)
+    s = agent.init(jax.random.PRNGKey(0), spec)
+    a = agent.act(s, jnp.ones((100, 3)) * 10, jax.random.PRNGKey(1))
+    assert a.shape == (100, 2) and float(a.min()) >= -2.0 and float(a.max()) <= 0.5
+    with pytest.raises(ValueError, match="continuous"):
+        agent.init(jax.random.PRNGKey(0), SPEC._replace(discrete=True))
+
+
+def test_sac_learns_inverted_pendulum_in_one_compiled_loop(tmp_path):
+    from experiments import train_sac
+    final = train_sac.main(["--log-dir", str(tmp_path)])
+    assert final["compiled_step_traces"] == 1
+    assert final["return"] >= 900.0, final  # maximum is 1000 (1000-step episodes, reward 1 per step)

@@ -1,0 +1,119 @@
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.brax_env import brax_env_fns
+from envs.collection import flatten_time_major, rollout
+from envs.goals import GOAL_TASKS, make_goal_task
+from envs.gym_adapter import GymnasiumEnv, GymnasiumVectorEnv, evaluate_in_gymnasium
+
+REQUIRED = ("inverted_pendulum", "reacher", "pusher", "hopper", "halfcheetah", "walker2d", "ant")
+
+
+def test_unknown_environment_and_backend_fail_clearly():
+    with pytest.raises(ValueError, match="unknown environment 'hoper'"):
+        envs.make("hoper")
+    with pytest.raises(ValueError, match="unknown backend 'warp'"):
+        envs.make("hopper", backend="warp")
+    with pytest.raises(ValueError, match="num_envs"):
+        envs.make("point_mass", 0)
+
+
+@pytest.mark.parametrize("name", REQUIRED)
+def test_required_brax_environments_build_on_mjx(name):
+    fns = brax_env_fns(name, backend="mjx")
+    assert fns.spec.observation_size > 0 and fns.spec.action_size > 0
+
+
+def test_hopper_steps_on_mjx_and_terminates_when_it_falls():
+    env = envs.make("hopper", 2, backend="mjx")
+    state = env.reset(jax.random.PRNGKey(0))
+    traj = jax.jit(lambda s: rollout(env, lambda o, k: jnp.ones((2, env.spec.action_size)), jax.random.PRNGKey(1),
+                                     150))(jax.random.PRNGKey(0))
+    assert traj.obs.shape == (150, 2, 11)
+    assert bool(traj.terminated.any()) and not bool(traj.truncated.any())
+    assert np.isfinite(np.asarray(traj.reward)).all()
+    del state
+
+
+def test_time_limit_truncates_and_autoreset_keeps_true_final_obs():
+    env = envs.make("point_mass", 3, max_episode_steps=5, autoreset="full")
+    state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    total = np.zeros(3)
+    for t in range(5):
+        prev = state
+        state, tr, info = step(state, jnp.ones((3, 2)))
+        total += np.asarray(tr.reward)
+        np.testing.assert_array_equal(tr.obs, prev.obs)
+        np.testing.assert_array_equal(info.episode_step, t)
+    assert bool(tr.truncated.all()) and not bool(tr.terminated.any())
+    np.testing.assert_allclose(info.episode_return, total, rtol=1e-5)
+    assert not np.allclose(tr.next_obs, state.obs)  # the policy sees the new episode ...
+    np.testing.assert_array_equal(state.episode_step, 0)  # ... which starts from step 0
+    # goal drawn afresh at the full reset
+    assert not np.allclose(state.obs[:, 4:6], prev.obs[:, 4:6])
+
+
+def test_termination_is_not_truncation():
+    env = envs.make("inverted_pendulum", 2, backend="generalized", max_episode_steps=1000)
+    traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.ones((2, 1)), k, 20))(jax.random.PRNGKey(0))
+    assert bool(traj.terminated.any()) and not bool(traj.truncated.any())
+    cached = envs.make("inverted_pendulum", 2, backend="generalized", autoreset="cached")
+    s0 = cached.reset(jax.random.PRNGKey(0))
+    traj2 = jax.jit(lambda s: jax.lax.scan(lambda s, _: (lambda r: (r[0], r[0].obs))(cached.step(s, jnp.ones((2, 1)))),
+                                           s, None, length=20))(s0)
+    first_done = int(np.argmax(np.asarray(traj.terminated[:, 0])))
+    np.testing.assert_allclose(traj2[1][first_done, 0], s0.obs[0])  # cached mode restarts from the first state
+
+
+def test_observation_normalisation_tracks_running_statistics():
+    env = envs.make("point_mass", 64, normalize_obs=True, max_episode_steps=20)
+    state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for _ in range(10):
+        state, tr, _ = step(state, jax.random.uniform(jax.random.PRNGKey(_), (64, 2), minval=-1, maxval=1))
+    assert abs(float(state.obs.mean())) < 1.0 and float(state.obs_stats.count) > 600
+    np.testing.assert_allclose(state.obs, state.obs_stats.normalize(state.raw_obs), rtol=1e-5)
+
+
+@pytest.mark.parametrize("task_name", GOAL_TASKS)
+def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
+    task = make_goal_task(task_name, backend="generalized")
+    ex = jax.jit(task.sample_success_examples, static_argnums=1)(jax.random.PRNGKey(0), 32)
+    env = envs.make(task.env_name, 32, backend="generalized")
+    assert ex.shape == (32, env.spec.observation_size)
+    assert bool(task.success(ex).all())
+    assert float(task.success(env.reset(jax.random.PRNGKey(1)).obs).mean()) < 0.2
+    assert float(jnp.std(ex, axis=0).max()) > 0.01  # examples are spread out, not one state
+
+
+def test_flatten_time_major_is_env_major_and_closes_last_episodes():
+    env = envs.make("point_mass", 2, max_episode_steps=4)
+    traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.zeros((2, 2)), k, 6))(jax.random.PRNGKey(0))
+    flat = flatten_time_major(traj)
+    assert flat.obs.shape == (12, 8)
+    np.testing.assert_array_equal(flat.obs[:6], np.asarray(traj.obs[:, 0]))
+    np.testing.assert_array_equal(flat.truncated, [0, 0, 0, 1, 0, 1] * 2)
+
+
+def test_gymnasium_adapters_follow_the_api():
+    from gymnasium.utils.env_checker import check_env
+    single = GymnasiumEnv(envs.make("point_mass", 1, max_episode_steps=10))
+    check_env(single, skip_render_check=True)
+    vec = GymnasiumVectorEnv(envs.make("point_mass", 4, max_episode_steps=3))
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (4, 8) and vec.action_space.shape == (4, 2)
+    for _ in range(3):
+        obs, r, term, trunc, info = vec.step(vec.action_space.sample())
+    assert trunc.all() and not term.any() and info["_final_obs"].all()
+
+
+def test_policy_runs_in_gymnasiums_own_mujoco_env():
+    # A fixed policy in Gymnasium's independent InvertedPendulum-v5: pushing constantly falls quickly,
+    # exactly as in Brax's version of the task.
+    rets = evaluate_in_gymnasium(lambda o: np.ones(1), "InvertedPendulum-v5", episodes=2)
+    assert rets.shape == (2,) and (rets < 20).all() and (rets >= 1).all()

@@ -1,0 +1,60 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rl_core.buffer import make_trajectory_buffer
+from rl_core.types import Transition
+
+
+def _tr(t, num_envs, done_at=()):
+    e = jnp.arange(num_envs, dtype=jnp.float32)
+    done = jnp.isin(jnp.full((num_envs,), t), jnp.asarray(done_at or (-1,)))
+    return Transition(obs=jnp.stack([jnp.full(num_envs, t, jnp.float32), e], -1), action=jnp.zeros((num_envs, 1)),
+                      reward=t * 10.0 + e, next_obs=jnp.zeros((num_envs, 2)), terminated=done,
+                      truncated=jnp.zeros(num_envs, bool))
+
+
+def test_add_inside_scan_keeps_time_and_env_structure_and_wraps():
+    buf = make_trajectory_buffer(capacity=4, num_envs=3)
+    state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, 3)))
+
+    def body(s, t):
+        return buf.add(s, _tr(t, 3), jnp.full((3,), t, jnp.int32)), None
+
+    state, _ = jax.lax.scan(body, state, jnp.arange(6))
+    assert int(buf.size(state)) == 12 and int(state.insert_row) == 2
+    # rows 0,1 were overwritten by steps 4,5; rows 2,3 still hold steps 2,3
+    np.testing.assert_array_equal(state.data.obs[:, 0, 0], [4, 5, 2, 3])
+    np.testing.assert_array_equal(state.data.obs[:, :, 1], np.tile(np.arange(3), (4, 1)))
+    np.testing.assert_array_equal(state.episode_step[:, 0], [4, 5, 2, 3])
+
+
+def test_sample_draws_only_filled_items():
+    buf = make_trajectory_buffer(capacity=10, num_envs=2)
+    state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, 2)))
+    for t in range(3):
+        state = buf.add(state, _tr(t + 1, 2))
+    batch = jax.jit(lambda s, k: buf.sample(s, k, 500))(state, jax.random.PRNGKey(0))
+    assert set(np.asarray(batch.obs[:, 0]).tolist()) == {1.0, 2.0, 3.0}
+    assert bool(buf.can_sample(state, 6)) and not bool(buf.can_sample(state, 7))
+
+
+def test_segments_are_contiguous_single_env_and_masked_after_done():
+    buf = make_trajectory_buffer(capacity=8, num_envs=2)
+    state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, 2)))
+    for t in range(11):  # wraps: oldest kept step is 3
+        state = buf.add(state, _tr(t, 2, done_at=(6,)), jnp.full((2,), t, jnp.int32))
+    seg = buf.sample_segments(state, jax.random.PRNGKey(1), 64, 4)
+    times, envs_ = np.asarray(seg.data.obs[..., 0]), np.asarray(seg.data.obs[..., 1])
+    np.testing.assert_array_equal(np.diff(times, axis=1), 1)  # consecutive steps, never across the write position
+    assert times.min() >= 3 and times.max() <= 10
+    assert (envs_ == np.asarray(seg.env_index)[:, None]).all()
+    np.testing.assert_array_equal(seg.start_step, times[:, 0])
+    mask = np.asarray(seg.mask)
+    np.testing.assert_array_equal(mask, times <= np.where((times[:, :1] <= 6), 6, 99))
+
+
+def test_bad_capacity_is_rejected():
+    with pytest.raises(ValueError, match="capacity"):
+        make_trajectory_buffer(0, 2)

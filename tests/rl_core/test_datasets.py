@@ -1,0 +1,132 @@
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from rl_core import datasets
+from rl_core.datasets import DatasetError, OfflineDataset
+from rl_core.types import EnvSpec
+
+SPEC = EnvSpec("toy", observation_size=3, action_size=2)
+
+
+def _ds(n=20, obs_dim=3, act_dim=2, **over):
+    rng = np.random.default_rng(0)
+    arrs = dict(observations=rng.normal(size=(n, obs_dim)).astype(np.float32),
+                actions=rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
+                rewards=rng.normal(size=n).astype(np.float32), terminals=np.zeros(n, bool),
+                timeouts=np.zeros(n, bool), next_observations=rng.normal(size=(n, obs_dim)).astype(np.float32))
+    arrs["terminals"][9] = True
+    arrs["timeouts"][-1] = True
+    arrs.update(over)
+    return OfflineDataset(**arrs, metadata={"env": "toy", "ref_min_score": 0.0, "ref_max_score": 10.0})
+
+
+def test_round_trip_keeps_arrays_and_metadata(tmp_path):
+    path = tmp_path / "d.h5"
+    ds = _ds()
+    datasets.save(str(path), ds)
+    back = datasets.load(str(path), SPEC)
+    for k in datasets.KEYS:
+        np.testing.assert_array_equal(back.arrays()[k], ds.arrays()[k])
+    assert back.metadata == ds.metadata
+    assert back.normalized_score(5.0) == pytest.approx(50.0)
+    np.testing.assert_allclose(back.episode_returns(), [ds.rewards[:10].sum(), ds.rewards[10:].sum()], rtol=1e-5)
+    assert [p for p in os.listdir(tmp_path) if p.startswith(".tmp")] == []
+
+
+def test_failed_write_leaves_existing_file_untouched(tmp_path):
+    path = str(tmp_path / "d.h5")
+    datasets.save(path, _ds())
+    before = open(path, "rb").read()
+    with pytest.raises(DatasetError, match="rewards"):
+        datasets.save(path, _ds(rewards=np.full(20, np.nan, np.float32)))
+    assert open(path, "rb").read() == before
+
+
+@pytest.mark.parametrize("over, field", [
+    (dict(actions=np.zeros((19, 2), np.float32)), "actions"),
+    (dict(observations=np.zeros((20, 3), np.int32)), "observations"),
+    (dict(rewards=np.where(np.arange(20) == 4, np.inf, 0.0).astype(np.float32)), "rewards"),
+    (dict(observations=np.where(np.arange(60).reshape(20, 3) == 7, np.nan, 0).astype(np.float32)), "observations"),
+    (dict(actions=np.full((20, 2), 1.5, np.float32)), "actions"),
+    (dict(terminals=np.full(20, 3)), "terminals"),
+])
+def test_validation_names_the_field(over, field):
+    with pytest.raises(DatasetError, match=f"'{field}'"):
+        datasets.validate(_ds(**over), SPEC)
+
+
+def test_observation_and_action_size_must_match_the_environment(tmp_path):
+    path = str(tmp_path / "d.h5")
+    datasets.save(path, _ds())
+    with pytest.raises(DatasetError, match="'observations' has size 3 but environment 'big' observes 5"):
+        datasets.load(path, EnvSpec("big", 5, 2))
+    with pytest.raises(DatasetError, match="'actions' has shape"):
+        datasets.load(path, EnvSpec("toy", 3, 4))
+
+
+def test_truncated_and_corrupt_files_fail_clearly(tmp_path):
+    path = str(tmp_path / "d.h5")
+    datasets.save(path, _ds(n=5000))
+    data = open(path, "rb").read()
+    cut = str(tmp_path / "cut.h5")
+    open(cut, "wb").write(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt"):
+        datasets.load(cut)
+    junk = str(tmp_path / "junk.h5")
+    open(junk, "wb").write(b"not an hdf5 file at all" * 10)
+    with pytest.raises(DatasetError, match="not a readable HDF5"):
+        datasets.load(junk)
+    with pytest.raises(DatasetError, match="does not exist"):
+        datasets.load(str(tmp_path / "missing.h5"))
+
+
+def test_missing_field_and_bad_metadata(tmp_path):
+    path = str(tmp_path / "m.h5")
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.zeros((4, 3), np.float32)
+        f["rewards"] = np.zeros(4, np.float32)
+        f["terminals"] = np.zeros(4, bool)
+    with pytest.raises(DatasetError, match="missing field 'actions'"):
+        datasets.load(path)
+    with h5py.File(path, "a") as f:
+        f["actions"] = np.zeros((4, 2), np.float32)
+        f.attrs["format"] = datasets.FORMAT
+        f.attrs["metadata"] = "{not json"
+    with pytest.raises(DatasetError, match="metadata"):
+        datasets.load(path)
+
+
+def test_d4rl_hdf5_without_next_observations_loads(tmp_path):
+    path = str(tmp_path / "hopper-medium-v2.hdf5")
+    ds = _ds()
+    with h5py.File(path, "w") as f:
+        for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+            f[k] = ds.arrays()[k]
+    back = datasets.load(path, SPEC)
+    np.testing.assert_array_equal(back.next_observations[:-1], ds.observations[1:])
+    assert back.timeouts[-1] and back.metadata["source"] == "d4rl-hdf5"
+
+
+def test_minari_folder_loads(tmp_path):
+    root = tmp_path / "toy-v0"
+    (root / "data").mkdir(parents=True)
+    lengths = [3, 5]
+    with h5py.File(root / "data" / "main_data.hdf5", "w") as f:
+        for i, t in enumerate(lengths):
+            g = f.create_group(f"episode_{i}")
+            g["observations"] = np.arange((t + 1) * 3, dtype=np.float32).reshape(t + 1, 3)
+            g["actions"] = np.zeros((t, 2), np.float32)
+            g["rewards"] = np.ones(t, np.float32)
+            g["terminations"] = np.arange(t) == t - 1 if i == 0 else np.zeros(t, bool)
+            g["truncations"] = np.zeros(t, bool)
+    (root / "data" / "metadata.json").write_text(json.dumps({"dataset_id": "toy-v0"}))
+    ds = datasets.load(str(root), SPEC)
+    assert ds.size == 8 and ds.metadata["dataset_id"] == "toy-v0"
+    np.testing.assert_array_equal(ds.next_observations[0], ds.observations[1])
+    assert ds.terminals[2] and ds.timeouts[7] and not ds.timeouts[2]
+    with pytest.raises(DatasetError, match="not a Minari dataset"):
+        datasets.load(str(tmp_path))

@@ -1,0 +1,80 @@
+import csv
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from agents.sac import SACConfig, SACHparams, make_sac
+from rl_core import driver
+from rl_core.online import OnlineConfig, make_online_step
+
+
+def _counter_step(c):
+    key, sub = jax.random.split(c["key"])
+    x = c["x"] + jax.random.normal(sub, ())
+    return {"key": key, "x": x}, {"x": x}
+
+
+def test_step_compiles_once_and_history_is_per_chunk(tmp_path):
+    res = driver.run(_counter_step, {"key": jax.random.PRNGKey(0), "x": jnp.zeros(())},
+                     driver.DriverConfig(num_iterations=50, chunk_size=10, log_dir=str(tmp_path), progress=False))
+    assert res.trace_count == 1
+    assert [r["iteration"] for r in res.history] == [10, 20, 30, 40, 50]
+    with open(tmp_path / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [10, 20, 30, 40, 50]
+    assert os.listdir(tmp_path / "tb")
+
+
+def test_nan_stops_the_run_naming_metric_and_iteration():
+    def step(c):
+        c = c + 1
+        return c, {"loss": jnp.where(c == 7, jnp.nan, 1.0), "ok": jnp.ones(())}
+
+    with pytest.raises(driver.NonFiniteError, match=r"metric 'loss' became nan at iteration 7"):
+        driver.run(step, jnp.zeros((), jnp.int32), driver.DriverConfig(num_iterations=20, chunk_size=5,
+                                                                       progress=False))
+
+
+def test_nan_in_parameters_is_caught():
+    def step(c):
+        return c * jnp.inf, {"fine": jnp.ones(())}
+
+    with pytest.raises(driver.NonFiniteError, match="parameters"):
+        driver.run(step, jnp.ones(3), driver.DriverConfig(num_iterations=4, chunk_size=2, progress=False))
+
+
+def _sac_setup():
+    env = envs.make("inverted_pendulum", 2, backend="generalized", max_episode_steps=50)
+    agent = make_sac(SACConfig(hidden_sizes=(16, 16)))
+    init, step = make_online_step(env, agent, OnlineConfig(batch_size=16, buffer_rows=64, warmup_steps=5,
+                                                           updates_per_step=1))
+    return init(jax.random.PRNGKey(3), SACHparams()), step
+
+
+def test_resume_from_checkpoint_is_bit_identical_to_uninterrupted(tmp_path):
+    carry, step = _sac_setup()
+    cfg = dict(chunk_size=10, progress=False, tensorboard=False, checkpoint_every_chunks=1)
+    full = driver.run(step, carry, driver.DriverConfig(num_iterations=40, log_dir=str(tmp_path / "a"), **cfg))
+    # "interrupted" after 20 iterations, then resumed to 40 in the same folder
+    driver.run(step, carry, driver.DriverConfig(num_iterations=20, log_dir=str(tmp_path / "b"), **cfg))
+    resumed = driver.run(step, carry, driver.DriverConfig(num_iterations=40, log_dir=str(tmp_path / "b"),
+                                                          resume=True, **cfg))
+    assert resumed.start_iteration == 20
+    for a, b in zip(jax.tree.leaves(full.carry), jax.tree.leaves(resumed.carry)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with open(tmp_path / "b" / "metrics.csv") as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [10, 20, 30, 40]
+
+
+def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
+    carry, step = _sac_setup()
+    driver.run(step, carry, driver.DriverConfig(num_iterations=10, chunk_size=10, log_dir=str(tmp_path),
+                                                progress=False, tensorboard=False))
+    other = {"w": jnp.zeros(5)}
+    with pytest.raises(Exception, match="does not match"):
+        driver.run(lambda c: (c, {}), other, driver.DriverConfig(num_iterations=20, chunk_size=10,
+                                                                 log_dir=str(tmp_path), resume=True, progress=False))

@@ -1,0 +1,50 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rl_core.networks import (MLP, CriticEnsemble, TanhGaussianPolicy, deterministic_action, sample_tanh_gaussian,
+                              tanh_gaussian_log_prob)
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables_by_hand():
+    mean, log_std = jnp.array([[0.3]]), jnp.array([[-0.5]])
+    action, logp = sample_tanh_gaussian(jax.random.PRNGKey(0), mean, log_std)
+    u = np.arctanh(np.asarray(action)[0, 0])
+    sigma = np.exp(-0.5)
+    by_hand = -0.5 * ((u - 0.3) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi) - np.log(1 - np.tanh(u) ** 2)
+    np.testing.assert_allclose(logp[0], by_hand, rtol=1e-5)
+    np.testing.assert_allclose(tanh_gaussian_log_prob(action, mean, log_std)[0], by_hand, rtol=1e-4)
+
+
+def test_tanh_gaussian_density_integrates_to_one_with_rescaled_bounds():
+    # Numerically integrate exp(log π(a)) over [low, high] for a 1-D policy.
+    low, high = -3.0, 3.0
+    grid = jnp.linspace(low + 1e-4, high - 1e-4, 200_001)[:, None]
+    logp = tanh_gaussian_log_prob(grid, jnp.array([[0.2]]), jnp.array([[-0.3]]), low, high)
+    integral = float(jnp.trapezoid(jnp.exp(logp), grid[:, 0]))
+    assert abs(integral - 1.0) < 1e-3
+    a, _ = sample_tanh_gaussian(jax.random.PRNGKey(1), jnp.zeros((1000, 1)), jnp.zeros((1000, 1)), low, high)
+    assert float(a.min()) >= low and float(a.max()) <= high
+
+
+def test_deterministic_action_is_rescaled_tanh_of_mean():
+    np.testing.assert_allclose(deterministic_action(jnp.array([0.0, 100.0, -100.0]), -2.0, 4.0), [1.0, 4.0, -2.0],
+                               atol=1e-5)
+
+
+def test_critic_ensemble_has_independent_members_with_leading_axis():
+    net = CriticEnsemble((16, 16), num_critics=3)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)), jnp.zeros((1, 2)))
+    kernels = [x for x in jax.tree.leaves(params) if x.ndim == 3]
+    assert kernels and all(k.shape[0] == 3 for k in kernels)
+    q = net.apply(params, jnp.ones((5, 4)), jnp.ones((5, 2)))
+    assert q.shape == (3, 5)
+    assert not np.allclose(q[0], q[1])
+
+
+def test_mlp_layer_norm_option_and_policy_shapes():
+    params = MLP((8,), 2, layer_norm=True).init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
+    assert any("LayerNorm" in k for k in params["params"])
+    mean, log_std = TanhGaussianPolicy((8,), 2).apply(
+        TanhGaussianPolicy((8,), 2).init(jax.random.PRNGKey(0), jnp.zeros((1, 3))), jnp.zeros((4, 3)))
+    assert mean.shape == log_std.shape == (4, 2)
