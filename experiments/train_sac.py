@@ -33,7 +33,7 @@ def build(args):
     return env, eval_env, agent, init, step
 
 
-def main(argv=None):
+def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="inverted_pendulum", choices=envs.available())
     p.add_argument("--backend", default="generalized", help="mjx, generalized, positional or spring")
@@ -53,6 +53,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.steps < args.num_envs:
         p.error(f"--steps ({args.steps}) must be at least --num-envs ({args.num_envs})")
+    return args
+
+
+def train(args):
+    """Run training for parsed `args`; returns (final evaluation dict, final carry, agent)."""
 
     env, eval_env, agent, init, step = build(args)
     hparams = SACHparams(actor_lr=args.lr, critic_lr=args.lr, alpha_lr=args.lr)
@@ -74,7 +79,12 @@ def main(argv=None):
     os.makedirs(args.log_dir, exist_ok=True)
     with open(os.path.join(args.log_dir, "final_eval.json"), "w") as f:
         json.dump(final, f, indent=2)
-    print(f"SAC on {args.env}: evaluation return {final['return']:.1f} "
+    return final, result.carry, agent
+
+
+def main(argv=None):
+    final, _, _ = train(parse(argv))
+    print(f"SAC on {final['env']}: evaluation return {final['return']:.1f} "
           f"(episode length {final['length']:.0f}) after {final['env_steps']} env steps")
     return final
 

@@ -1,0 +1,227 @@
+"""Conservative Q-Learning for continuous actions (Kumar et al. 2020), extending SAC (agents/sac.py).
+
+Critic objective, per ensemble member i:
+    L_i = E_D[(Q_i(s,a) - y)^2] + α_cql · ( E_s[ τ log Σ_j exp((Q_i(s,a_j) - log μ(a_j))/τ) ] - E_D[Q_i(s,a)] )
+with the importance-sampled logsumexp over N uniform, N π(·|s) and N π(·|s') actions
+(`rl_core.losses.cql_importance_sampled_logsumexp`). As in the authors' code, the π(·|s') actions
+are scored at Q(s, ·) by default (`next_action_scoring="current"`): they are simply extra proposals
+for the integral over actions at s. `"next"` scores them at Q(s', ·) instead, which pushes down
+values at next states rather than at s.
+
+Lagrange mode (`lagrange=True`) multiplies the penalty by α' = clip(exp(log α'), 0, 1e6), trained
+by dual descent to hold the gap near `target_action_gap`.
+
+All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in one
+call on [B, 1+3N] actions, so the critics' forward pass over all sampled actions is one set of
+batched matmuls.
+
+Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
+and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,
+tau 5e-3, α_cql 5.0, N = 10, no entropy term in the backup, min-Q backup.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from agents import sac
+from rl_core import hparams as hp_lib
+from rl_core import optim
+from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
+from rl_core.networks import deterministic_action, sample_tanh_gaussian, tanh_gaussian_log_prob
+from rl_core.types import Agent, EnvSpec, Transition
+
+
+@struct.dataclass
+class CQLHparams:
+    """Traced hyperparameters (SAC's plus CQL's)."""
+
+    actor_lr: float = 1e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 1e-4
+    discount: float = 0.99
+    tau: float = 5e-3
+    target_entropy_scale: float = 1.0
+    init_alpha: float = 1.0
+    reward_scale: float = 1.0
+    cql_alpha: float = 5.0
+    cql_temperature: float = 1.0
+    target_action_gap: float = 5.0  # Lagrange mode only
+    alpha_prime_lr: float = 3e-4  # Lagrange mode only
+    init_alpha_prime: float = 1.0
+
+
+class CQLConfig(NamedTuple):
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    num_critics: int = 2
+    layer_norm: bool = False
+    orthogonal: bool = False
+    num_sampled_actions: int = 10
+    lagrange: bool = False
+    max_backup: bool = False  # back up max over N sampled a' of min_i Q̄_i(s', a')
+    backup_entropy: bool = False
+    bc_steps: int = 0  # behaviour-cloning warm start of the policy for this many updates
+    next_action_scoring: str = "current"  # "current": Q(s, a'~π(s')); "next": Q(s', a'~π(s'))
+    autotune_alpha: bool = True
+
+
+@struct.dataclass
+class CQLState(sac.SACState):
+    log_alpha_prime: jax.Array = None
+    alpha_prime_opt: optax.OptState = None
+
+
+def validate_hparams(hp: CQLHparams) -> None:
+    """Host-side checks with the field named; traced values are skipped."""
+    hp_lib.check_positive(hp, "actor_lr", "critic_lr", "alpha_lr", "alpha_prime_lr", "cql_temperature",
+                          "init_alpha", "init_alpha_prime")
+    hp_lib.check_range(hp, "cql_alpha", 0.0, float("inf"))
+    hp_lib.check_range(hp, "discount", 0.0, 1.0)
+    hp_lib.check_range(hp, "tau", 0.0, 1.0)
+
+
+def _sac_config(config: CQLConfig) -> sac.SACConfig:
+    return sac.SACConfig(hidden_sizes=tuple(config.hidden_sizes), num_critics=config.num_critics,
+                         layer_norm=config.layer_norm, orthogonal=config.orthogonal,
+                         backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha)
+
+
+def _sample_n(key, mean, log_std, n, spec):
+    """n reparameterised samples per row: actions [B, n, d], log-densities [B, n]."""
+    mean_n = jnp.broadcast_to(mean[:, None], (mean.shape[0], n, mean.shape[1]))
+    std_n = jnp.broadcast_to(log_std[:, None], mean_n.shape)
+    return sample_tanh_gaussian(key, mean_n, std_n, spec.action_low, spec.action_high)
+
+
+def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
+    """CQL as an `Agent` of pure functions closed over the static `config`."""
+    if config.next_action_scoring not in ("current", "next"):
+        raise ValueError(f"next_action_scoring must be 'current' or 'next', got {config.next_action_scoring!r}")
+    if config.num_sampled_actions <= 0:
+        raise ValueError(f"num_sampled_actions must be positive, got {config.num_sampled_actions}")
+    sconf = _sac_config(config)
+    n = config.num_sampled_actions
+
+    def init(key, spec: EnvSpec, hparams: CQLHparams = CQLHparams()) -> CQLState:
+        validate_hparams(hparams)
+        nets = sac.make_networks(sconf, spec.action_size)
+        base = sac.init_state(nets, key, spec, hparams)
+        log_ap = jnp.log(jnp.asarray(hparams.init_alpha_prime, jnp.float32))
+        return CQLState(**{f: getattr(base, f) for f in base.__dataclass_fields__},
+                        log_alpha_prime=log_ap, alpha_prime_opt=nets.tx.init(log_ap))
+
+    def critic_loss(critic_params, state: CQLState, batch: Transition, target, samples):
+        nets = sac.make_networks(sconf, state.spec.action_size)
+        hp = state.hparams
+        rand_a, pi_a, pi_logp, next_a, next_logp = samples
+        b = batch.obs.shape[0]
+        at_s = [batch.action[:, None], rand_a, pi_a] + ([next_a] if config.next_action_scoring == "current" else [])
+        actions = jnp.concatenate(at_s, axis=1)  # [B, 1+2N(+N), d]
+        obs = jnp.broadcast_to(batch.obs[:, None], (b, actions.shape[1], batch.obs.shape[-1]))
+        q_all = nets.critic.apply(critic_params, obs, actions)  # [K, B, 1+...]
+        q_data, q_rand, q_pi = q_all[..., 0], q_all[..., 1:1 + n], q_all[..., 1 + n:1 + 2 * n]
+        if config.next_action_scoring == "current":
+            q_next = q_all[..., 1 + 2 * n:]
+        else:
+            nobs = jnp.broadcast_to(batch.next_obs[:, None], (b, n, batch.obs.shape[-1]))
+            q_next = nets.critic.apply(critic_params, nobs, next_a)
+        td = jnp.mean((q_data - target[None]) ** 2, axis=1)  # [K]
+        lse = cql_importance_sampled_logsumexp(q_rand, q_pi, q_next, pi_logp[None], next_logp[None],
+                                               state.spec.action_size, hp.cql_temperature)  # [K, B]
+        gap = jnp.mean(lse - q_data, axis=1)  # [K]
+        if config.lagrange:
+            alpha_prime = jnp.clip(jnp.exp(state.log_alpha_prime), 0.0, 1e6)
+            penalty = alpha_prime * hp.cql_alpha * (gap - hp.target_action_gap)
+        else:
+            penalty = hp.cql_alpha * gap
+        loss = jnp.sum(td + penalty)
+        aux = {"td_loss": td.sum(), "cql_gap": gap.mean(), "q_data": q_data.mean(), "q_random": q_rand.mean(),
+               "q_policy": q_pi.mean(), "gap_per_critic": gap}
+        return loss, aux
+
+    def update(state: CQLState, batch: Transition):
+        nets = sac.make_networks(sconf, state.spec.action_size)
+        hp, spec = state.hparams, state.spec
+        key, k_rand, k_pi, k_next, k_tgt, k_actor = jax.random.split(state.key, 6)
+        b, d = batch.action.shape
+
+        # Policy proposals at s and s' from one actor pass over [s; s'] (no gradient to the actor here).
+        mean, log_std = nets.actor.apply(state.actor_params, jnp.concatenate([batch.obs, batch.next_obs]))
+        mean, log_std = jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std)
+        pi_a, pi_logp = _sample_n(k_pi, mean[:b], log_std[:b], n, spec)
+        next_a, next_logp = _sample_n(k_next, mean[b:], log_std[b:], n, spec)
+        rand_a = jax.random.uniform(k_rand, (b, n, d), minval=spec.action_low, maxval=spec.action_high)
+
+        # Backup: min over critics; optionally max over the N proposals at s' (max-backup).
+        alpha = jnp.exp(state.log_alpha)
+        if config.max_backup:
+            nobs = jnp.broadcast_to(batch.next_obs[:, None], (b, n, batch.obs.shape[-1]))
+            tq = nets.critic.apply(state.target_critic_params, nobs, next_a).min(axis=0)  # [B, N]
+            best = jnp.argmax(tq, axis=-1)
+            next_q = jnp.take_along_axis(tq, best[:, None], -1)[:, 0]
+            nlogp = jnp.take_along_axis(next_logp, best[:, None], -1)[:, 0]
+        else:
+            a1, nlogp = sample_tanh_gaussian(k_tgt, mean[b:], log_std[b:], spec.action_low, spec.action_high)
+            next_q = nets.critic.apply(state.target_critic_params, batch.next_obs, a1).min(axis=0)
+        if config.backup_entropy:
+            next_q = next_q - alpha * nlogp
+        target = jax.lax.stop_gradient(hp.reward_scale * batch.reward + hp.discount * batch.discount_mask * next_q)
+
+        samples = (rand_a, pi_a, pi_logp, next_a, next_logp)
+        (c_loss, aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params, state, batch, target, samples)
+        critic_params, critic_opt = optim.apply_updates(nets.tx, c_grads, state.critic_opt, state.critic_params,
+                                                        hp.critic_lr)
+        log_ap, ap_opt = state.log_alpha_prime, state.alpha_prime_opt
+        if config.lagrange:
+            ap_grad = jax.grad(lambda la: lagrange_alpha_prime_loss(la, aux["gap_per_critic"], hp.target_action_gap,
+                                                                    hp.cql_alpha).sum())(log_ap)
+            log_ap, ap_opt = optim.apply_updates(nets.tx, ap_grad, ap_opt, log_ap, hp.alpha_prime_lr)
+            log_ap = jnp.clip(log_ap, -10.0, jnp.log(1e6))
+        state = state.replace(critic_params=critic_params, critic_opt=critic_opt, log_alpha_prime=log_ap,
+                              alpha_prime_opt=ap_opt)
+
+        # Actor: behaviour cloning for the first bc_steps updates, then the SAC objective.
+        def actor_loss(actor_params):
+            m, ls = nets.actor.apply(actor_params, batch.obs)
+            a, logp = sample_tanh_gaussian(k_actor, m, ls, spec.action_low, spec.action_high)
+            q = nets.critic.apply(state.critic_params, batch.obs, a).min(axis=0)
+            sac_loss = jnp.mean(alpha * logp - q)
+            bc_loss = jnp.mean(alpha * logp - tanh_gaussian_log_prob(batch.action, m, ls, spec.action_low,
+                                                                     spec.action_high))
+            return jnp.where(state.step < config.bc_steps, bc_loss, sac_loss), logp
+
+        (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor_params)
+        actor_params, actor_opt = optim.apply_updates(nets.tx, a_grads, state.actor_opt, state.actor_params,
+                                                      hp.actor_lr)
+        log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+        if config.autotune_alpha:
+            g = jax.grad(sac.alpha_loss)(log_alpha, logp, -hp.target_entropy_scale * d)
+            log_alpha, alpha_opt = optim.apply_updates(nets.tx, g, alpha_opt, log_alpha, hp.alpha_lr)
+        state = state.replace(
+            actor_params=actor_params, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
+            target_critic_params=optim.polyak(state.target_critic_params, critic_params, hp.tau),
+            key=key, step=state.step + 1)
+        aux.pop("gap_per_critic")
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": jnp.exp(log_alpha),
+                   "alpha_prime": jnp.exp(log_ap), "entropy": -logp.mean(), **aux}
+        return state, metrics
+
+    def act(state: CQLState, obs, key, deterministic: bool = False):
+        nets = sac.make_networks(sconf, state.spec.action_size)
+        mean, log_std = nets.actor.apply(state.actor_params, obs)
+        if deterministic:
+            return deterministic_action(mean, state.spec.action_low, state.spec.action_high)
+        return sample_tanh_gaussian(key, mean, log_std, state.spec.action_low, state.spec.action_high)[0]
+
+    return Agent(init=init, update=update, act=act)
+
+
+def q_value(config: CQLConfig, state: CQLState, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """min_i Q_i(s, a) of the learned critic, for diagnostics."""
+    nets = sac.make_networks(_sac_config(config), state.spec.action_size)
+    return nets.critic.apply(state.critic_params, obs, action).min(axis=0)

@@ -1,0 +1,112 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.cql import CQLConfig, CQLHparams, make_cql
+from rl_core import hparams as hp_lib
+from rl_core import sweep
+from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
+from rl_core.offline import make_offline_step
+from rl_core.types import EnvSpec, Transition
+
+SPEC = EnvSpec("toy", observation_size=3, action_size=2)
+SMALL = CQLConfig(hidden_sizes=(32, 32), num_sampled_actions=4)
+
+
+def _batch(key, n=32):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k1, (n, 3)), action=jax.random.uniform(k2, (n, 2), minval=-1, maxval=1),
+                      reward=jax.random.normal(k3, (n,)), next_obs=jax.random.normal(k4, (n, 3)),
+                      terminated=jnp.zeros(n, bool), truncated=jnp.zeros(n, bool))
+
+
+def test_importance_sampled_logsumexp_matches_hand_computation():
+    q_rand, q_pi, q_next = np.array([0.5, -1.0]), np.array([2.0, 1.0]), np.array([0.0, 3.0])
+    lp_pi, lp_next = np.array([-0.2, -1.5]), np.array([0.3, -0.7])
+    d, temp = 3, 2.0
+    # uniform density on [-1,1]^3 is (1/2)^3, so its log-weight correction adds 3 log 2
+    terms = np.concatenate([q_rand + 3 * np.log(2.0), q_next - lp_next, q_pi - lp_pi])
+    expected = temp * np.log(np.sum(np.exp(terms / temp)))
+    got = cql_importance_sampled_logsumexp(jnp.array(q_rand), jnp.array(q_pi), jnp.array(q_next),
+                                           jnp.array(lp_pi), jnp.array(lp_next), d, temp)
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def test_lagrange_dual_loss_raises_alpha_prime_when_gap_exceeds_target():
+    grad = jax.grad(lagrange_alpha_prime_loss)
+    assert float(grad(0.0, jnp.array(8.0), 5.0, 1.0)) < 0  # descent increases log α'
+    assert float(grad(0.0, jnp.array(2.0), 5.0, 1.0)) > 0  # descent decreases log α'
+
+
+@pytest.mark.parametrize("target_gap, direction", [(-50.0, +1), (50.0, -1)])
+def test_lagrange_alpha_prime_moves_in_the_right_direction_in_update(target_gap, direction):
+    agent = make_cql(SMALL._replace(lagrange=True))
+    state = agent.init(jax.random.PRNGKey(0), SPEC, CQLHparams(target_action_gap=target_gap, alpha_prime_lr=1e-2))
+    update = jax.jit(agent.update)
+    for _ in range(10):
+        state, m = update(state, _batch(jax.random.PRNGKey(1)))
+    assert direction * (float(m["alpha_prime"]) - 1.0) > 0
+
+
+def test_penalty_uses_all_three_action_sources_and_scoring_option_matters():
+    batch = _batch(jax.random.PRNGKey(2))
+    out = {}
+    for scoring in ("current", "next"):
+        agent = make_cql(SMALL._replace(next_action_scoring=scoring))
+        state = agent.init(jax.random.PRNGKey(0), SPEC)
+        _, out[scoring] = jax.jit(agent.update)(state, batch)
+    assert out["current"]["cql_gap"] != pytest.approx(out["next"]["cql_gap"])
+    assert out["current"]["td_loss"] == pytest.approx(out["next"]["td_loss"], rel=1e-5)  # same critic, same target
+
+
+def test_cql_penalty_pushes_dataset_q_above_random_action_q():
+    batch = _batch(jax.random.PRNGKey(3), 64)
+    agent = make_cql(SMALL)
+    state = agent.init(jax.random.PRNGKey(0), SPEC, CQLHparams(cql_alpha=5.0, critic_lr=3e-3))
+    update = jax.jit(agent.update)
+    for _ in range(200):
+        state, m = update(state, batch)
+    assert float(m["q_data"]) > float(m["q_random"]) + 1.0
+    plain = agent.init(jax.random.PRNGKey(0), SPEC, CQLHparams(cql_alpha=0.0, critic_lr=3e-3))
+    for _ in range(200):
+        plain, pm = update(plain, batch)
+    assert float(m["cql_gap"]) < float(pm["cql_gap"])
+
+
+def test_update_vmapped_over_cql_alpha_and_seeds_equals_separate_runs():
+    agent = make_cql(SMALL._replace(lagrange=True, bc_steps=2))
+    configs = sweep.grid(cql_alpha=[0.5, 5.0])
+    hp, keys, index = sweep.batch(CQLHparams(), configs, seeds=2)
+    batch = _batch(jax.random.PRNGKey(4))
+
+    def train(key, h):
+        s = agent.init(key, SPEC, h)
+        for _ in range(3):
+            s, m = agent.update(s, batch)
+        return s, m
+
+    states, _ = jax.jit(jax.vmap(train))(keys, hp)
+    for i, (ci, seed) in enumerate(index):
+        s, _ = jax.jit(train)(jax.random.PRNGKey(seed), hp_lib.as_traced(hp_lib.replace(CQLHparams(), **configs[ci])))
+        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[i], states))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=5e-5, atol=5e-6)
+
+
+def test_max_backup_and_bc_warm_start_run():
+    agent = make_cql(SMALL._replace(max_backup=True, bc_steps=5, backup_entropy=True, orthogonal=True))
+    state = agent.init(jax.random.PRNGKey(0), SPEC)
+    state, m = jax.jit(agent.update)(state, _batch(jax.random.PRNGKey(5)))
+    assert all(np.isfinite(float(v)) for v in m.values())
+
+
+def test_bad_hyperparameters_and_batch_size_fail_clearly():
+    agent = make_cql(SMALL)
+    with pytest.raises(ValueError, match="cql_alpha"):
+        agent.init(jax.random.PRNGKey(0), SPEC, CQLHparams(cql_alpha=-1.0))
+    with pytest.raises(ValueError, match="discount"):
+        agent.init(jax.random.PRNGKey(0), SPEC, CQLHparams(discount=1.5))
+    with pytest.raises(ValueError, match="next_action_scoring"):
+        make_cql(SMALL._replace(next_action_scoring="future"))
+    with pytest.raises(ValueError, match="larger than the dataset"):
+        make_offline_step(agent, _batch(jax.random.PRNGKey(0), 10), batch_size=64)
