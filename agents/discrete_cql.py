@@ -64,7 +64,7 @@ def make_discrete_cql(config: DiscreteCQLConfig = DiscreteCQLConfig()) -> Agent:
         hp_lib.check_range(hparams, "discount", 0.0, 1.0)
         k_net, key = jax.random.split(key)
         params = net(spec).init(k_net, jnp.zeros((1, spec.observation_size)))
-        return DiscreteCQLState(params=params, target_params=params, opt=tx.init(params),
+        return DiscreteCQLState(params=params, target_params=jax.tree.map(jnp.copy, params), opt=tx.init(params),
                                 hparams=hp_lib.as_traced(hparams), key=key, step=jnp.zeros((), jnp.int32), spec=spec)
 
     def loss_fn(params, state: DiscreteCQLState, batch: Transition):

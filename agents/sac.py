@@ -88,7 +88,8 @@ def init_state(nets: Networks, key: jax.Array, spec: EnvSpec, hparams: SACHparam
     critic_params = nets.critic.init(k_critic, obs, act)
     log_alpha = jnp.log(jnp.asarray(hparams.init_alpha, jnp.float32))
     return SACState(
-        actor_params=actor_params, critic_params=critic_params, target_critic_params=critic_params,
+        actor_params=actor_params, critic_params=critic_params,
+        target_critic_params=jax.tree.map(jnp.copy, critic_params),  # own buffers, so the carry can be donated
         log_alpha=log_alpha, actor_opt=nets.tx.init(actor_params), critic_opt=nets.tx.init(critic_params),
         alpha_opt=nets.tx.init(log_alpha), hparams=jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hparams),
         key=key, step=jnp.zeros((), jnp.int32), spec=spec)

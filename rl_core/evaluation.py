@@ -26,6 +26,7 @@ def evaluate(env: VecEnv, policy: Callable[[jax.Array, jax.Array], jax.Array], k
     """Run `policy(obs, key) -> action` for one episode in each of env.num_envs environments."""
     k_reset, k_run = jax.random.split(key)
     state = env.reset(k_reset)
+    initial_obs = state.obs
     n = env.num_envs
 
     def body(carry, k):
@@ -41,4 +42,4 @@ def evaluate(env: VecEnv, policy: Callable[[jax.Array, jax.Array], jax.Array], k
     init = (state, jnp.ones(n), jnp.zeros(n), jnp.zeros(n), jnp.zeros(n, jnp.int32), jnp.zeros(()))
     keys = jax.random.split(k_run, env.max_episode_steps)
     (_, _, ret, disc_ret, length, _), _ = jax.lax.scan(body, init, keys)
-    return EvalResult(ret, disc_ret, length, state.obs)
+    return EvalResult(ret, disc_ret, length, initial_obs)

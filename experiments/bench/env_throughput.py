@@ -84,10 +84,10 @@ def main(argv=None):
             rows.append(row)
             print(f"[{device}] {name:12s} N={n:5d}  raw {raw:12.0f} steps/s   ours+policy {ours:12.0f} steps/s   "
                   f"ratio {ours / raw:.3f}", flush=True)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=2)
+            if args.out:  # after every row, so a run cut short keeps what it measured
+                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+                with open(args.out, "w") as f:
+                    json.dump(rows, f, indent=2)
     return rows
 
 

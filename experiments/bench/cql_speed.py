@@ -1,0 +1,139 @@
+"""CQL update throughput: our compiled loop (1, 8, 32 vmapped seeds) against a host-loop baseline.
+
+    python -m experiments.bench.cql_speed --updates 2000 --precision default highest
+
+The standard continuous configuration: batch 256, twin Q, 10 sampled actions of each kind, 3x256
+networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset resident on the device.
+- "compiled": `lax.scan` over updates under one `jit`, batches sampled on the device.
+- "vmap-S": the same with S seeds vmapped (total updates/s over all seeds).
+- "host loop": a per-update `jax.jit(update)` call with batches sampled by NumPy on the host and
+  copied in, which is how most JAX CQL code runs.
+Also prints FLOPs per update (XLA cost analysis) and the achieved TFLOP/s. Every number in one run
+on one device, so ratios are meaningful; the device is printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.cql import CQLConfig, CQLHparams, make_cql
+from rl_core.buffer import sample_from_arrays
+from rl_core.types import EnvSpec, Transition
+
+OBS, ACT = 17, 6
+
+
+def synthetic_dataset(n: int, key) -> Transition:
+    k = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k[0], (n, OBS)), action=jax.random.uniform(k[1], (n, ACT), minval=-1, maxval=1),
+                      reward=jax.random.normal(k[2], (n,)), next_obs=jax.random.normal(k[3], (n, OBS)),
+                      terminated=jnp.zeros(n, bool), truncated=jnp.zeros(n, bool))
+
+
+def flops_of(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0]
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition) -> list[dict]:
+    spec = EnvSpec("synthetic", OBS, ACT)
+    agent = make_cql(CQLConfig())
+    rows = []
+    with jax.default_matmul_precision(precision):
+        def run(carry, n):
+            def body(c, _):
+                state, key = c
+                key, k = jax.random.split(key)
+                state, m = agent.update(state, sample_from_arrays(data, k, batch))
+                return (state, key), m["critic_loss"]
+            return jax.lax.scan(body, carry, None, length=n)
+
+        one_update = jax.jit(agent.update)
+        state = agent.init(jax.random.PRNGKey(0), spec, CQLHparams())
+        b0 = sample_from_arrays(data, jax.random.PRNGKey(1), batch)
+        flops = flops_of(one_update.lower(state, b0).compile())
+
+        for seeds in seeds_list:
+            if seeds == 1:
+                carry = (jax.tree.map(jnp.copy, state), jax.random.PRNGKey(2))
+                fn = jax.jit(run, static_argnums=1, donate_argnums=0)
+            else:
+                states = jax.vmap(agent.init, (0, None, None))(jax.random.split(jax.random.PRNGKey(0), seeds), spec,
+                                                               CQLHparams())
+                carry = (states, jax.random.split(jax.random.PRNGKey(2), seeds))
+                fn = jax.jit(jax.vmap(run, (0, None)), static_argnums=1, donate_argnums=0)
+            t = time.perf_counter()
+            carry, loss = fn(carry, updates)
+            jax.block_until_ready(loss)
+            compile_and_first = time.perf_counter() - t
+            t = time.perf_counter()
+            carry, loss = fn(carry, updates)
+            jax.block_until_ready(loss)
+            dt = time.perf_counter() - t
+            ups = seeds * updates / dt
+            rows.append({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": precision, "seeds": seeds,
+                         "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
+                         "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
+
+        # host-loop baseline: NumPy sampling on the host, one jitted call per update
+        host = jax.device_get(data)
+        rng = np.random.default_rng(0)
+        s = state
+        n_host = max(50, updates // 10)
+
+        def host_batch():
+            idx = rng.integers(0, host.obs.shape[0], batch)
+            return jax.tree.map(lambda x: x[idx], host)
+
+        s, m = one_update(s, host_batch())
+        jax.block_until_ready(m)
+        t = time.perf_counter()
+        for _ in range(n_host):
+            s, m = one_update(s, host_batch())
+        jax.block_until_ready(m)
+        ups = n_host / (time.perf_counter() - t)
+        rows.append({"mode": "host loop", "precision": precision, "seeds": 1, "updates_per_s": ups,
+                     "flops_per_update": flops, "tflops": ups * flops / 1e12})
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--updates", type=int, default=2000, help="updates per timed call (per seed)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--dataset-size", type=int, default=1_000_000)
+    p.add_argument("--precision", nargs="+", default=["default", "highest"],
+                   help="jax matmul precision(s): default, high, highest, bfloat16, tensorfloat32, float32")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
+    data = synthetic_dataset(args.dataset_size, jax.random.PRNGKey(0))
+    rows = []
+    for prec in args.precision:
+        rows += bench(prec, args.updates, args.seeds, args.batch_size, data)
+    base = {r["precision"]: r["updates_per_s"] for r in rows if r["mode"] == "host loop"}
+    for r in rows:
+        r["vs_host_loop"] = r["updates_per_s"] / base[r["precision"]]
+        r["device"] = device
+        r["jax"] = jax.__version__
+        print(f"[{device}] {r['precision']:8s} {r['mode']:10s} {r['updates_per_s']:10.0f} updates/s  "
+              f"x{r['vs_host_loop']:.2f} vs host loop  {r['flops_per_update'] / 1e9:.2f} GFLOP/update  "
+              f"{r['tflops']:.1f} TFLOP/s", flush=True)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=2)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

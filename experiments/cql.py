@@ -1,0 +1,208 @@
+"""Train CQL (or a baseline) offline on a generated or user-supplied dataset, several seeds at once.
+
+    python -m experiments.cql --env hopper --dataset medium-replay --steps 1000000 --seeds 4
+    python -m experiments.cql --env hopper --dataset-path my_data.hdf5 --algo bc
+
+Seeds are vmapped: one compiled program trains all of them. If `<data-dir>/<env>-<dataset>.h5` is
+absent it is generated first with `experiments.collect`. Every `--eval-every` updates the
+deterministic policies are evaluated in vectorised environments; the log holds the normalised score
+100 (R - R_random) / (R_expert - R_random) and the conservatism diagnostic: the critic's
+Q(s0, π(s0)) against the discounted Monte-Carlo return of π from the same start states. CQL's
+claim is that its estimate is a lower bound; plain offline SAC's typically exceeds the return.
+At the end it writes `curves.png` and `results.md` / `results.json` in --log-dir.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from agents import sac
+from agents.bc import BCConfig, BCHparams, make_bc
+from agents.cql import CQLConfig, CQLHparams, make_cql
+from rl_core import datasets, driver
+from rl_core.evaluation import evaluate
+from rl_core.offline import make_offline_step
+
+ALGOS = ("cql", "bc", "sac")
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="hopper", choices=envs.available())
+    p.add_argument("--dataset", default="medium-replay",
+                   choices=("random", "medium", "expert", "medium-replay", "medium-expert"))
+    p.add_argument("--dataset-path", default=None, help="our .h5, a D4RL .hdf5 or a Minari folder")
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--algo", default="cql", choices=ALGOS)
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--steps", type=int, default=1_000_000, help="gradient updates per seed")
+    p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
+    p.add_argument("--cql-alpha", type=float, default=5.0)
+    p.add_argument("--lagrange", action="store_true")
+    p.add_argument("--target-action-gap", type=float, default=5.0)
+    p.add_argument("--num-sampled-actions", type=int, default=10)
+    p.add_argument("--bc-steps", type=int, default=0)
+    p.add_argument("--actor-lr", type=float, default=1e-4)
+    p.add_argument("--critic-lr", type=float, default=3e-4)
+    p.add_argument("--discount", type=float, default=0.99)
+    p.add_argument("--eval-every", type=int, default=50_000, help="updates between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--episode-length", type=int, default=None)
+    p.add_argument("--log-dir", default=None, help="default runs/<algo>-<env>-<dataset>")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--collect-sac-steps", type=int, default=1_000_000, help="when generating the dataset")
+    p.add_argument("--collect-size", type=int, default=1_000_000, help="when generating the dataset")
+    args = p.parse_args(argv)
+    if args.seeds <= 0:
+        p.error(f"--seeds must be positive, got {args.seeds}")
+    if args.eval_every <= 0 or args.steps <= 0:
+        p.error("--steps and --eval-every must be positive")
+    args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
+    return args
+
+
+def build_agent(args):
+    """(agent, hparams, q_fn) for --algo; q_fn(state, obs, action) -> min-Q, or None for BC."""
+    hidden = tuple(args.hidden)
+    if args.algo == "cql":
+        config = CQLConfig(hidden_sizes=hidden, lagrange=args.lagrange, bc_steps=args.bc_steps,
+                           num_sampled_actions=args.num_sampled_actions)
+        hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
+                        critic_lr=args.critic_lr, discount=args.discount)
+        sconf = sac.SACConfig(hidden_sizes=hidden)
+        return make_cql(config), hp, _q_fn(sconf)
+    if args.algo == "sac":
+        sconf = sac.SACConfig(hidden_sizes=hidden)
+        hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
+                            discount=args.discount)
+        return sac.make_sac(sconf), hp, _q_fn(sconf)
+    return make_bc(BCConfig(hidden_sizes=hidden)), BCHparams(actor_lr=args.actor_lr), None
+
+
+def _q_fn(sconf):
+    def q(state, obs, action):
+        nets = sac.make_networks(sconf, state.spec.action_size)
+        return nets.critic.apply(state.critic_params, obs, action).min(axis=0)
+    return q
+
+
+def load_or_generate(args, spec) -> datasets.OfflineDataset:
+    if args.dataset_path:
+        return datasets.load(args.dataset_path, spec)
+    path = os.path.join(args.data_dir, f"{args.env}-{args.dataset}.h5")
+    if not os.path.exists(path):
+        from experiments import collect
+        print(f"{path} not found: generating datasets for {args.env} with SAC", flush=True)
+        collect.main(["--env", args.env, "--backend", args.backend, "--sac-steps", str(args.collect_sac_steps),
+                      "--size", str(args.collect_size), "--out", args.data_dir]
+                     + (["--episode-length", str(args.episode_length)] if args.episode_length else [])
+                     + (["--no-progress"] if args.no_progress else []))
+    return datasets.load(path, spec)
+
+
+def main(argv=None) -> dict:
+    args = parse(argv)
+    env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
+    ds = load_or_generate(args, env1.spec)
+    if args.batch_size > ds.size:
+        raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset ({ds.size} transitions)")
+    agent, hparams, q_fn = build_agent(args)
+    init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
+    keys = jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(args.seeds)])
+    carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
+    eval_env = envs.make(args.env, args.eval_episodes, backend=args.backend, max_episode_steps=args.episode_length)
+    has_refs = "ref_min_score" in ds.metadata and "ref_max_score" in ds.metadata
+
+    @jax.jit
+    def eval_seeds(agent_states, key):
+        def one(state):
+            policy = lambda o, k: agent.act(state, o, k, deterministic=True)
+            res = evaluate(eval_env, policy, key, discount=args.discount)
+            out = {"return": res.episode_return.mean(), "mc_discounted_return": res.discounted_return.mean()}
+            if q_fn is not None:
+                out["q_s0"] = q_fn(state, res.initial_obs, policy(res.initial_obs, key)).mean()
+            return out
+        return jax.vmap(one)(agent_states)
+
+    eval_count = [0]
+
+    def eval_fn(c):
+        eval_count[0] += 1
+        per_seed = jax.device_get(eval_seeds(c.agent, jax.random.PRNGKey(10_000 + eval_count[0])))
+        out = {"return_mean": per_seed["return"].mean(), "return_std": per_seed["return"].std(),
+               "mc_discounted_return": per_seed["mc_discounted_return"].mean()}
+        if has_refs:
+            score = ds.normalized_score(per_seed["return"])
+            out.update(normalized_score_mean=score.mean(), normalized_score_std=score.std())
+        if "q_s0" in per_seed:
+            out["q_s0"] = per_seed["q_s0"].mean()
+        return out
+
+    chunk = min(args.eval_every, args.steps)
+    result = driver.run(jax.vmap(step), carry, driver.DriverConfig(
+        num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
+        progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
+    final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
+    summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
+               "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final,
+               "compiled_step_traces": result.trace_count}
+    write_report(args, result.history, summary)
+    return summary
+
+
+def write_report(args, history: list[dict], summary: dict) -> None:
+    """curves.png (score and Q diagnostic over training), results.md and results.json, atomically."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in history if any(k.startswith("eval/") for k in r)]
+    it = np.array([r["iteration"] for r in rows])
+    key = "eval/normalized_score_mean" if rows and "eval/normalized_score_mean" in rows[0] else "eval/return_mean"
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    mean = np.array([r[key] for r in rows])
+    std = np.array([r[key.replace("_mean", "_std")] for r in rows])
+    axes[0].plot(it, mean, label=args.algo)
+    axes[0].fill_between(it, mean - std, mean + std, alpha=0.25)
+    axes[0].set(xlabel="gradient updates", ylabel=key.split("/")[1].replace("_mean", ""),
+                title=f"{args.env} {args.dataset_path or args.dataset} ({args.seeds} seeds)")
+    axes[1].plot(it, [r["eval/mc_discounted_return"] for r in rows], label="MC discounted return of π")
+    if rows and "eval/q_s0" in rows[0]:
+        axes[1].plot(it, [r["eval/q_s0"] for r in rows], label="Q(s0, π(s0))")
+    axes[1].set(xlabel="gradient updates", title="conservatism diagnostic")
+    axes[1].legend()
+    fig.tight_layout()
+    os.makedirs(args.log_dir, exist_ok=True)
+    tmp = os.path.join(args.log_dir, ".curves.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, os.path.join(args.log_dir, "curves.png"))
+
+    f = summary["final"]
+    lines = ["| algo | env | dataset | seeds | updates | normalised score | return | Q(s0,π(s0)) | MC return |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+             f"| {summary['algo']} | {summary['env']} | {summary['dataset']} | {summary['seeds']} | {summary['updates']} | "
+             + (f"{f['normalized_score_mean']:.1f} ± {f['normalized_score_std']:.1f}" if "normalized_score_mean" in f
+                else "n/a")
+             + f" | {f['return_mean']:.1f} ± {f['return_std']:.1f} | "
+             + (f"{f['q_s0']:.2f}" if "q_s0" in f else "n/a") + f" | {f['mc_discounted_return']:.2f} |"]
+    for name, text in (("results.md", "\n".join(lines) + "\n"), ("results.json", json.dumps(summary, indent=2))):
+        tmp = os.path.join(args.log_dir, f".{name}.tmp")
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, os.path.join(args.log_dir, name))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
