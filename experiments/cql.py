@@ -25,11 +25,12 @@ import envs
 from agents import sac
 from agents.bc import BCConfig, BCHparams, make_bc
 from agents.cql import CQLConfig, CQLHparams, make_cql
+from agents.iql import IQLConfig, IQLHparams, make_iql
 from rl_core import datasets, driver
 from rl_core.evaluation import evaluate
 from rl_core.offline import make_offline_step
 
-ALGOS = ("cql", "bc", "sac")
+ALGOS = ("cql", "bc", "sac", "iql")
 
 
 def parse(argv=None):
@@ -86,6 +87,15 @@ def build_agent(args):
         hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
                             discount=args.discount)
         return sac.make_sac(sconf), hp, _q_fn(sconf)
+    if args.algo == "iql":
+        config = IQLConfig(hidden_sizes=hidden)
+        hp = IQLHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, value_lr=args.critic_lr,
+                        discount=args.discount)
+
+        def q_iql(state, obs, action):
+            from rl_core.networks import CriticEnsemble
+            return CriticEnsemble(hidden, config.num_critics).apply(state.critic_params, obs, action).min(axis=0)
+        return make_iql(config), hp, q_iql
     return make_bc(BCConfig(hidden_sizes=hidden)), BCHparams(actor_lr=args.actor_lr), None
 
 

@@ -48,3 +48,14 @@ def lagrange_alpha_prime_loss(log_alpha_prime: jax.Array, penalty: jax.Array, ta
     """
     alpha_prime = jnp.clip(jnp.exp(log_alpha_prime), 0.0, max_alpha_prime)
     return -alpha_prime * cql_alpha * (jax.lax.stop_gradient(penalty) - target_action_gap)
+
+
+def expectile_loss(diff: jax.Array, expectile: float | jax.Array) -> jax.Array:
+    """Asymmetric squared loss |τ - 1(u < 0)| u² of u = target - prediction (IQL, Kostrikov et al. 2021, eq. 5)."""
+    weight = jnp.where(diff > 0, expectile, 1.0 - expectile)
+    return weight * diff**2
+
+
+def advantage_weights(advantage: jax.Array, beta: float | jax.Array, max_weight: float = 100.0) -> jax.Array:
+    """exp(β · A) clipped at `max_weight`: the advantage-weighted regression weights of IQL's policy step."""
+    return jnp.minimum(jnp.exp(beta * advantage), max_weight)

@@ -1,0 +1,53 @@
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs.collection import collect_dataset, uniform_policy
+from experiments import cql as cql_cmd
+from rl_core import datasets
+from rl_core.datasets import DatasetError
+
+TINY = ["--env", "inverted_pendulum", "--backend", "generalized", "--steps", "60", "--seeds", "2",
+        "--eval-every", "30", "--eval-episodes", "2", "--episode-length", "50", "--hidden", "16", "16",
+        "--num-sampled-actions", "2", "--batch-size", "32", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def dataset_path(tmp_path_factory):
+    env = envs.make("inverted_pendulum", 4, backend="generalized", max_episode_steps=50)
+    ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
+                         {"env": "inverted_pendulum", "ref_min_score": 5.0, "ref_max_score": 50.0})
+    path = str(tmp_path_factory.mktemp("data") / "ip.h5")
+    datasets.save(path, ds)
+    return path
+
+
+@pytest.mark.parametrize("algo", ["cql", "bc", "sac", "iql"])
+def test_command_runs_end_to_end_and_writes_report(dataset_path, tmp_path, algo):
+    log = str(tmp_path / algo)
+    summary = cql_cmd.main(TINY + ["--dataset-path", dataset_path, "--algo", algo, "--log-dir", log])
+    assert summary["compiled_step_traces"] == 1
+    final = summary["final"]
+    assert np.isfinite(final["normalized_score_mean"]) and final["return_mean"] > 0
+    assert ("q_s0" in final) == (algo != "bc")
+    for f in ("curves.png", "results.md", "results.json", "metrics.csv"):
+        assert os.path.exists(os.path.join(log, f))
+    assert json.load(open(os.path.join(log, "results.json")))["algo"] == algo
+
+
+def test_bad_inputs_fail_clearly(dataset_path, tmp_path):
+    with pytest.raises(ValueError, match="larger than the dataset"):
+        cql_cmd.main(TINY + ["--dataset-path", dataset_path, "--batch-size", "100000", "--log-dir", str(tmp_path)])
+    with pytest.raises(ValueError, match="cql_alpha"):
+        cql_cmd.main(TINY + ["--dataset-path", dataset_path, "--cql-alpha", "-1", "--log-dir", str(tmp_path)])
+    wrong = datasets.load(dataset_path)
+    wrong = datasets.OfflineDataset(**{**wrong.arrays(), "actions": np.zeros((wrong.size, 3), np.float32)},
+                                    metadata=wrong.metadata)
+    wpath = str(tmp_path / "wrong.h5")
+    datasets.save(wpath, wrong)
+    with pytest.raises(DatasetError, match="'actions' has shape .* takes actions of size 1"):
+        cql_cmd.main(TINY + ["--dataset-path", wpath, "--log-dir", str(tmp_path)])
