@@ -4,7 +4,7 @@ from __future__ import annotations
 from envs.brax_env import BACKENDS, BRAX_ENVS, brax_env_fns
 from envs.core import EnvFns, VecEnv
 
-LOCAL_ENVS = ("point_mass",)
+LOCAL_ENVS = ("point_mass", "notifications")
 
 
 def available() -> tuple[str, ...]:
@@ -17,6 +17,9 @@ def make_fns(name: str, backend: str = "mjx") -> EnvFns:
     if name == "point_mass":
         from envs.point_mass import point_mass_fns
         return point_mass_fns()
+    if name == "notifications":
+        from envs.notifications import notification_fns
+        return notification_fns()
     if name in BRAX_ENVS:
         return brax_env_fns(name, backend=backend)
     raise ValueError(f"unknown environment {name!r}; available: {', '.join(available())}")

@@ -41,7 +41,8 @@ class DriverConfig(NamedTuple):
 
 class RunResult(NamedTuple):
     carry: Any
-    history: list[dict]  # one row per chunk: chunk means of the step metrics, plus eval metrics
+    history: list[dict]  # one row per chunk: chunk means of the step metrics (last value for "*_total"
+    # counters), plus eval metrics
     trace_count: int  # times the step function was traced (1 = compiled once)
     start_iteration: int  # 0, or the iteration resumed from
 
@@ -93,7 +94,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             metrics = jax.device_get(metrics)
             it_end = (c_idx + 1) * chunk
             _check_finite(metrics, it_end - chunk, chunk, params_ok)
-            row = {"iteration": it_end, **{k: float(np.mean(v)) for k, v in metrics.items()}}
+            row = {"iteration": it_end, **{k: float(np.asarray(v)[-1].mean() if k.endswith("_total") else np.mean(v))
+                                           for k, v in metrics.items()}}
             row["iterations_per_s"] = chunk / (time.perf_counter() - t0)
             is_last = c_idx == num_chunks - 1
             if eval_fn is not None and config.eval_every_chunks and ((c_idx + 1) % config.eval_every_chunks == 0

@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def as_traced(hparams: Any) -> Any:
@@ -40,7 +41,7 @@ def check_positive(hparams: Any, *names: str) -> None:
         v = getattr(hparams, n)
         if isinstance(v, jax.core.Tracer):
             continue
-        if not bool(jnp.all(jnp.asarray(v) > 0)):
+        if not bool(np.all(np.asarray(v) > 0)):
             raise ValueError(f"hyperparameter {n} must be > 0, got {v}")
 
 
@@ -49,6 +50,6 @@ def check_range(hparams: Any, name: str, low: float, high: float) -> None:
     v = getattr(hparams, name)
     if isinstance(v, jax.core.Tracer):
         return
-    arr = jnp.asarray(v)
-    if not bool(jnp.all((arr >= low) & (arr <= high))):
+    arr = np.asarray(v)
+    if not bool(np.all((arr >= low) & (arr <= high))):
         raise ValueError(f"hyperparameter {name} must lie in [{low}, {high}], got {v}")

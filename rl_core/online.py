@@ -81,8 +81,9 @@ def make_online_step(env: VecEnv, agent: Agent, config: OnlineConfig):
 
         last_return = jnp.where(info.done, info.episode_return, carry.last_return)
         episodes = carry.episodes + info.done.sum()
-        metrics = {**metrics, "episode_return": last_return.mean(), "episodes": episodes.astype(jnp.float32),
-                   "env_steps": ((carry.env_steps + 1) * env.num_envs).astype(jnp.float32)}
+        # "_total" metrics are counters: the driver logs their last value in a chunk, not the mean
+        metrics = {**metrics, "episode_return": last_return.mean(), "episodes_total": episodes.astype(jnp.float32),
+                   "env_steps_total": ((carry.env_steps + 1) * env.num_envs).astype(jnp.float32)}
         new = OnlineCarry(agent=agent_state, env=env_state, buffer=buf, key=key, env_steps=carry.env_steps + 1,
                           last_return=last_return, episodes=episodes)
         return new, metrics

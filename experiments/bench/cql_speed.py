@@ -43,10 +43,21 @@ def flops_of(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
-def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition) -> list[dict]:
+def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
+    """Print one measured row and rewrite the JSON file, so a run cut short keeps what it measured."""
+    r["device"], r["jax"] = device, jax.__version__
+    print(f"[{device}] {r['precision']:8s} {r['mode']:10s} {r['updates_per_s']:10.0f} updates/s  "
+          f"{r['flops_per_update'] / 1e9:.2f} GFLOP/update  {r['tflops']:.1f} TFLOP/s", flush=True)
+    rows.append(r)
+    if out:
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        with open(out, "w") as f:
+            json.dump(rows, f, indent=2)
+
+
+def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition, emit) -> None:
     spec = EnvSpec("synthetic", OBS, ACT)
     agent = make_cql(CQLConfig())
-    rows = []
     with jax.default_matmul_precision(precision):
         def run(carry, n):
             def body(c, _):
@@ -60,6 +71,26 @@ def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition
         state = agent.init(jax.random.PRNGKey(0), spec, CQLHparams())
         b0 = sample_from_arrays(data, jax.random.PRNGKey(1), batch)
         flops = flops_of(one_update.lower(state, b0).compile())
+
+        # host-loop baseline: NumPy sampling on the host, one jitted call per update
+        host = jax.device_get(data)
+        rng = np.random.default_rng(0)
+        s = state
+        n_host = max(50, updates // 10)
+
+        def host_batch():
+            idx = rng.integers(0, host.obs.shape[0], batch)
+            return jax.tree.map(lambda x: x[idx], host)
+
+        s, m = one_update(s, host_batch())
+        jax.block_until_ready(m)
+        t = time.perf_counter()
+        for _ in range(n_host):
+            s, m = one_update(s, host_batch())
+        jax.block_until_ready(m)
+        ups = n_host / (time.perf_counter() - t)
+        emit({"mode": "host loop", "precision": precision, "seeds": 1, "updates_per_s": ups,
+              "flops_per_update": flops, "tflops": ups * flops / 1e12})
 
         for seeds in seeds_list:
             if seeds == 1:
@@ -79,30 +110,11 @@ def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition
             jax.block_until_ready(loss)
             dt = time.perf_counter() - t
             ups = seeds * updates / dt
-            rows.append({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": precision, "seeds": seeds,
+            emit({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": precision, "seeds": seeds,
                          "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
                          "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
 
-        # host-loop baseline: NumPy sampling on the host, one jitted call per update
-        host = jax.device_get(data)
-        rng = np.random.default_rng(0)
-        s = state
-        n_host = max(50, updates // 10)
 
-        def host_batch():
-            idx = rng.integers(0, host.obs.shape[0], batch)
-            return jax.tree.map(lambda x: x[idx], host)
-
-        s, m = one_update(s, host_batch())
-        jax.block_until_ready(m)
-        t = time.perf_counter()
-        for _ in range(n_host):
-            s, m = one_update(s, host_batch())
-        jax.block_until_ready(m)
-        ups = n_host / (time.perf_counter() - t)
-        rows.append({"mode": "host loop", "precision": precision, "seeds": 1, "updates_per_s": ups,
-                     "flops_per_update": flops, "tflops": ups * flops / 1e12})
-    return rows
 
 
 def main(argv=None):
@@ -117,21 +129,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     data = synthetic_dataset(args.dataset_size, jax.random.PRNGKey(0))
-    rows = []
+    rows: list[dict] = []
     for prec in args.precision:
-        rows += bench(prec, args.updates, args.seeds, args.batch_size, data)
-    base = {r["precision"]: r["updates_per_s"] for r in rows if r["mode"] == "host loop"}
-    for r in rows:
-        r["vs_host_loop"] = r["updates_per_s"] / base[r["precision"]]
-        r["device"] = device
-        r["jax"] = jax.__version__
-        print(f"[{device}] {r['precision']:8s} {r['mode']:10s} {r['updates_per_s']:10.0f} updates/s  "
-              f"x{r['vs_host_loop']:.2f} vs host loop  {r['flops_per_update'] / 1e9:.2f} GFLOP/update  "
-              f"{r['tflops']:.1f} TFLOP/s", flush=True)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=2)
+        bench(prec, args.updates, args.seeds, args.batch_size, data, lambda r: report(r, device, args.out, rows))
+    for prec in args.precision:
+        base = [r["updates_per_s"] for r in rows if r["mode"] == "host loop" and r["precision"] == prec]
+        for r in rows:
+            if base and r["precision"] == prec:
+                r["vs_host_loop"] = r["updates_per_s"] / base[0]
+                print(f"[{device}] {prec:8s} {r['mode']:10s} x{r['vs_host_loop']:.2f} vs host loop", flush=True)
     return rows
 
 
