@@ -130,34 +130,7 @@ def main(argv=None) -> dict:
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     keys = jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(args.seeds)])
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
-    eval_env = envs.make(args.env, args.eval_episodes, backend=args.backend, max_episode_steps=args.episode_length)
-    has_refs = "ref_min_score" in ds.metadata and "ref_max_score" in ds.metadata
-
-    @jax.jit
-    def eval_seeds(agent_states, key):
-        def one(state):
-            policy = lambda o, k: agent.act(state, o, k, deterministic=True)
-            res = evaluate(eval_env, policy, key, discount=args.discount)
-            out = {"return": res.episode_return.mean(), "mc_discounted_return": res.discounted_return.mean()}
-            if q_fn is not None:
-                out["q_s0"] = q_fn(state, res.initial_obs, policy(res.initial_obs, key)).mean()
-            return out
-        return jax.vmap(one)(agent_states)
-
-    eval_count = [0]
-
-    def eval_fn(c):
-        eval_count[0] += 1
-        per_seed = jax.device_get(eval_seeds(c.agent, jax.random.PRNGKey(10_000 + eval_count[0])))
-        out = {"return_mean": per_seed["return"].mean(), "return_std": per_seed["return"].std(),
-               "mc_discounted_return": per_seed["mc_discounted_return"].mean()}
-        if has_refs:
-            score = ds.normalized_score(per_seed["return"])
-            out.update(normalized_score_mean=score.mean(), normalized_score_std=score.std())
-        if "q_s0" in per_seed:
-            out["q_s0"] = per_seed["q_s0"].mean()
-        return out
-
+    eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run)
     chunk = min(args.eval_every, args.steps)
     result = driver.run(jax.vmap(step), carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
@@ -168,6 +141,46 @@ def main(argv=None) -> dict:
                "compiled_step_traces": result.trace_count}
     write_report(args, result.history, summary)
     return summary
+
+
+def make_eval_fn(args, agent, q_fn, ds, group):
+    """A host-side eval function over a vmapped carry: evaluates every run's deterministic policy.
+
+    `group(per_run: dict[str, np.ndarray [R]]) -> dict[str, np.ndarray]` reshapes per-run values
+    (e.g. into [configs, seeds]); the returned summary holds means and stds over the last axis.
+    """
+    eval_env = envs.make(args.env, args.eval_episodes, backend=args.backend, max_episode_steps=args.episode_length)
+    has_refs = "ref_min_score" in ds.metadata and "ref_max_score" in ds.metadata
+
+    @jax.jit
+    def eval_runs(agent_states, key):
+        def one(state):
+            policy = lambda o, k: agent.act(state, o, k, deterministic=True)
+            res = evaluate(eval_env, policy, key, discount=args.discount)
+            out = {"return": res.episode_return.mean(), "mc_discounted_return": res.discounted_return.mean()}
+            if q_fn is not None:
+                out["q_s0"] = q_fn(state, res.initial_obs, policy(res.initial_obs, key)).mean()
+            return out
+        return jax.vmap(one)(agent_states)
+
+    count = [0]
+
+    def eval_fn(carry):
+        count[0] += 1
+        per_run = jax.device_get(eval_runs(carry.agent, jax.random.PRNGKey(10_000 + count[0])))
+        if has_refs:
+            per_run["normalized_score"] = ds.normalized_score(per_run["return"])
+        per_run = group(per_run)
+        out = {"return_mean": per_run["return"].mean(-1), "return_std": per_run["return"].std(-1),
+               "mc_discounted_return": per_run["mc_discounted_return"].mean(-1)}
+        if has_refs:
+            out.update(normalized_score_mean=per_run["normalized_score"].mean(-1),
+                       normalized_score_std=per_run["normalized_score"].std(-1))
+        if "q_s0" in per_run:
+            out["q_s0"] = per_run["q_s0"].mean(-1)
+        return out
+
+    return eval_fn
 
 
 def write_report(args, history: list[dict], summary: dict) -> None:

@@ -51,3 +51,17 @@ def test_bad_inputs_fail_clearly(dataset_path, tmp_path):
     datasets.save(wpath, wrong)
     with pytest.raises(DatasetError, match="'actions' has shape .* takes actions of size 1"):
         cql_cmd.main(TINY + ["--dataset-path", wpath, "--log-dir", str(tmp_path)])
+
+
+def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
+    from experiments import sweep as sweep_cmd
+    summary = sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,5", "--log-dir",
+                                     str(tmp_path)])
+    assert summary["runs"] == 4 and summary["compiled_step_traces"] == 1
+    assert [r["cql_alpha"] for r in summary["configs"]] == [0.0, 5.0]
+    assert all(np.isfinite(r["normalized_score_mean"]) for r in summary["configs"])
+    # the penalty makes the critic more conservative at the start states
+    assert summary["configs"][1]["q_s0"] < summary["configs"][0]["q_s0"]
+    assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
+    with pytest.raises(ValueError, match="cql_alpha"):
+        sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])

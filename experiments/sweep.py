@@ -1,0 +1,135 @@
+"""Sweep traced hyperparameters of an offline learner as one vmapped program.
+
+    python -m experiments.sweep --env hopper --dataset medium-replay --algo cql \\
+        --grid cql_alpha=0.5,1,2,5,10 --seeds 8 --steps 200000
+
+Every (configuration, seed) pair is one slice of a single `jit(vmap(step))`, so 5 values x 8 seeds
+compile once and train together. `--grid name=v1,v2,...` may be repeated for a Cartesian product;
+names are fields of the algorithm's hparams (CQLHparams, SACHparams, IQLHparams, BCHparams). Other
+arguments are those of `experiments.cql`. Writes `sweep.md`, `sweep.json` and `sweep.png` (final
+score per configuration, mean ± std over seeds) to --log-dir.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+import envs
+from experiments import cql as cql_cmd
+from rl_core import driver, sweep
+from rl_core import hparams as hp_lib
+from rl_core.offline import make_offline_step
+
+
+def parse_grid(specs: list[str]) -> dict[str, list[float]]:
+    """['cql_alpha=1,2', 'tau=0.005'] -> {'cql_alpha': [1.0, 2.0], 'tau': [0.005]} with clear errors."""
+    out = {}
+    for spec in specs:
+        if "=" not in spec:
+            raise ValueError(f"--grid expects name=v1,v2,..., got {spec!r}")
+        name, values = spec.split("=", 1)
+        try:
+            out[name.strip()] = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError as e:
+            raise ValueError(f"--grid {name}: values must be numbers, got {values!r}") from e
+        if not out[name.strip()]:
+            raise ValueError(f"--grid {name}: no values given")
+    return out
+
+
+def main(argv=None) -> dict:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    grid_specs, rest = [], []
+    it = iter(argv)
+    for a in it:
+        if a == "--grid":
+            grid_specs.append(next(it, ""))
+        elif a.startswith("--grid="):
+            grid_specs.append(a[len("--grid="):])
+        else:
+            rest.append(a)
+    if not grid_specs:
+        raise SystemExit("experiments.sweep needs at least one --grid name=v1,v2,...")
+    args = cql_cmd.parse(rest)
+    if "--log-dir" not in rest:
+        args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{args.dataset}")
+    configs = sweep.grid(**parse_grid(grid_specs))
+
+    env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
+    ds = cql_cmd.load_or_generate(args, env1.spec)
+    agent, base, q_fn = cql_cmd.build_agent(args)
+    for cfg in configs:  # host-side validation of every configuration, naming the bad field
+        agent.init(jax.random.PRNGKey(0), env1.spec, hp_lib.replace(base, **cfg))
+    hp, keys, index = sweep.batch(base, configs, args.seeds, seed_offset=args.seed)
+    init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
+    carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
+    n_cfg = len(configs)
+    inner = cql_cmd.make_eval_fn(args, agent, q_fn, ds,
+                                 lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()})
+
+    def eval_fn(c):  # flatten per-config arrays into scalar metrics for the driver's logs
+        out = inner(c)
+        flat = {f"{k}": float(np.mean(v)) for k, v in out.items()}
+        flat.update({f"cfg{i}/{k}": float(v[i]) for k, v in out.items() for i in range(n_cfg)})
+        return flat
+
+    result = driver.run(jax.vmap(step), carry, driver.DriverConfig(
+        num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
+        eval_every_chunks=1, resume=args.resume, progress=not args.no_progress), eval_fn=eval_fn,
+        params_of=lambda c: c.agent)
+    last = result.history[-1]
+    metric = "normalized_score" if f"eval/cfg0/normalized_score_mean" in last else "return"
+    rows = []
+    for i, cfg in enumerate(configs):
+        row = dict(cfg)
+        for k in ("normalized_score_mean", "normalized_score_std", "return_mean", "return_std", "q_s0",
+                  "mc_discounted_return"):
+            if f"eval/cfg{i}/{k}" in last:
+                row[k] = last[f"eval/cfg{i}/{k}"]
+        rows.append(row)
+    summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
+               "updates": args.steps, "configs": rows, "runs": len(index), "compiled_step_traces": result.trace_count,
+               "device": jax.devices()[0].device_kind}
+    write(args, rows, metric, summary)
+    return summary
+
+
+def write(args, rows, metric, summary):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in ("q_s0", "mc_discounted_return")]
+    labels = [", ".join(f"{n}={r[n]:g}" for n in names) for r in rows]
+    header = names + [f"{metric} (mean ± std)", "Q(s0,π(s0))", "MC return"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for r in rows:
+        lines.append("| " + " | ".join([f"{r[n]:g}" for n in names]
+                                       + [f"{r[metric + '_mean']:.1f} ± {r[metric + '_std']:.1f}",
+                                          f"{r['q_s0']:.2f}" if "q_s0" in r else "n/a",
+                                          f"{r['mc_discounted_return']:.2f}"]) + " |")
+    text = "\n".join(lines)
+    print(f"{summary['runs']} runs ({len(rows)} configurations x {args.seeds} seeds) in one program:\n" + text)
+    fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(rows)), 3.5))
+    ax.bar(range(len(rows)), [r[metric + "_mean"] for r in rows], yerr=[r[metric + "_std"] for r in rows], capsize=4)
+    ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right")
+    ax.set(ylabel=metric, title=f"{args.algo} on {args.env} {args.dataset_path or args.dataset} ({args.seeds} seeds)")
+    fig.tight_layout()
+    os.makedirs(args.log_dir, exist_ok=True)
+    for name, content in (("sweep.md", text + "\n"), ("sweep.json", json.dumps(summary, indent=2))):
+        tmp = os.path.join(args.log_dir, "." + name)
+        with open(tmp, "w") as f:
+            f.write(content)
+        os.replace(tmp, os.path.join(args.log_dir, name))
+    tmp = os.path.join(args.log_dir, ".sweep.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, os.path.join(args.log_dir, "sweep.png"))
+
+
+if __name__ == "__main__":
+    main()
