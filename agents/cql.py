@@ -67,6 +67,7 @@ class CQLConfig(NamedTuple):
     bc_steps: int = 0  # behaviour-cloning warm start of the policy for this many updates
     next_action_scoring: str = "current"  # "current": Q(s, a'~π(s')); "next": Q(s', a'~π(s'))
     autotune_alpha: bool = True
+    critic_dtype: str | None = None  # "bfloat16" runs the critics' matmuls in bf16 (speed; measure learning)
 
 
 @struct.dataclass
@@ -87,7 +88,8 @@ def validate_hparams(hp: CQLHparams) -> None:
 def _sac_config(config: CQLConfig) -> sac.SACConfig:
     return sac.SACConfig(hidden_sizes=tuple(config.hidden_sizes), num_critics=config.num_critics,
                          layer_norm=config.layer_norm, orthogonal=config.orthogonal,
-                         backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha)
+                         backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha,
+                         critic_dtype=config.critic_dtype)
 
 
 def _sample_n(key, mean, log_std, n, spec):

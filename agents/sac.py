@@ -47,6 +47,7 @@ class SACConfig(NamedTuple):
     orthogonal: bool = False
     backup_entropy: bool = True  # subtract α log π(a'|s') in the backup
     autotune_alpha: bool = True
+    critic_dtype: str | None = None  # e.g. "bfloat16": critic matmuls in bf16, parameters and losses in f32
 
 
 @struct.dataclass
@@ -73,7 +74,8 @@ class Networks(NamedTuple):
 def make_networks(config: SACConfig, action_size: int) -> Networks:
     return Networks(
         actor=TanhGaussianPolicy(tuple(config.hidden_sizes), action_size, config.layer_norm, config.orthogonal),
-        critic=CriticEnsemble(tuple(config.hidden_sizes), config.num_critics, config.layer_norm, config.orthogonal),
+        critic=CriticEnsemble(tuple(config.hidden_sizes), config.num_critics, config.layer_norm, config.orthogonal,
+                              dtype=jnp.dtype(config.critic_dtype) if config.critic_dtype else None),
         tx=optim.adam())
 
 

@@ -6,7 +6,7 @@ Deliberately left out: recurrent and convolutional encoders.
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -29,19 +29,20 @@ class MLP(nn.Module):
     layer_norm: bool = False
     orthogonal: bool = False
     final_scale: float = 1.0
+    dtype: Any = None  # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kinit = orthogonal_init() if self.orthogonal else nn.initializers.lecun_normal()
         for size in self.hidden_sizes:
-            x = nn.Dense(size, kernel_init=kinit)(x)
+            x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype)(x)
             if self.layer_norm:
-                x = nn.LayerNorm()(x)
+                x = nn.LayerNorm(dtype=self.dtype)(x)
             x = self.activation(x)
         if self.output_size is not None:
             final = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
-            x = nn.Dense(self.output_size, kernel_init=final)(x)
-        return x
+            x = nn.Dense(self.output_size, kernel_init=final, dtype=self.dtype)(x)
+        return x.astype(jnp.float32) if self.dtype is not None else x
 
 
 class QNetwork(nn.Module):
@@ -50,12 +51,13 @@ class QNetwork(nn.Module):
     hidden_sizes: Sequence[int]
     layer_norm: bool = False
     orthogonal: bool = False
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
         return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, orthogonal=self.orthogonal,
-                   final_scale=1e-2 if self.orthogonal else 1.0)(x)[..., 0]
+                   final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype)(x)[..., 0]
 
 
 class CriticEnsemble(nn.Module):
@@ -69,6 +71,7 @@ class CriticEnsemble(nn.Module):
     num_critics: int = 2
     layer_norm: bool = False
     orthogonal: bool = False
+    dtype: Any = None  # compute dtype of the critics' matmuls; None = float32
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -80,7 +83,7 @@ class CriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal)(obs, action)
+        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal, self.dtype)(obs, action)
 
 
 class DiscreteQNetwork(nn.Module):

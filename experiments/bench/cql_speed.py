@@ -57,7 +57,10 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
 
 def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition, emit) -> None:
     spec = EnvSpec("synthetic", OBS, ACT)
-    agent = make_cql(CQLConfig())
+    critic_dtype = "bfloat16" if precision == "bf16-critic" else None
+    agent = make_cql(CQLConfig(critic_dtype=critic_dtype))
+    precision = "default" if critic_dtype else precision
+    label = "bf16-critic" if critic_dtype else precision
     with jax.default_matmul_precision(precision):
         def run(carry, n):
             def body(c, _):
@@ -89,7 +92,7 @@ def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition
             s, m = one_update(s, host_batch())
         jax.block_until_ready(m)
         ups = n_host / (time.perf_counter() - t)
-        emit({"mode": "host loop", "precision": precision, "seeds": 1, "updates_per_s": ups,
+        emit({"mode": "host loop", "precision": label, "seeds": 1, "updates_per_s": ups,
               "flops_per_update": flops, "tflops": ups * flops / 1e12})
 
         for seeds in seeds_list:
@@ -110,7 +113,7 @@ def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition
             jax.block_until_ready(loss)
             dt = time.perf_counter() - t
             ups = seeds * updates / dt
-            emit({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": precision, "seeds": seeds,
+            emit({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": label, "seeds": seeds,
                          "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
                          "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
 
@@ -124,7 +127,8 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--dataset-size", type=int, default=1_000_000)
     p.add_argument("--precision", nargs="+", default=["default", "highest"],
-                   help="jax matmul precision(s): default, high, highest, bfloat16, tensorfloat32, float32")
+                   help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
+                        "bf16-critic: default precision with the critics computed in bfloat16")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"

@@ -110,3 +110,14 @@ def test_bad_hyperparameters_and_batch_size_fail_clearly():
         make_cql(SMALL._replace(next_action_scoring="future"))
     with pytest.raises(ValueError, match="larger than the dataset"):
         make_offline_step(agent, _batch(jax.random.PRNGKey(0), 10), batch_size=64)
+
+
+def test_bf16_critic_update_is_finite_and_close_to_f32():
+    batch = _batch(jax.random.PRNGKey(6))
+    out = {}
+    for dtype in (None, "bfloat16"):
+        agent = make_cql(SMALL._replace(critic_dtype=dtype))
+        state = agent.init(jax.random.PRNGKey(0), SPEC)
+        _, out[dtype] = jax.jit(agent.update)(state, batch)
+    assert all(np.isfinite(float(v)) for v in out["bfloat16"].values())
+    assert float(out["bfloat16"]["td_loss"]) == pytest.approx(float(out[None]["td_loss"]), rel=0.05)

@@ -48,3 +48,15 @@ def test_mlp_layer_norm_option_and_policy_shapes():
     mean, log_std = TanhGaussianPolicy((8,), 2).apply(
         TanhGaussianPolicy((8,), 2).init(jax.random.PRNGKey(0), jnp.zeros((1, 3))), jnp.zeros((4, 3)))
     assert mean.shape == log_std.shape == (4, 2)
+
+
+def test_bf16_critic_compute_keeps_f32_params_and_outputs_close_values():
+    f32 = CriticEnsemble((32, 32), num_critics=2)
+    bf16 = CriticEnsemble((32, 32), num_critics=2, dtype=jnp.bfloat16)
+    obs, act = jax.random.normal(jax.random.PRNGKey(1), (8, 4)), jnp.ones((8, 2)) * 0.5
+    params = f32.init(jax.random.PRNGKey(0), obs, act)
+    assert jax.tree.structure(params) == jax.tree.structure(bf16.init(jax.random.PRNGKey(0), obs, act))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(bf16.init(jax.random.PRNGKey(0), obs, act)))
+    q32, q16 = f32.apply(params, obs, act), bf16.apply(params, obs, act)
+    assert q16.dtype == jnp.float32
+    np.testing.assert_allclose(q16, q32, rtol=0.05, atol=0.05)
