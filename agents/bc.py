@@ -16,7 +16,7 @@ from flax import struct
 
 from rl_core import hparams as hp_lib
 from rl_core import optim
-from rl_core.networks import TanhGaussianPolicy, deterministic_action, sample_tanh_gaussian, tanh_gaussian_log_prob
+from rl_core.networks import TanhGaussianPolicy, policy_action, tanh_gaussian_log_prob
 from rl_core.types import Agent, EnvSpec, Transition
 
 
@@ -65,9 +65,7 @@ def make_bc(config: BCConfig = BCConfig()) -> Agent:
         return state.replace(actor_params=params, actor_opt=opt, step=state.step + 1), {"bc_nll": loss}
 
     def act(state: BCState, obs, key, deterministic: bool = False):
-        mean, log_std = actor(state.spec).apply(state.actor_params, obs)
-        if deterministic:
-            return deterministic_action(mean, state.spec.action_low, state.spec.action_high)
-        return sample_tanh_gaussian(key, mean, log_std, state.spec.action_low, state.spec.action_high)[0]
+        return policy_action(actor(state.spec), state.actor_params, obs, key, state.spec.action_low,
+                             state.spec.action_high, deterministic)
 
     return Agent(init=init, update=update, act=act)

@@ -32,7 +32,7 @@ from agents import sac
 from rl_core import hparams as hp_lib
 from rl_core import optim
 from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
-from rl_core.networks import deterministic_action, sample_tanh_gaussian, tanh_gaussian_log_prob
+from rl_core.networks import sample_tanh_gaussian, tanh_gaussian_log_prob
 from rl_core.types import Agent, EnvSpec, Transition
 
 
@@ -213,17 +213,6 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
                    "alpha_prime": jnp.exp(log_ap), "entropy": -logp.mean(), **aux}
         return state, metrics
 
-    def act(state: CQLState, obs, key, deterministic: bool = False):
-        nets = sac.make_networks(sconf, state.spec.action_size)
-        mean, log_std = nets.actor.apply(state.actor_params, obs)
-        if deterministic:
-            return deterministic_action(mean, state.spec.action_low, state.spec.action_high)
-        return sample_tanh_gaussian(key, mean, log_std, state.spec.action_low, state.spec.action_high)[0]
+    # Acting is SAC's: same actor network and parameters.
+    return Agent(init=init, update=update, act=sac.make_sac(sconf).act)
 
-    return Agent(init=init, update=update, act=act)
-
-
-def q_value(config: CQLConfig, state: CQLState, obs: jax.Array, action: jax.Array) -> jax.Array:
-    """min_i Q_i(s, a) of the learned critic, for diagnostics."""
-    nets = sac.make_networks(_sac_config(config), state.spec.action_size)
-    return nets.critic.apply(state.critic_params, obs, action).min(axis=0)

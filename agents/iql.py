@@ -19,8 +19,7 @@ from flax import struct
 from rl_core import hparams as hp_lib
 from rl_core import optim
 from rl_core.losses import advantage_weights, expectile_loss
-from rl_core.networks import (MLP, CriticEnsemble, TanhGaussianPolicy, deterministic_action, sample_tanh_gaussian,
-                              tanh_gaussian_log_prob)
+from rl_core.networks import MLP, CriticEnsemble, TanhGaussianPolicy, policy_action, tanh_gaussian_log_prob
 from rl_core.types import Agent, EnvSpec, Transition
 
 
@@ -114,9 +113,7 @@ def make_iql(config: IQLConfig = IQLConfig()) -> Agent:
                        "v_mean": v.mean(), "adv_weight_mean": weights.mean()}
 
     def act(state: IQLState, obs, key, deterministic: bool = False):
-        mean, log_std = actor(state.spec).apply(state.actor_params, obs)
-        if deterministic:
-            return deterministic_action(mean, state.spec.action_low, state.spec.action_high)
-        return sample_tanh_gaussian(key, mean, log_std, state.spec.action_low, state.spec.action_high)[0]
+        return policy_action(actor(state.spec), state.actor_params, obs, key, state.spec.action_low,
+                             state.spec.action_high, deterministic)
 
     return Agent(init=init, update=update, act=act)

@@ -20,7 +20,7 @@ import optax
 from flax import struct
 
 from rl_core import optim
-from rl_core.networks import CriticEnsemble, TanhGaussianPolicy, deterministic_action, sample_tanh_gaussian
+from rl_core.networks import CriticEnsemble, TanhGaussianPolicy, policy_action, sample_tanh_gaussian
 from rl_core.types import Agent, EnvSpec, Transition
 
 
@@ -172,9 +172,7 @@ def make_sac(config: SACConfig = SACConfig()) -> Agent:
 
     def act(state: SACState, obs, key, deterministic: bool = False):
         nets = make_networks(config, state.spec.action_size)
-        mean, log_std = nets.actor.apply(state.actor_params, obs)
-        if deterministic:
-            return deterministic_action(mean, state.spec.action_low, state.spec.action_high)
-        return sample_tanh_gaussian(key, mean, log_std, state.spec.action_low, state.spec.action_high)[0]
+        return policy_action(nets.actor, state.actor_params, obs, key, state.spec.action_low, state.spec.action_high,
+                             deterministic)
 
     return Agent(init=init, update=update, act=act)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import warnings
 
-import jax
-import jax.numpy as jnp
 
 from envs.core import EnvFns
 from rl_core.types import EnvSpec

@@ -10,7 +10,6 @@ import importlib.metadata as md
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs.core import VecEnv

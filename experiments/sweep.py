@@ -82,7 +82,7 @@ def main(argv=None) -> dict:
         eval_every_chunks=1, resume=args.resume, progress=not args.no_progress), eval_fn=eval_fn,
         params_of=lambda c: c.agent)
     last = result.history[-1]
-    metric = "normalized_score" if f"eval/cfg0/normalized_score_mean" in last else "return"
+    metric = "normalized_score" if "eval/cfg0/normalized_score_mean" in last else "return"
     rows = []
     for i, cfg in enumerate(configs):
         row = dict(cfg)

@@ -32,12 +32,15 @@ class MetricLogger:
         if not rows:
             return
         self._fields = list(rows[0].keys())
-        keep = [r for r in rows if int(float(r["step"])) <= step]
+        self._replace_rows([r for r in rows if int(float(r["step"])) <= step])
+
+    def _replace_rows(self, rows: list[dict]) -> None:
+        """Atomically rewrite the CSV with the current header and `rows`."""
         tmp = self.path + ".tmp"
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self._fields)
             w.writeheader()
-            w.writerows(keep)
+            w.writerows(rows)
         os.replace(tmp, self.path)
 
     def log(self, step: int, metrics: Mapping[str, float]) -> None:
@@ -63,13 +66,7 @@ class MetricLogger:
         if not os.path.exists(self.path):
             return
         with open(self.path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        tmp = self.path + ".tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._fields)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, self.path)
+            self._replace_rows(list(csv.DictReader(f)))
 
     def close(self) -> None:
         if self._tb is not None:

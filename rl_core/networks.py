@@ -161,3 +161,12 @@ def tanh_gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Arra
 def deterministic_action(mean: jax.Array, low: float = -1.0, high: float = 1.0) -> jax.Array:
     """The policy's mode-like action rescale(tanh(μ)), used for evaluation."""
     return _rescale(jnp.tanh(mean), low, high)
+
+
+def policy_action(actor: nn.Module, actor_params, obs: jax.Array, key: jax.Array, low: float, high: float,
+                  deterministic: bool = False) -> jax.Array:
+    """The action of a `TanhGaussianPolicy`: a sample, or rescale(tanh(μ)) when deterministic."""
+    mean, log_std = actor.apply(actor_params, obs)
+    if deterministic:
+        return deterministic_action(mean, low, high)
+    return sample_tanh_gaussian(key, mean, log_std, low, high)[0]

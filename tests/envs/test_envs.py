@@ -1,4 +1,3 @@
-import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -1,10 +1,9 @@
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import envs
 from envs.collection import rollout
-from envs.notifications import EPISODE_DAYS, heuristic_policy
+from envs.notifications import EPISODE_DAYS
 from experiments import notifications
 
 
