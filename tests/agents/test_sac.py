@@ -75,7 +75,12 @@ def test_act_respects_bounds_and_discrete_env_is_rejected():
 
 
 def test_sac_learns_inverted_pendulum_in_one_compiled_loop(tmp_path):
+    from envs.gym_adapter import evaluate_in_gymnasium
     from experiments import train_sac
-    final = train_sac.main(["--log-dir", str(tmp_path)])
+    final, carry, agent = train_sac.train(train_sac.parse(["--log-dir", str(tmp_path)]))
     assert final["compiled_step_traces"] == 1
     assert final["return"] >= 900.0, final  # maximum is 1000 (1000-step episodes, reward 1 per step)
+    # Outside cross-check: the policy learned in Brax also balances Gymnasium's independent MuJoCo version.
+    act = jax.jit(lambda o: agent.act(carry.agent, o[None], jax.random.PRNGKey(0), deterministic=True)[0])
+    gym_returns = evaluate_in_gymnasium(act, "InvertedPendulum-v5", episodes=3)
+    assert gym_returns.mean() >= 900.0, gym_returns
