@@ -59,3 +59,25 @@ def expectile_loss(diff: jax.Array, expectile: float | jax.Array) -> jax.Array:
 def advantage_weights(advantage: jax.Array, beta: float | jax.Array, max_weight: float = 100.0) -> jax.Array:
     """exp(β · A) clipped at `max_weight`: the advantage-weighted regression weights of IQL's policy step."""
     return jnp.minimum(jnp.exp(beta * advantage), max_weight)
+
+
+def sigmoid_bce(logits: jax.Array, labels: jax.Array) -> jax.Array:
+    """Binary cross-entropy of soft labels y ∈ [0, 1] from logits: -y log σ(z) - (1 - y) log σ(-z)."""
+    return -(labels * jax.nn.log_sigmoid(logits) + (1.0 - labels) * jax.nn.log_sigmoid(-logits))
+
+
+def smooth_labels(labels: jax.Array, smoothing: float | jax.Array) -> jax.Array:
+    """Label smoothing for binary labels: y ← y (1 - ε) + ε / 2."""
+    return labels * (1.0 - smoothing) + 0.5 * smoothing
+
+
+def mixup(key: jax.Array, x: jax.Array, y: jax.Array, alpha: float | jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mixup (Zhang et al. 2018): x̃ = λ x + (1 - λ) x[perm], ỹ likewise, λ ~ Beta(α, α) per example.
+
+    α = 0 returns the inputs unchanged (λ = 1), so α can be a traced sweep value that switches it off.
+    """
+    k_lam, k_perm = jax.random.split(key)
+    safe = jnp.maximum(alpha, 1e-3)
+    lam = jnp.where(alpha > 0, jax.random.beta(k_lam, safe, safe, (x.shape[0],)), 1.0)
+    perm = jax.random.permutation(k_perm, x.shape[0])
+    return lam[:, None] * x + (1 - lam[:, None]) * x[perm], lam * y + (1 - lam) * y[perm]

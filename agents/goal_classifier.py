@@ -1,0 +1,167 @@
+"""A success classifier over observations, as pure functions: the learned reward of goal-example RL.
+
+    clf = make_goal_classifier(ClassifierConfig())
+    state = clf.init(key, obs_dim, ClassifierHparams())
+    state, metrics = clf.update(state, positives, negatives)   # any pool sizes; batches are 50/50
+    r = clf.reward(state, obs)                                 # log D(s) (VICE) or the logit
+
+Loss: binary cross-entropy over batches that are always half positives (success examples) and
+half negatives (policy or initial states), whatever the sizes of the two pools; each half is
+sampled uniformly with replacement from its own pool (`balanced_batch`). Regularisers, each with
+a traced weight so sweeps vmap, each off at weight 0: weight decay (AdamW), mixup (α), label
+smoothing (ε), a gradient penalty λ E‖∇ₓ logit‖² on the mixed batch, and dropout (rate; static,
+since it changes the network). `balanced=False` draws the batch from the concatenated pools
+instead, the ablation the goal-classifier experiment reports.
+
+Left for the rest of issue #4: the adversarial / VICE-RAQ training modes inside the compiled SAC
+loop (agents/goal_classifier.py provides the update those modes call), the experiment and the
+benchmarks.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rl_core import hparams as hp_lib
+from rl_core import optim
+from rl_core.losses import mixup, sigmoid_bce, smooth_labels
+
+
+@struct.dataclass
+class ClassifierHparams:
+    lr: float = 3e-4
+    weight_decay: float = 1e-2
+    mixup_alpha: float = 1.0
+    label_smoothing: float = 0.1
+    grad_penalty: float = 1.0
+
+
+class ClassifierConfig(NamedTuple):
+    hidden_sizes: Sequence[int] = (256, 256)
+    batch_size: int = 256  # half positives, half negatives
+    dropout: float = 0.0
+    balanced: bool = True
+    reward: str = "log_d"  # "log_d": log σ(logit) (VICE); "logit": the logit itself
+
+
+class ClassifierNet(nn.Module):
+    hidden_sizes: Sequence[int]
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(self, obs, train: bool = False):
+        x = obs
+        for size in self.hidden_sizes:
+            x = nn.relu(nn.Dense(size)(x))
+            if self.dropout > 0:
+                x = nn.Dropout(self.dropout, deterministic=not train)(x)
+        return nn.Dense(1)(x)[..., 0]
+
+
+@struct.dataclass
+class ClassifierState:
+    params: dict
+    opt: optax.OptState
+    hparams: ClassifierHparams
+    key: jax.Array
+    step: jax.Array
+    obs_dim: int = struct.field(pytree_node=False)
+
+
+class GoalClassifier(NamedTuple):
+    init: callable
+    update: callable
+    reward: callable
+    logits: callable
+
+
+def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: int,
+                   balanced: bool = True) -> tuple[jax.Array, jax.Array]:
+    """A batch of observations and 0/1 labels: exactly batch_size/2 of each class when balanced.
+
+    Unbalanced, items are drawn uniformly from the union of the pools, so labels follow the pool sizes.
+    """
+    k_pos, k_neg, k_all = jax.random.split(key, 3)
+    if balanced:
+        half = batch_size // 2
+        pos = positives[jax.random.randint(k_pos, (half,), 0, positives.shape[0])]
+        neg = negatives[jax.random.randint(k_neg, (batch_size - half,), 0, negatives.shape[0])]
+        return jnp.concatenate([pos, neg]), jnp.concatenate([jnp.ones(half), jnp.zeros(batch_size - half)])
+    pool = jnp.concatenate([positives, negatives])
+    labels = jnp.concatenate([jnp.ones(positives.shape[0]), jnp.zeros(negatives.shape[0])])
+    idx = jax.random.randint(k_all, (batch_size,), 0, pool.shape[0])
+    return pool[idx], labels[idx]
+
+
+def check_examples(examples, obs_dim: int, name: str = "success_examples") -> None:
+    """Host-side check of a pool of observations; raises ValueError naming the problem."""
+    shape = getattr(examples, "shape", None)
+    if shape is None or len(shape) != 2:
+        raise ValueError(f"{name} must be an array [num_examples, obs_dim], got shape {shape}")
+    if shape[0] == 0:
+        raise ValueError(f"{name} is empty: the classifier needs at least one example")
+    if shape[1] != obs_dim:
+        raise ValueError(f"{name} have observation size {shape[1]} but the environment observes {obs_dim}")
+    if not bool(jnp.all(jnp.isfinite(examples))):
+        raise ValueError(f"{name} contain NaN or inf")
+
+
+def make_goal_classifier(config: ClassifierConfig = ClassifierConfig()) -> GoalClassifier:
+    """The success classifier as pure init / update / reward functions."""
+    if config.reward not in ("log_d", "logit"):
+        raise ValueError(f"reward must be 'log_d' or 'logit', got {config.reward!r}")
+    if config.batch_size < 2:
+        raise ValueError(f"batch_size must be at least 2 (one of each class), got {config.batch_size}")
+    net = ClassifierNet(tuple(config.hidden_sizes), config.dropout)
+
+    def tx(hp):
+        return optim.adam(weight_decay=hp.weight_decay)
+
+    def init(key, obs_dim: int, hparams: ClassifierHparams = ClassifierHparams()) -> ClassifierState:
+        hp_lib.check_positive(hparams, "lr")
+        for f in ("weight_decay", "mixup_alpha", "grad_penalty"):
+            hp_lib.check_range(hparams, f, 0.0, float("inf"))
+        hp_lib.check_range(hparams, "label_smoothing", 0.0, 1.0)
+        k, key = jax.random.split(key)
+        params = net.init(k, jnp.zeros((1, obs_dim)))
+        hp = hp_lib.as_traced(hparams)
+        return ClassifierState(params, tx(hp).init(params), hp, key, jnp.zeros((), jnp.int32), obs_dim)
+
+    def loss_fn(params, state, x, y, k_drop):
+        hp = state.hparams
+        logit_fn = lambda xi: net.apply(params, xi[None], train=True, rngs={"dropout": k_drop})[0]
+        logits = net.apply(params, x, train=True, rngs={"dropout": k_drop})
+        bce = jnp.mean(sigmoid_bce(logits, smooth_labels(y, hp.label_smoothing)))
+        grads = jax.vmap(jax.grad(logit_fn))(x)
+        gp = jnp.mean(jnp.sum(grads**2, axis=-1))
+        return bce + hp.grad_penalty * gp, {"bce": bce, "grad_penalty": gp, "logits": logits}
+
+    def update(state: ClassifierState, positives: jax.Array, negatives: jax.Array):
+        """One step on a (balanced) batch drawn from the two pools."""
+        key, k_batch, k_mix, k_drop = jax.random.split(state.key, 4)
+        x, y = balanced_batch(k_batch, positives, negatives, config.batch_size, config.balanced)
+        xm, ym = mixup(k_mix, x, y, state.hparams.mixup_alpha)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, xm, ym, k_drop)
+        t = tx(state.hparams)
+        opt = state.opt._replace(hyperparams={**state.opt.hyperparams, "weight_decay": state.hparams.weight_decay})
+        params, opt = optim.apply_updates(t, grads, opt, state.params, state.hparams.lr)
+        clean = net.apply(params, x)
+        acc = jnp.mean((clean > 0) == (y > 0.5))
+        metrics = {"loss": loss, "bce": aux["bce"], "grad_penalty": aux["grad_penalty"], "batch_accuracy": acc,
+                   "positive_fraction": y.mean()}
+        return state.replace(params=params, opt=opt, key=key, step=state.step + 1), metrics
+
+    def logits(state: ClassifierState, obs: jax.Array) -> jax.Array:
+        return net.apply(state.params, obs)
+
+    def reward(state: ClassifierState, obs: jax.Array) -> jax.Array:
+        """log D(s) = log σ(logit) (VICE's choice, ≤ 0) or the raw logit."""
+        z = logits(state, obs)
+        return jax.nn.log_sigmoid(z) if config.reward == "log_d" else z
+
+    return GoalClassifier(init=init, update=update, reward=reward, logits=logits)
