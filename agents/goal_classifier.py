@@ -34,11 +34,13 @@ from rl_core.losses import mixup, sigmoid_bce, smooth_labels
 
 @struct.dataclass
 class ClassifierHparams:
+    # Untuned defaults. The gradient penalty acts on d logit / d obs, so its scale depends on the
+    # observation scale: λ = 1 flattened the classifier on point_mass (positions of a few cm).
     lr: float = 3e-4
-    weight_decay: float = 1e-2
-    mixup_alpha: float = 1.0
-    label_smoothing: float = 0.1
-    grad_penalty: float = 1.0
+    weight_decay: float = 1e-3
+    mixup_alpha: float = 0.2
+    label_smoothing: float = 0.05
+    grad_penalty: float = 1e-3
 
 
 class ClassifierConfig(NamedTuple):
@@ -80,22 +82,27 @@ class GoalClassifier(NamedTuple):
     logits: callable
 
 
-def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: int,
-                   balanced: bool = True) -> tuple[jax.Array, jax.Array]:
+def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: int, balanced: bool = True,
+                   num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None):
     """A batch of observations and 0/1 labels: exactly batch_size/2 of each class when balanced.
 
-    Unbalanced, items are drawn uniformly from the union of the pools, so labels follow the pool sizes.
+    Pools may be fixed-size arrays of which only the first `num_positives` / `num_negatives` rows
+    are valid (pools that grow inside a compiled loop). Unbalanced, items are drawn uniformly from
+    the union of the valid rows, so labels follow the pool sizes.
     """
     k_pos, k_neg, k_all = jax.random.split(key, 3)
+    n_pos = positives.shape[0] if num_positives is None else jnp.maximum(num_positives, 1)
+    n_neg = negatives.shape[0] if num_negatives is None else jnp.maximum(num_negatives, 1)
     if balanced:
         half = batch_size // 2
-        pos = positives[jax.random.randint(k_pos, (half,), 0, positives.shape[0])]
-        neg = negatives[jax.random.randint(k_neg, (batch_size - half,), 0, negatives.shape[0])]
+        pos = positives[jax.random.randint(k_pos, (half,), 0, n_pos)]
+        neg = negatives[jax.random.randint(k_neg, (batch_size - half,), 0, n_neg)]
         return jnp.concatenate([pos, neg]), jnp.concatenate([jnp.ones(half), jnp.zeros(batch_size - half)])
-    pool = jnp.concatenate([positives, negatives])
-    labels = jnp.concatenate([jnp.ones(positives.shape[0]), jnp.zeros(negatives.shape[0])])
-    idx = jax.random.randint(k_all, (batch_size,), 0, pool.shape[0])
-    return pool[idx], labels[idx]
+    u = jax.random.randint(k_all, (batch_size,), 0, n_pos + n_neg)
+    is_pos = u < n_pos
+    x = jnp.where(is_pos[:, None], positives[jnp.minimum(u, positives.shape[0] - 1)],
+                  negatives[jnp.clip(u - n_pos, 0, negatives.shape[0] - 1)])
+    return x, is_pos.astype(jnp.float32)
 
 
 def check_examples(examples, obs_dim: int, name: str = "success_examples") -> None:
@@ -107,7 +114,7 @@ def check_examples(examples, obs_dim: int, name: str = "success_examples") -> No
         raise ValueError(f"{name} is empty: the classifier needs at least one example")
     if shape[1] != obs_dim:
         raise ValueError(f"{name} have observation size {shape[1]} but the environment observes {obs_dim}")
-    if not bool(jnp.all(jnp.isfinite(examples))):
+    if not isinstance(examples, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(examples))):
         raise ValueError(f"{name} contain NaN or inf")
 
 
@@ -141,10 +148,12 @@ def make_goal_classifier(config: ClassifierConfig = ClassifierConfig()) -> GoalC
         gp = jnp.mean(jnp.sum(grads**2, axis=-1))
         return bce + hp.grad_penalty * gp, {"bce": bce, "grad_penalty": gp, "logits": logits}
 
-    def update(state: ClassifierState, positives: jax.Array, negatives: jax.Array):
-        """One step on a (balanced) batch drawn from the two pools."""
+    def update(state: ClassifierState, positives: jax.Array, negatives: jax.Array,
+               num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None):
+        """One step on a (balanced) batch drawn from the two pools (optionally only their first rows)."""
         key, k_batch, k_mix, k_drop = jax.random.split(state.key, 4)
-        x, y = balanced_batch(k_batch, positives, negatives, config.batch_size, config.balanced)
+        x, y = balanced_batch(k_batch, positives, negatives, config.batch_size, config.balanced,
+                              num_positives, num_negatives)
         xm, ym = mixup(k_mix, x, y, state.hparams.mixup_alpha)
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, xm, ym, k_drop)
         t = tx(state.hparams)

@@ -1,7 +1,9 @@
 """Checkpoints of whole training carries with orbax.
 
 A carry (agent, env, buffer, PRNG key, counters) is saved as one pytree of arrays at a chunk
-boundary. Orbax writes each checkpoint into a temporary folder and renames it when complete, so an
+boundary, stored as its flat list of leaves. Zero-size leaves (MJX `Data` has some, e.g. `act` for
+models without actuator state), which orbax refuses to write, are left out and rebuilt from the
+template on restore. Orbax writes each checkpoint into a temporary folder and renames it when complete, so an
 interrupted save never replaces a good one. Restoring needs a template carry of the same structure
 (build it with the same config), which also checks that the shapes match the run being resumed.
 """
@@ -33,10 +35,16 @@ class Checkpointer:
         """The iteration of the newest complete checkpoint, or None."""
         return self._manager.latest_step()
 
+    @staticmethod
+    def _payload(leaves: list) -> dict:
+        out = {f"leaf_{i:05d}": x for i, x in enumerate(leaves) if np.size(x) > 0}
+        out["num_leaves"] = np.asarray(len(leaves), np.int64)
+        return out
+
     def save(self, step: int, carry: Any) -> None:
         """Write `carry` as the checkpoint of iteration `step` (blocking)."""
-        carry = jax.tree.map(np.asarray, carry)
-        self._manager.save(step, args=ocp.args.StandardSave(carry), force=True)
+        payload = self._payload([np.asarray(x) for x in jax.tree.leaves(carry)])
+        self._manager.save(step, args=ocp.args.StandardSave(payload), force=True)
         self._manager.wait_until_finished()
 
     def restore(self, template: Any, step: int | None = None) -> tuple[int, Any]:
@@ -44,13 +52,17 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), template)
+        leaves, treedef = jax.tree.flatten(template)
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
+                                self._payload(leaves))
         try:
             restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises several types for structure/shape mismatches
             raise CheckpointError(f"checkpoint {step} in {self.directory} does not match this run's "
                                   f"configuration: {e}") from e
-        return step, jax.tree.map(jax.numpy.asarray, restored)
+        out = [jax.numpy.asarray(restored[f"leaf_{i:05d}"]) if np.size(x) > 0 else jax.numpy.asarray(x)
+               for i, x in enumerate(leaves)]
+        return step, jax.tree.unflatten(treedef, out)
 
     def close(self) -> None:
         self._manager.close()

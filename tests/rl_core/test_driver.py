@@ -78,3 +78,17 @@ def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
     with pytest.raises(Exception, match="does not match"):
         driver.run(lambda c: (c, {}), other, driver.DriverConfig(num_iterations=20, chunk_size=10,
                                                                  log_dir=str(tmp_path), resume=True, progress=False))
+
+
+def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):
+    from rl_core.checkpoint import Checkpointer
+    env = envs.make("point_mass", 2)  # MJX Data holds zero-size arrays (no actuator state)
+    state = env.reset(jax.random.PRNGKey(0))
+    assert any(np.size(x) == 0 for x in jax.tree.leaves(state))
+    ck = Checkpointer(str(tmp_path))
+    ck.save(3, state)
+    step, back = ck.restore(state)
+    assert step == 3
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ck.close()

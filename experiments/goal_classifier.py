@@ -1,0 +1,214 @@
+"""RL from goal examples: SAC on a learned success classifier's reward, in one compiled loop.
+
+    python -m experiments.goal_classifier --task point_mass --mode adversarial --iterations 3000
+
+Every iteration (one `lax.scan` step) does, in order: one vectorised step of N environments under
+the current policy; buffer writes; every `classifier_every` iterations, `classifier_steps`
+classifier updates with positives from the success examples and negatives from the states the
+policy visited (balanced 50/50 unless ablated); with active queries, the highest-reward states of
+this step are checked with the task's true predicate under a query budget and true successes join
+the positives; then SAC updates whose reward is recomputed by the current classifier on each batch.
+
+Modes: "oracle" (SAC on the environment's own reward), "naive" (classifier pre-trained on success
+examples against initial states, then frozen), "adversarial", "raq" (adversarial + active
+queries, VICE-RAQ). Every mode starts from the same pre-trained classifier.
+
+Not finished here (issue #4 stays open): the comparison experiment over all modes and ablations
+with its plot and table, the reacher/pusher runs, and the GPU speed benchmark.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+import envs
+from agents.goal_classifier import ClassifierConfig, ClassifierHparams, check_examples, make_goal_classifier
+from agents.sac import SACConfig, SACHparams, make_sac
+from envs.goals import make_goal_task
+from rl_core import driver
+from rl_core.buffer import make_trajectory_buffer
+
+MODES = ("oracle", "naive", "adversarial", "raq")
+
+
+class GoalConfig(NamedTuple):
+    task: str = "point_mass"
+    backend: str = "mjx"
+    mode: str = "adversarial"
+    num_envs: int = 16
+    episode_length: int | None = None
+    num_success_examples: int = 200
+    buffer_rows: int = 20_000
+    warmup_steps: int = 50
+    sac_batch_size: int = 256
+    updates_per_step: int = 1
+    hidden_sizes: tuple = (256, 256)
+    classifier_hidden: tuple = (256, 256)
+    classifier_batch_size: int = 256
+    classifier_every: int = 10
+    classifier_steps: int = 10
+    pretrain_steps: int = 200
+    balanced: bool = True
+    query_every: int = 50
+    queries_per_round: int = 4
+    query_budget: int = 100
+
+
+@struct.dataclass
+class GoalCarry:
+    sac: object
+    clf: object
+    env: object
+    buffer: object
+    positives: jax.Array  # [num_success_examples + query_budget, obs_dim]
+    num_positives: jax.Array
+    queries_used: jax.Array
+    key: jax.Array
+    iteration: jax.Array
+    clf_metrics: dict  # metrics of the last classifier training round (logged every step)
+
+
+def make_goal_rl(config: GoalConfig):
+    """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task)."""
+    if config.mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {config.mode!r}")
+    for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "buffer_rows"):
+        if getattr(config, f) <= 0:
+            raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
+    task = make_goal_task(config.task, backend=config.backend)
+    env = envs.make(task.env_name, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length)
+    obs_dim = env.spec.observation_size
+    sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
+    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
+                                                batch_size=config.classifier_batch_size, balanced=config.balanced))
+    buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
+    capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
+
+    def init(key, sac_hp=SACHparams(), clf_hp=ClassifierHparams()) -> GoalCarry:
+        k_sac, k_clf, k_env, k_ex, k_neg, k_pre, k_held, key = jax.random.split(key, 8)
+        examples = task.sample_success_examples(k_ex, config.num_success_examples)
+        check_examples(examples, obs_dim)
+        positives = jnp.zeros((capacity, obs_dim)).at[:config.num_success_examples].set(examples)
+        env_state = env.reset(k_env)
+        initial = envs.make(task.env_name, 256, backend=config.backend).reset(k_neg).obs  # initial-state negatives
+        clf_state = clf.init(k_clf, obs_dim, clf_hp)
+        clf_state, _ = jax.lax.scan(lambda c, _: clf.update(c, examples, initial), clf_state, None,
+                                    length=config.pretrain_steps)
+        tr = jax.tree.map(lambda x: x[0], env.step(env_state, jnp.zeros((config.num_envs, env.spec.action_size)))[1])
+        return GoalCarry(sac=sac.init(k_sac, env.spec, sac_hp), clf=clf_state, env=env_state, buffer=buffer.init(tr),
+                         positives=positives, num_positives=jnp.asarray(config.num_success_examples, jnp.int32),
+                         queries_used=jnp.zeros((), jnp.int32), key=key, iteration=jnp.zeros((), jnp.int32),
+                         clf_metrics={"positive_fraction": jnp.float32(0.5), "classifier_loss": jnp.float32(0.0)})
+
+    held_out = None
+
+    def step(c: GoalCarry):
+        nonlocal held_out
+        if held_out is None:  # fixed held-out success examples, a constant of the compiled step
+            held_out = task.sample_success_examples(jax.random.PRNGKey(12345), 200)
+        key, k_act, k_rand, k_clf, k_q, k_upd = jax.random.split(c.key, 6)
+        spec = env.spec
+        pol = sac.act(c.sac, c.env.obs, k_act)
+        rnd = jax.random.uniform(k_rand, pol.shape, minval=spec.action_low, maxval=spec.action_high)
+        action = jnp.where(c.iteration < config.warmup_steps, rnd, pol)
+        env_state, tr, info = env.step(c.env, action)
+        buf = buffer.add(c.buffer, tr, info.episode_step)
+        clf_state, positives, num_pos, used = c.clf, c.positives, c.num_positives, c.queries_used
+
+        clf_metrics = c.clf_metrics
+        if config.mode in ("adversarial", "raq"):
+            def train_clf(state):
+                def one(s, k):
+                    negatives = buffer.sample(buf, k, config.classifier_batch_size).next_obs  # visited policy states
+                    s, m = clf.update(s, positives, negatives, num_pos, None)
+                    return s, m
+                s, m = jax.lax.scan(one, state, jax.random.split(k_clf, config.classifier_steps))
+                return s, {"positive_fraction": m["positive_fraction"].mean(), "classifier_loss": m["loss"].mean()}
+            clf_state, clf_metrics = jax.lax.cond(c.iteration % config.classifier_every == 0, train_clf,
+                                                  lambda s: (s, clf_metrics), clf_state)
+
+        if config.mode == "raq":  # VICE-RAQ: query the true predicate on the most rewarded visited states
+            def query(args):
+                positives, num_pos, used = args
+                r = clf.reward(clf_state, tr.next_obs)
+                _, idx = jax.lax.top_k(r, min(config.queries_per_round, config.num_envs))
+                cand = tr.next_obs[idx]
+                allowed = jnp.arange(idx.shape[0]) < (config.query_budget - used)
+                good = jnp.logical_and(allowed, task.success(cand))
+                slot = jnp.where(good, num_pos + jnp.cumsum(good) - 1, capacity)  # out of range = dropped
+                positives = positives.at[slot].set(cand, mode="drop")
+                return positives, num_pos + good.sum(), used + allowed.sum()
+            do_q = jnp.logical_and(c.iteration % config.query_every == 0, used < config.query_budget)
+            positives, num_pos, used = jax.lax.cond(do_q, query, lambda a: a, (positives, num_pos, used))
+
+        def learn(sac_state):
+            def one(s, k):
+                batch = buffer.sample(buf, k, config.sac_batch_size)
+                if config.mode != "oracle":
+                    batch = batch.replace(reward=clf.reward(clf_state, batch.next_obs))
+                return sac.update(s, batch)
+            s, m = jax.lax.scan(one, sac_state, jax.random.split(k_upd, config.updates_per_step))
+            return s, m["critic_loss"].mean()
+        ready = c.iteration >= config.warmup_steps
+        sac_state, critic_loss = jax.lax.cond(ready, learn, lambda s: (s, jnp.float32(0.0)), c.sac)
+
+        logits_policy = clf.logits(clf_state, tr.next_obs)
+        true_success = task.success(tr.next_obs)
+        metrics = {
+            "true_success_rate": true_success.mean(),
+            "classifier_reward": clf.reward(clf_state, tr.next_obs).mean(),
+            "heldout_positive_accuracy": (clf.logits(clf_state, held_out) > 0).mean(),
+            "policy_state_accuracy": ((logits_policy > 0) == true_success).mean(),
+            "positives_total": num_pos.astype(jnp.float32), "queries_used_total": used.astype(jnp.float32),
+            "critic_loss": critic_loss, "env_reward": tr.reward.mean(), **clf_metrics}
+        return GoalCarry(sac=sac_state, clf=clf_state, env=env_state, buffer=buf, positives=positives,
+                         num_positives=num_pos, queries_used=used, key=key, iteration=c.iteration + 1,
+                         clf_metrics=clf_metrics), metrics
+
+    return init, step, env, task
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="point_mass")
+    p.add_argument("--mode", default="adversarial", choices=MODES)
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--iterations", type=int, default=3000)
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--no-balance", action="store_true")
+    p.add_argument("--no-regularisation", action="store_true")
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--chunk", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-dir", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
+    config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
+                        balanced=not args.no_balance, hidden_sizes=tuple(args.hidden),
+                        classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1))
+    clf_hp = ClassifierHparams(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0) \
+        if args.no_regularisation else ClassifierHparams()
+    init, step, _, _ = make_goal_rl(config)
+    carry = jax.jit(init)(jax.random.PRNGKey(args.seed), SACHparams(), clf_hp)
+    result = driver.run(step, carry, driver.DriverConfig(num_iterations=args.iterations, chunk_size=args.chunk,
+                                                         log_dir=log_dir, progress=not args.no_progress),
+                        params_of=lambda c: (c.sac.actor_params, c.clf.params))
+    summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
+               "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}
+    with open(os.path.join(log_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    f_ = summary["final"]
+    print(f"{args.task} {args.mode}: true success {f_['true_success_rate']:.2f}, classifier reward "
+          f"{f_['classifier_reward']:.2f}, policy-state accuracy {f_['policy_state_accuracy']:.2f}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+import jax
+import pytest
+
+from agents.goal_classifier import ClassifierHparams
+from agents.sac import SACHparams
+from experiments.goal_classifier import GoalConfig, make_goal_rl
+from rl_core import driver
+
+TINY = GoalConfig(task="point_mass", num_envs=4, buffer_rows=200, warmup_steps=5, sac_batch_size=32,
+                  hidden_sizes=(16, 16), classifier_hidden=(16, 16), classifier_batch_size=32, classifier_every=2,
+                  classifier_steps=4, pretrain_steps=50, query_every=3, queries_per_round=4, query_budget=5)
+
+
+def _run(config, iterations=60):
+    init, step, _, _ = make_goal_rl(config)
+    carry = jax.jit(init)(jax.random.PRNGKey(0), SACHparams(), ClassifierHparams(lr=3e-3))
+    res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=20, progress=False))
+    return res
+
+
+def test_adversarial_loop_compiles_once_and_trains_the_classifier_on_policy_states():
+    adv = _run(TINY._replace(mode="adversarial"))
+    naive = _run(TINY._replace(mode="naive"))
+    assert adv.trace_count == 1
+    # the adversarial classifier has seen the visited states as negatives, so it rates them lower
+    # and classifies them better than the frozen naive one
+    assert adv.history[-1]["classifier_reward"] < naive.history[-1]["classifier_reward"]
+    assert adv.history[-1]["policy_state_accuracy"] > naive.history[-1]["policy_state_accuracy"]
+    assert adv.history[-1]["positive_fraction"] == pytest.approx(0.5)
+
+
+def test_active_queries_respect_the_budget():
+    res = _run(TINY._replace(mode="raq"))
+    used = [r["queries_used_total"] for r in res.history]
+    assert used[-1] == 5 and all(u <= 5 for u in used)
+    added = res.history[-1]["positives_total"] - TINY.num_success_examples
+    assert 0 <= added <= used[-1]
+
+
+def test_bad_configuration_fails_clearly():
+    with pytest.raises(ValueError, match="mode"):
+        make_goal_rl(TINY._replace(mode="vice"))
+    with pytest.raises(ValueError, match="num_success_examples"):
+        make_goal_rl(TINY._replace(num_success_examples=0))
+    with pytest.raises(ValueError, match="unknown goal task"):
+        make_goal_rl(TINY._replace(task="maze"))
