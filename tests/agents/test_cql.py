@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from agents.cql import CQLConfig, CQLHparams, make_cql
-from rl_core import hparams as hp_lib
 from rl_core import sweep
 from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
 from rl_core.offline import make_offline_step
 from rl_core.types import EnvSpec, Transition
+from tests.helpers import assert_vmap_matches_separate_runs
 
 SPEC = EnvSpec("toy", observation_size=3, action_size=2)
 SMALL = CQLConfig(hidden_sizes=(32, 32), num_sampled_actions=4)
@@ -86,11 +86,7 @@ def test_update_vmapped_over_cql_alpha_and_seeds_equals_separate_runs():
             s, m = agent.update(s, batch)
         return s, m
 
-    states, _ = jax.jit(jax.vmap(train))(keys, hp)
-    for i, (ci, seed) in enumerate(index):
-        s, _ = jax.jit(train)(jax.random.PRNGKey(seed), hp_lib.as_traced(hp_lib.replace(CQLHparams(), **configs[ci])))
-        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[i], states))):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=5e-5, atol=5e-6)
+    assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-6)
 
 
 def test_max_backup_and_bc_warm_start_run():

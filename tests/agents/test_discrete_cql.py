@@ -8,6 +8,7 @@ from rl_core import sweep
 from rl_core.losses import cql_discrete_penalty
 from rl_core.offline import make_offline_step
 from rl_core.types import EnvSpec, Transition
+from tests.helpers import assert_vmap_matches_separate_runs
 
 # A 5-state chain: action 0 moves right (reward 1 on the last move, which terminates); actions 1-3
 # end the episode at once with reward -1. The logged policy only ever took action 0.
@@ -68,11 +69,7 @@ def test_vmap_over_cql_alpha_and_seeds_equals_separate_runs():
             s, m = agent.update(s, data)
         return s.params
 
-    batched = jax.jit(jax.vmap(train))(keys, hp)
-    for i in range(len(index)):
-        single = jax.jit(train)(keys[i], jax.tree.map(lambda x: x[i], hp))
-        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(jax.tree.map(lambda x: x[i], batched))):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert_vmap_matches_separate_runs(train, keys, hp)
 
 
 def test_discrete_agent_rejects_continuous_env_and_negative_alpha():

@@ -7,6 +7,7 @@ from agents.goal_classifier import (ClassifierConfig, ClassifierHparams, balance
                                     make_goal_classifier)
 from rl_core import sweep
 from rl_core.losses import mixup, sigmoid_bce, smooth_labels
+from tests.helpers import assert_vmap_matches_separate_runs
 
 NO_REG = ClassifierHparams(lr=3e-3, weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
 
@@ -82,11 +83,7 @@ def test_vmap_over_seeds_and_regularisation_weights_equals_separate_runs():
             s, _ = clf.update(s, pos, neg)
         return s.params
 
-    batched = jax.jit(jax.vmap(train))(keys, hp)
-    for i in range(len(index)):
-        single = jax.jit(train)(keys[i], jax.tree.map(lambda v: v[i], hp))
-        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(jax.tree.map(lambda v: v[i], batched))):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert_vmap_matches_separate_runs(train, keys, hp)
 
 
 def test_bad_examples_and_hyperparameters_fail_clearly():

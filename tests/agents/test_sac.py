@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from agents.sac import SACConfig, SACHparams, make_sac
-from rl_core import hparams as hp_lib
 from rl_core import sweep
+from tests.helpers import assert_vmap_matches_separate_runs
 from rl_core.types import EnvSpec, Transition
 
 SPEC = EnvSpec("toy", observation_size=3, action_size=2)
@@ -30,12 +30,7 @@ def test_update_is_jittable_and_vmap_over_seeds_and_lrs_equals_separate_runs():
             s, m = agent.update(s, batch)
         return s, m
 
-    states, metrics = jax.jit(jax.vmap(train))(keys, hp)
-    for i, (ci, seed) in enumerate(index):
-        h = hp_lib.replace(SACHparams(), **configs[ci])
-        s, m = jax.jit(train)(jax.random.PRNGKey(seed), hp_lib.as_traced(h))
-        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[i], states))):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+    states, metrics = assert_vmap_matches_separate_runs(train, keys, hp, rtol=2e-5, atol=2e-6)
     # different configurations really differ
     assert not np.allclose(metrics["critic_loss"][0], metrics["critic_loss"][4])
 
