@@ -106,12 +106,9 @@ def make_goal_rl(config: GoalConfig):
                          queries_used=jnp.zeros((), jnp.int32), key=key, iteration=jnp.zeros((), jnp.int32),
                          clf_metrics={"positive_fraction": jnp.float32(0.5), "classifier_loss": jnp.float32(0.0)})
 
-    held_out = None
+    held_out = task.sample_success_examples(jax.random.PRNGKey(12345), 200)  # fixed, never trained on
 
     def step(c: GoalCarry):
-        nonlocal held_out
-        if held_out is None:  # fixed held-out success examples, a constant of the compiled step
-            held_out = task.sample_success_examples(jax.random.PRNGKey(12345), 200)
         key, k_act, k_rand, k_clf, k_q, k_upd = jax.random.split(c.key, 6)
         spec = env.spec
         pol = sac.act(c.sac, c.env.obs, k_act)

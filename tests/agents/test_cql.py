@@ -7,18 +7,15 @@ from agents.cql import CQLConfig, CQLHparams, make_cql
 from rl_core import sweep
 from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
 from rl_core.offline import make_offline_step
-from rl_core.types import EnvSpec, Transition
-from tests.helpers import assert_vmap_matches_separate_runs
+from rl_core.types import EnvSpec
+from tests.helpers import assert_vmap_matches_separate_runs, random_batch
 
 SPEC = EnvSpec("toy", observation_size=3, action_size=2)
 SMALL = CQLConfig(hidden_sizes=(32, 32), num_sampled_actions=4)
 
 
 def _batch(key, n=32):
-    k1, k2, k3, k4 = jax.random.split(key, 4)
-    return Transition(obs=jax.random.normal(k1, (n, 3)), action=jax.random.uniform(k2, (n, 2), minval=-1, maxval=1),
-                      reward=jax.random.normal(k3, (n,)), next_obs=jax.random.normal(k4, (n, 3)),
-                      terminated=jnp.zeros(n, bool), truncated=jnp.zeros(n, bool))
+    return random_batch(key, n, obs_dim=3, action_dim=2)
 
 
 def test_importance_sampled_logsumexp_matches_hand_computation():

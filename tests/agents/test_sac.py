@@ -5,17 +5,14 @@ import pytest
 
 from agents.sac import SACConfig, SACHparams, make_sac
 from rl_core import sweep
-from tests.helpers import assert_vmap_matches_separate_runs
-from rl_core.types import EnvSpec, Transition
+from tests.helpers import assert_vmap_matches_separate_runs, random_batch
+from rl_core.types import EnvSpec
 
 SPEC = EnvSpec("toy", observation_size=3, action_size=2)
 
 
 def _batch(key, n=32):
-    k1, k2, k3, k4 = jax.random.split(key, 4)
-    return Transition(obs=jax.random.normal(k1, (n, 3)), action=jax.random.uniform(k2, (n, 2), minval=-1, maxval=1),
-                      reward=jax.random.normal(k3, (n,)), next_obs=jax.random.normal(k4, (n, 3)),
-                      terminated=jnp.zeros(n, bool), truncated=jnp.zeros(n, bool))
+    return random_batch(key, n, obs_dim=3, action_dim=2)
 
 
 def test_update_is_jittable_and_vmap_over_seeds_and_lrs_equals_separate_runs():
