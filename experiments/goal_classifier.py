@@ -58,6 +58,7 @@ class GoalConfig(NamedTuple):
     query_every: int = 50
     queries_per_round: int = 4
     query_budget: int = 100
+    autoreset: str = "full"  # fresh initial state and goal for every episode (cached would reuse num_envs goals)
 
 
 @struct.dataclass
@@ -82,7 +83,8 @@ def make_goal_rl(config: GoalConfig):
         if getattr(config, f) <= 0:
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
     task = make_goal_task(config.task, backend=config.backend)
-    env = envs.make(task.env_name, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length)
+    env = envs.make(task.env_name, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length,
+                    autoreset=config.autoreset)
     obs_dim = env.spec.observation_size
     sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
@@ -181,6 +183,10 @@ def main(argv=None) -> dict:
     p.add_argument("--no-balance", action="store_true")
     p.add_argument("--no-regularisation", action="store_true")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
+    p.add_argument("--classifier-every", type=int, default=10)
+    p.add_argument("--classifier-steps", type=int, default=10)
+    p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--chunk", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
@@ -189,7 +195,9 @@ def main(argv=None) -> dict:
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, hidden_sizes=tuple(args.hidden),
-                        classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1))
+                        classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
+                        updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
+                        classifier_steps=args.classifier_steps, episode_length=args.episode_length)
     clf_hp = ClassifierHparams(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0) \
         if args.no_regularisation else ClassifierHparams()
     init, step, _, _ = make_goal_rl(config)

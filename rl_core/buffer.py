@@ -37,6 +37,7 @@ class Segments(NamedTuple):
     mask: jax.Array  # [batch, length] bool, False after the episode ended inside the segment
     env_index: jax.Array  # [batch] int32
     start_step: jax.Array  # [batch] int32 episode_step of the first item
+    valid: jax.Array  # [batch] bool: the whole window lies inside one episode (no boundary inside)
 
 
 class TrajectoryBuffer(NamedTuple):
@@ -44,6 +45,7 @@ class TrajectoryBuffer(NamedTuple):
     add: Callable[..., BufferState]
     sample: Callable[[BufferState, jax.Array, int], Any]
     sample_segments: Callable[[BufferState, jax.Array, int, int], Segments]
+    sample_episode_segments: Callable[..., Segments]
     can_sample: Callable[[BufferState, int], jax.Array]
     size: Callable[[BufferState], jax.Array]
 
@@ -85,7 +87,8 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
         """Sample `batch_size` windows of `length` consecutive steps of one environment each.
 
         A window never crosses the ring's write position. `mask` is False after the first item
-        whose `done` is set, so segments that run into a new episode can be cut by the caller.
+        whose `done` is set, so segments that run into a new episode can be cut by the caller;
+        `valid` says whether the whole window is one piece of one episode.
         """
         k_row, k_env = jax.random.split(key)
         oldest = jnp.where(state.rows_filled < capacity, 0, state.insert_row)
@@ -94,16 +97,36 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
         envs = jax.random.randint(k_env, (batch_size,), 0, num_envs)
         rows = (oldest + offset[:, None] + jnp.arange(length)[None, :]) % capacity  # [batch, length]
         seg = jax.tree.map(lambda x: x[rows, envs[:, None]], state.data)
+        steps = state.episode_step[rows, envs[:, None]]  # [batch, length]
+        contiguous = jnp.all(steps[:, 1:] == steps[:, :-1] + 1, axis=1)  # no auto-reset inside
         if hasattr(seg, "done"):
             done = seg.done
             ended_before = jnp.cumsum(done, axis=1) - done  # dones strictly before each position
             mask = ended_before == 0
+            contiguous = jnp.logical_and(contiguous, ~jnp.any(done[:, :-1], axis=1))
         else:
             mask = jnp.ones((batch_size, length), bool)
-        return Segments(data=seg, mask=mask, env_index=envs, start_step=state.episode_step[rows[:, 0], envs])
+        enough = state.rows_filled >= length
+        return Segments(data=seg, mask=mask, env_index=envs, start_step=steps[:, 0],
+                        valid=jnp.logical_and(contiguous, enough))
+
+    def sample_episode_segments(state: BufferState, key: jax.Array, batch_size: int, length: int,
+                                oversample: int = 4) -> Segments:
+        """Like `sample_segments`, but every returned window lies inside a single episode.
+
+        Draws `oversample * batch_size` candidate windows and keeps valid ones first (in random
+        order). If fewer than `batch_size` candidates are valid (episodes shorter than `length`,
+        or too little data), the rest come back with `valid=False`; callers must mask them out.
+        A segment may end with its episode's final step, never run past it.
+        """
+        k_seg, k_order = jax.random.split(key)
+        cand = sample_segments(state, k_seg, oversample * batch_size, length)
+        score = cand.valid.astype(jnp.float32) + 0.5 * jax.random.uniform(k_order, cand.valid.shape)
+        _, idx = jax.lax.top_k(score, batch_size)
+        return jax.tree.map(lambda x: x[idx], cand)
 
     return TrajectoryBuffer(init=init, add=add, sample=sample, sample_segments=sample_segments,
-                            can_sample=can_sample, size=size)
+                            sample_episode_segments=sample_episode_segments, can_sample=can_sample, size=size)
 
 
 def sample_from_arrays(data: Any, key: jax.Array, batch_size: int) -> Any:

@@ -81,3 +81,37 @@ def mixup(key: jax.Array, x: jax.Array, y: jax.Array, alpha: float | jax.Array) 
     lam = jnp.where(alpha > 0, jax.random.beta(k_lam, safe, safe, (x.shape[0],)), 1.0)
     perm = jax.random.permutation(k_perm, x.shape[0])
     return lam[:, None] * x + (1 - lam[:, None]) * x[perm], lam * y + (1 - lam) * y[perm]
+
+
+def bradley_terry_loss(return_a: jax.Array, return_b: jax.Array, label: jax.Array,
+                       smoothing: float | jax.Array = 0.0) -> jax.Array:
+    """Bradley-Terry negative log-likelihood of a preference between two segments.
+
+        P(a ≻ b) = σ(R(a) - R(b)),   loss = -y log P(a ≻ b) - (1 - y) log P(b ≻ a)
+
+    with y = 1 when a is preferred, 0 when b is, 0.5 for a tie; label smoothing maps
+    y ← y (1 - ε) + ε / 2. Inputs share a shape; returns the per-pair loss.
+    """
+    return sigmoid_bce(return_a - return_b, smooth_labels(label, smoothing))
+
+
+def plackett_luce_loss(returns: jax.Array) -> jax.Array:
+    """Plackett-Luce negative log-likelihood of a full ranking, `returns` [..., k] ordered best first.
+
+        P(σ) = Π_i exp R_σ(i) / Σ_{j ≥ i} exp R_σ(j),   loss = -Σ_i [R_σ(i) - logsumexp_{j ≥ i} R_σ(j)]
+
+    For k = 2 it equals the Bradley-Terry loss with label 1.
+    """
+    # suffix logsumexp: logsumexp over j >= i, computed by a reversed cumulative logaddexp
+    suffix = jax.lax.cumlogsumexp(returns, axis=returns.ndim - 1, reverse=True)
+    return -jnp.sum(returns - suffix, axis=-1)
+
+
+def ranking_to_pairs(k: int) -> tuple[jax.Array, jax.Array]:
+    """The k(k-1)/2 ordered pairs of a ranking of k items, best first: (winner, loser) positions.
+
+    Position i beats position j for every i < j, so with a ranking `order` (item indices, best
+    first) the pairs are (order[w], order[l]) and each carries label 1.
+    """
+    w, l = jnp.triu_indices(k, 1)
+    return w.astype(jnp.int32), l.astype(jnp.int32)

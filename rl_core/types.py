@@ -62,3 +62,33 @@ class Agent(NamedTuple):
     init: Callable[..., Any]
     update: Callable[..., tuple[Any, Metrics]]
     act: Callable[..., jax.Array]
+
+
+@struct.dataclass
+class Segment:
+    """Contiguous steps of one trajectory, leaves [..., H, ...]. `reward` is the environment's hidden
+    true reward; learners never see it, teachers and evaluation do."""
+
+    obs: jax.Array  # [..., H, obs_dim]
+    action: jax.Array  # [..., H, action_dim]
+    next_obs: jax.Array  # [..., H, obs_dim]
+    reward: jax.Array  # [..., H]
+
+
+@struct.dataclass
+class PreferenceBatch:
+    """Pairs of segments with P(a ≻ b) labels in {0, 0.5, 1} and weights (0 = ignore)."""
+
+    a: Segment
+    b: Segment
+    label: jax.Array  # [B]
+    weight: jax.Array  # [B]
+
+
+@struct.dataclass
+class RankingBatch:
+    """k segments per query and their ranking, `order` [B, k] holding segment indices best first."""
+
+    segments: Segment  # leaves [B, k, H, ...]
+    order: jax.Array  # [B, k] int32
+    weight: jax.Array  # [B]

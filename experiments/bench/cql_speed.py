@@ -43,32 +43,50 @@ def flops_of(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
+# Dense peak TFLOP/s from NVIDIA's data sheets (without sparsity): (FP32, TF32, BF16). H200 has the
+# H100 SXM's compute. jax's "default" precision on these cards is TF32 for float32 matmuls.
+PEAK_TFLOPS = {"H100 80GB HBM3": (67.0, 494.7, 989.4), "H200": (67.0, 494.7, 989.4),
+               "H100 PCIe": (51.2, 378.0, 756.0)}
+
+
+def peak_tflops(device_kind: str, precision: str) -> float | None:
+    col = 0 if precision in ("highest", "float32") else 2 if precision in ("bf16-critic", "bfloat16") else 1
+    for name, peaks in PEAK_TFLOPS.items():
+        if name in device_kind:
+            return peaks[col]
+    return None
+
+
 def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
     """Print one measured row and rewrite the JSON file, so a run cut short keeps what it measured."""
     r["device"], r["jax"] = device, jax.__version__
-    print(f"[{device}] {r['precision']:8s} {r['mode']:10s} {r['updates_per_s']:10.0f} updates/s  "
-          f"{r['flops_per_update'] / 1e9:.2f} GFLOP/update  {r['tflops']:.1f} TFLOP/s", flush=True)
+    peak = peak_tflops(device, r["precision"])
+    r["peak_tflops"] = peak
+    frac = f" ({100 * r['tflops'] / peak:.1f}% of the {peak:g} TFLOP/s peak)" if peak else ""
+    print(f"[{device}] {r['precision']:11s} {r['mode']:17s} {r['updates_per_s']:10.0f} updates/s  "
+          f"{r['flops_per_update'] / 1e9:.2f} GFLOP/update  {r['tflops']:.1f} TFLOP/s{frac}", flush=True)
     rows.append(r)
     if out:
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        with open(out, "w") as f:
+        with open(out + ".tmp", "w") as f:
             json.dump(rows, f, indent=2)
+        os.replace(out + ".tmp", out)
 
 
-def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition, emit) -> None:
+def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition, emit, unrolls=(1,)) -> None:
     spec = EnvSpec("synthetic", OBS, ACT)
     critic_dtype = "bfloat16" if precision == "bf16-critic" else None
     agent = make_cql(CQLConfig(critic_dtype=critic_dtype))
     precision = "default" if critic_dtype else precision
     label = "bf16-critic" if critic_dtype else precision
     with jax.default_matmul_precision(precision):
-        def run(carry, n):
+        def run(carry, n, unroll=1):
             def body(c, _):
                 state, key = c
                 key, k = jax.random.split(key)
                 state, m = agent.update(state, sample_from_arrays(data, k, batch))
                 return (state, key), m["critic_loss"]
-            return jax.lax.scan(body, carry, None, length=n)
+            return jax.lax.scan(body, carry, None, length=n, unroll=unroll)
 
         one_update = jax.jit(agent.update)
         state = agent.init(jax.random.PRNGKey(0), spec, CQLHparams())
@@ -95,29 +113,28 @@ def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition
         emit({"mode": "host loop", "precision": label, "seeds": 1, "updates_per_s": ups,
               "flops_per_update": flops, "tflops": ups * flops / 1e12})
 
-        for seeds in seeds_list:
+        for unroll, seeds in [(u, s_) for u in unrolls for s_ in seeds_list]:
             if seeds == 1:
                 carry = (jax.tree.map(jnp.copy, state), jax.random.PRNGKey(2))
-                fn = jax.jit(run, static_argnums=1, donate_argnums=0)
+                fn = jax.jit(run, static_argnums=(1, 2), donate_argnums=0)
             else:
                 states = jax.vmap(agent.init, (0, None, None))(jax.random.split(jax.random.PRNGKey(0), seeds), spec,
                                                                CQLHparams())
                 carry = (states, jax.random.split(jax.random.PRNGKey(2), seeds))
-                fn = jax.jit(jax.vmap(run, (0, None)), static_argnums=1, donate_argnums=0)
+                fn = jax.jit(jax.vmap(run, (0, None, None)), static_argnums=(1, 2), donate_argnums=0)
             t = time.perf_counter()
-            carry, loss = fn(carry, updates)
+            carry, loss = fn(carry, updates, unroll)
             jax.block_until_ready(loss)
             compile_and_first = time.perf_counter() - t
             t = time.perf_counter()
-            carry, loss = fn(carry, updates)
+            carry, loss = fn(carry, updates, unroll)
             jax.block_until_ready(loss)
             dt = time.perf_counter() - t
             ups = seeds * updates / dt
-            emit({"mode": "compiled" if seeds == 1 else f"vmap-{seeds}", "precision": label, "seeds": seeds,
-                         "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
-                         "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
-
-
+            mode = "compiled" if seeds == 1 else f"vmap-{seeds}"
+            emit({"mode": mode + (f"/unroll{unroll}" if unroll > 1 else ""), "precision": label, "seeds": seeds,
+                  "unroll": unroll, "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
+                  "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
 
 
 def main(argv=None):
@@ -129,13 +146,16 @@ def main(argv=None):
     p.add_argument("--precision", nargs="+", default=["default", "highest"],
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
                         "bf16-critic: default precision with the critics computed in bfloat16")
+    p.add_argument("--unroll", type=int, nargs="+", default=[1],
+                   help="lax.scan unroll factor(s) of the compiled loop (fewer loop iterations per update on the GPU)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     data = synthetic_dataset(args.dataset_size, jax.random.PRNGKey(0))
     rows: list[dict] = []
     for prec in args.precision:
-        bench(prec, args.updates, args.seeds, args.batch_size, data, lambda r: report(r, device, args.out, rows))
+        bench(prec, args.updates, args.seeds, args.batch_size, data, lambda r: report(r, device, args.out, rows),
+              tuple(args.unroll))
     for prec in args.precision:
         base = [r["updates_per_s"] for r in rows if r["mode"] == "host loop" and r["precision"] == prec]
         for r in rows:

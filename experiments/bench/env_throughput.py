@@ -2,11 +2,21 @@
 
     python -m experiments.bench.env_throughput --envs hopper ant --num-envs 1 256 4096 --backend mjx
 
-"raw" vmaps Brax's own `env.step` with a constant action and no auto-reset: the simulator's ceiling.
-"ours" runs `envs.make(...)` (auto-reset, episode statistics, time limits) with a SAC-sized
-tanh-Gaussian actor (2x256) sampling every action inside the same scan. Both are timed after a
-warm-up call, in the same process, so their ratio is meaningful on any device. Target on the GPU:
-ours >= 90% of raw. Prints one line per setting and a JSON summary (also written to --out).
+Variants, each one `lax.scan` of `--steps` vector steps under one `jit`:
+- `raw_zero`: Brax's own `env.step`, vmapped, constant zero action, no auto-reset (the simulator's
+  ceiling as most benchmarks quote it).
+- `raw`: the same with uniform random actions read from a pre-sampled array. Random actions make
+  the contact solver work like it does under a policy (a zero-action hopper lies still on the
+  floor and the solver converges at once), so this is the fair baseline for the ratio.
+- `ours_actions`: `envs.make(...)` (auto-reset, episode statistics, time limit) with the same
+  pre-sampled actions: the wrapper's own cost.
+- `ours_policy`: our wrapper with a SAC-sized tanh-Gaussian actor (2x256) sampling every action
+  inside the scan. The target (issue #2): `ours_policy / raw >= 0.90` on the GPU.
+- `ours_policy_full`: the same with `autoreset="full"` (a fresh reset draw for every finished env).
+
+Every program is compiled first, in parallel threads (XLA compiles outside the GIL), then timed one
+after the other (best of `--repeats` after a warm-up), so the timings do not overlap. Prints one
+line per setting with the device and writes JSON rows to `--out` as they are measured.
 """
 from __future__ import annotations
 
@@ -15,6 +25,7 @@ import json
 import os
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -22,46 +33,66 @@ import jax.numpy as jnp
 import envs
 from agents.sac import SACConfig, make_sac
 
-
-def _time(fn, *args, repeats: int = 3) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm up
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
+VARIANTS = ("raw_zero", "raw", "ours_actions", "ours_policy", "ours_policy_full")
 
 
-def raw_brax(name: str, backend: str, n: int, steps: int) -> float:
+def _brax_env(name: str, backend: str):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from brax import envs as brax_envs
-        env = brax_envs.get_environment(name, backend=backend)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
-    action = jnp.zeros((n, env.action_size))
-
-    @jax.jit
-    def roll(s):
-        s, r = jax.lax.scan(lambda s, _: (lambda s2: (s2, s2.reward))(jax.vmap(env.step)(s, action)), s, None,
-                            length=steps)
-        return r
-    return n * steps / _time(roll, state)
+        return brax_envs.get_environment(name, backend=backend)
 
 
-def ours_with_policy(name: str, backend: str, n: int, steps: int) -> float:
-    env = envs.make(name, n, backend=backend)
+def build(variant: str, name: str, backend: str, n: int, steps: int):
+    """(jitted fn, args) for one variant; the fn returns the per-step rewards [steps, n]."""
+    key = jax.random.PRNGKey(0)
+    if variant.startswith("raw"):
+        env = _brax_env(name, backend)
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(key, n))
+        if variant == "raw_zero":
+            actions = jnp.zeros((steps, n, env.action_size))
+        else:
+            actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, env.action_size), minval=-1.0, maxval=1.0)
+
+        def roll(s, acts):
+            def body(s, a):
+                s = jax.vmap(env.step)(s, a)
+                return s, s.reward
+            return jax.lax.scan(body, s, acts)[1]
+        return jax.jit(roll), (state, actions)
+
+    autoreset = "full" if variant == "ours_policy_full" else "cached"
+    env = envs.make(name, n, backend=backend, autoreset=autoreset)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    if variant == "ours_actions":
+        actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, env.spec.action_size), minval=-1.0, maxval=1.0)
+
+        def roll(s, acts):
+            def body(s, a):
+                s, tr, _ = env.step(s, a)
+                return s, tr.reward
+            return jax.lax.scan(body, s, acts)[1]
+        return jax.jit(roll), (state, actions)
+
     agent = make_sac(SACConfig(hidden_sizes=(256, 256)))
     agent_state = agent.init(jax.random.PRNGKey(0), env.spec)
-    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
 
-    @jax.jit
-    def roll(s, key):
+    def roll(s, agent_state, key):
         def body(s, k):
             s, tr, _ = env.step(s, agent.act(agent_state, s.obs, k))
             return s, tr.reward
         return jax.lax.scan(body, s, jax.random.split(key, steps))[1]
-    return n * steps / _time(roll, state, jax.random.PRNGKey(2))
+    return jax.jit(roll), (state, agent_state, jax.random.PRNGKey(2))
+
+
+def time_compiled(compiled, args, repeats: int) -> float:
+    jax.block_until_ready(compiled(*args))  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
 
 
 def main(argv=None):
@@ -69,25 +100,49 @@ def main(argv=None):
     p.add_argument("--envs", nargs="+", default=["hopper", "ant"])
     p.add_argument("--num-envs", type=int, nargs="+", default=[1, 256, 4096])
     p.add_argument("--backend", default="mjx")
-    p.add_argument("--steps", type=int, default=None, help="scan length (default: 1000 for N=1, else 200)")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--steps", type=int, default=200, help="vector steps per timed scan")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--compile-threads", type=int, default=8)
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
-    rows = []
+    settings = [(name, n, v) for name in args.envs for n in args.num_envs for v in args.variants]
+
+    def compile_one(setting):
+        name, n, v = setting
+        t = time.perf_counter()
+        fn, fargs = build(v, name, args.backend, n, args.steps)
+        compiled = fn.lower(*fargs).compile()
+        return compiled, fargs, time.perf_counter() - t
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(args.compile_threads) as pool:
+        built = list(pool.map(compile_one, settings))
+    print(f"[{device}] compiled {len(settings)} programs in {time.perf_counter() - t0:.0f}s", flush=True)
+
+    rows, by = [], {}
+    for (name, n, v), (compiled, fargs, compile_s) in zip(settings, built):
+        sps = n * args.steps / time_compiled(compiled, fargs, args.repeats)
+        by[(name, n, v)] = sps
+        row = {"env": name, "backend": args.backend, "num_envs": n, "steps": args.steps, "variant": v,
+               "steps_per_s": sps, "compile_s": compile_s, "device": device, "jax": jax.__version__}
+        if (name, n, "raw") in by:
+            row["vs_raw"] = sps / by[(name, n, "raw")]
+        rows.append(row)
+        print(f"[{device}] {name:10s} N={n:5d} {v:17s} {sps:12.0f} steps/s"
+              + (f"   x{row['vs_raw']:.3f} of raw" if "vs_raw" in row else ""), flush=True)
+        if args.out:  # after every row, so a run cut short keeps what it measured
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out + ".tmp", "w") as f:
+                json.dump(rows, f, indent=2)
+            os.replace(args.out + ".tmp", args.out)
     for name in args.envs:
         for n in args.num_envs:
-            steps = args.steps or (1000 if n == 1 else 200)
-            raw = raw_brax(name, args.backend, n, steps)
-            ours = ours_with_policy(name, args.backend, n, steps)
-            row = {"env": name, "backend": args.backend, "num_envs": n, "steps": steps, "raw_sps": raw,
-                   "ours_with_policy_sps": ours, "ratio": ours / raw, "device": device, "jax": jax.__version__}
-            rows.append(row)
-            print(f"[{device}] {name:12s} N={n:5d}  raw {raw:12.0f} steps/s   ours+policy {ours:12.0f} steps/s   "
-                  f"ratio {ours / raw:.3f}", flush=True)
-            if args.out:  # after every row, so a run cut short keeps what it measured
-                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-                with open(args.out, "w") as f:
-                    json.dump(rows, f, indent=2)
+            if (name, n, "raw") in by and (name, n, "ours_policy") in by:
+                r = by[(name, n, "ours_policy")] / by[(name, n, "raw")]
+                print(f"[{device}] {name} N={n}: ours+policy / raw = {r:.3f} "
+                      f"({'meets' if r >= 0.9 else 'below'} the 0.90 target)", flush=True)
     return rows
 
 

@@ -55,6 +55,33 @@ def test_segments_are_contiguous_single_env_and_masked_after_done():
     np.testing.assert_array_equal(mask, times <= np.where((times[:, :1] <= 6), 6, 99))
 
 
+def test_episode_segments_never_cross_episode_or_env_boundaries():
+    """Envs with different episode lengths (auto-reset: episode_step restarts at 0 after done)."""
+    num_envs, capacity, length = 3, 40, 5
+    buf = make_trajectory_buffer(capacity=capacity, num_envs=num_envs)
+    state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, num_envs)))
+    ep_len = np.array([4, 7, 12])  # env 0's episodes are shorter than the segment: never valid
+    for t in range(60):  # wraps the ring too
+        step_in_ep = t % ep_len
+        tr = _tr(t, num_envs)
+        tr = tr.replace(terminated=jnp.asarray(step_in_ep == ep_len - 1))
+        state = buf.add(state, tr, jnp.asarray(step_in_ep, jnp.int32))
+    seg = jax.jit(lambda s, k: buf.sample_episode_segments(s, k, 64, length))(state, jax.random.PRNGKey(3))
+    valid = np.asarray(seg.valid)
+    times, envs_ = np.asarray(seg.data.obs[..., 0]).astype(int), np.asarray(seg.data.obs[..., 1]).astype(int)
+    assert valid.sum() > 32  # env 1 and 2 windows exist; valid ones come first
+    assert (valid[:-1] >= valid[1:]).all()
+    for v, t, e in zip(valid, times, envs_):
+        assert (e == e[0]).all()  # one environment
+        episode = t // ep_len[e[0]]
+        if v:
+            assert (episode == episode[0]).all(), (t, e)  # one episode: no reset inside the window
+            assert e[0] != 0
+        else:
+            assert e[0] == 0 or (episode != episode[0]).any()
+    assert np.asarray(seg.mask)[valid].all()  # valid windows are unmasked throughout
+
+
 def test_bad_capacity_is_rejected():
     with pytest.raises(ValueError, match="capacity"):
         make_trajectory_buffer(0, 2)

@@ -1,0 +1,144 @@
+"""Who answers preference queries: synthetic B-Pref teachers, rankings, and AI labellers (RLAIF).
+
+A synthetic teacher is a pure JAX function of the hidden true per-step rewards of two segments,
+    label, answered = teacher_label(key, params, rewards_a [B, H], rewards_b [B, H]),
+with `label` the P(a ≻ b) target in {0, 0.5, 1} and `answered` False where the teacher skipped.
+`TeacherParams` is a pytree of traced values, so teacher ablations vmap. It follows B-Pref (Lee et
+al. 2021) in this order:
+1. myopic: returns are Σ_t γ^(H-1-t) r_t, so late steps weigh more (γ = 1: not myopic);
+2. skip: no answer when both segments' (discounted) returns are below `skip_threshold`;
+3. equal: a tie (0.5) when |R_a - R_b| < `equal_threshold`;
+4. Boltzmann-rational: P(a ≻ b) = σ(β (R_a - R_b)), sampled; β = inf is the oracle (a ≻ b iff R_a > R_b);
+5. mistake: a decided label is flipped with probability ε.
+The presets in `TEACHERS` are B-Pref's six. Thresholds are absolute returns; `scaled_thresholds`
+derives them from a typical segment return as B-Pref does.
+
+Rankings: `teacher_rank` orders k segments by Boltzmann-perturbed returns (Gumbel noise with scale
+1/β, which samples the Plackett-Luce model), best first; β = inf is the exact sort.
+
+AI labellers: `reward_model_labeller` labels from a learned reward model's predicted returns (for
+example one trained on many oracle labels), `critic_labeller` from an expert's critic summed over
+the segment. Neither reads the hidden reward; `agreement` measures how often they match the oracle.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class TeacherParams:
+    beta: float = float("inf")  # rationality; inf = deterministic oracle
+    gamma: float = 1.0  # myopic discount over the segment
+    eps: float = 0.0  # mistake probability
+    skip_threshold: float = -float("inf")  # skip when max(R_a, R_b) < this
+    equal_threshold: float = 0.0  # tie when |R_a - R_b| < this
+
+
+TEACHERS = {
+    "oracle": TeacherParams(),
+    "stochastic": TeacherParams(beta=1.0),
+    "myopic": TeacherParams(gamma=0.9),
+    "mistake": TeacherParams(eps=0.1),
+    "skip": TeacherParams(skip_threshold=0.0),  # set from the return scale with scaled_thresholds
+    "equal": TeacherParams(equal_threshold=0.0),  # likewise
+}
+
+
+def make_teacher(name: str, **overrides) -> TeacherParams:
+    """A B-Pref preset by name, with fields overridden."""
+    if name not in TEACHERS:
+        raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
+    return TEACHERS[name].replace(**overrides)
+
+
+def scaled_thresholds(params: TeacherParams, name: str, typical_return: float, skip_fraction: float = 0.1,
+                      equal_fraction: float = 0.1) -> TeacherParams:
+    """B-Pref's relative thresholds: skip below `skip_fraction` and tie within `equal_fraction` of a
+    typical (for example the mean absolute) segment return."""
+    scale = abs(float(typical_return))
+    if name == "skip":
+        return params.replace(skip_threshold=skip_fraction * scale)
+    if name == "equal":
+        return params.replace(equal_threshold=equal_fraction * scale)
+    return params
+
+
+def discounted_returns(rewards: jax.Array, gamma) -> jax.Array:
+    """Σ_t γ^(H-1-t) r_t over the last axis (the myopic teacher's return)."""
+    h = rewards.shape[-1]
+    w = jnp.asarray(gamma, rewards.dtype) ** jnp.arange(h - 1, -1, -1, dtype=rewards.dtype)
+    return jnp.sum(rewards * w, axis=-1)
+
+
+def label_from_returns(key: jax.Array, params: TeacherParams, ret_a: jax.Array, ret_b: jax.Array):
+    """(label, answered) for segment returns, steps 2-5 of the module docstring."""
+    k_pref, k_flip = jax.random.split(key)
+    answered = jnp.maximum(ret_a, ret_b) >= params.skip_threshold
+    diff = ret_a - ret_b
+    beta = jnp.asarray(params.beta, jnp.float32)
+    rational = jnp.isinf(beta)
+    p = jax.nn.sigmoid(jnp.where(rational, 0.0, beta) * diff)
+    sampled = (jax.random.uniform(k_pref, diff.shape) < p).astype(jnp.float32)
+    decided = jnp.where(rational, (diff > 0).astype(jnp.float32), sampled)
+    flip = jax.random.uniform(k_flip, diff.shape) < params.eps
+    decided = jnp.where(flip, 1.0 - decided, decided)
+    tie = jnp.abs(diff) < params.equal_threshold
+    label = jnp.where(tie, 0.5, decided)
+    return label, answered
+
+
+def teacher_label(key: jax.Array, params: TeacherParams, rewards_a: jax.Array, rewards_b: jax.Array):
+    """Label pairs from hidden per-step rewards [B, H]: returns (label [B], answered [B] bool)."""
+    return label_from_returns(key, params, discounted_returns(rewards_a, params.gamma),
+                              discounted_returns(rewards_b, params.gamma))
+
+
+def teacher_rank(key: jax.Array, params: TeacherParams, rewards: jax.Array) -> jax.Array:
+    """Rank k segments per query from hidden rewards [B, k, H]: indices [B, k], best first."""
+    ret = discounted_returns(rewards, params.gamma)
+    beta = jnp.asarray(params.beta, jnp.float32)
+    gumbel = jax.random.gumbel(key, ret.shape)
+    noisy = jnp.where(jnp.isinf(beta), ret, ret + gumbel / jnp.where(jnp.isinf(beta), 1.0, beta))
+    return jnp.argsort(-noisy, axis=-1).astype(jnp.int32)
+
+
+def agreement(label: jax.Array, oracle_label: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Fraction of pairs where two labellers agree (ties count as agreement only with ties)."""
+    same = (label == oracle_label).astype(jnp.float32)
+    if mask is None:
+        return same.mean()
+    return jnp.sum(same * mask) / jnp.maximum(mask.sum(), 1)
+
+
+class Labeller(NamedTuple):
+    """An AI labeller: `label(key, seg_a, seg_b) -> (label, answered)` from model predictions only."""
+
+    label: Callable
+
+
+def returns_labeller(segment_return: Callable, beta: float = float("inf")) -> Labeller:
+    """A labeller from any function of a segment (no hidden reward), e.g. a model's predicted return."""
+    params = TeacherParams(beta=beta)
+
+    def label(key, seg_a, seg_b):
+        return label_from_returns(key, params, segment_return(seg_a), segment_return(seg_b))
+    return Labeller(label)
+
+
+def reward_model_labeller(model, state, beta: float = float("inf")) -> Labeller:
+    """RLAIF: label with a (stronger) reward model's ensemble-mean predicted segment return."""
+    return returns_labeller(lambda seg: model.segment_returns(state, seg).mean(0), beta)
+
+
+def critic_labeller(q_fn: Callable, policy_fn: Callable, beta: float = float("inf")) -> Labeller:
+    """RLAIF from an expert: score a segment by Σ_t [Q(s_t, a_t) - Q(s_t, π(s_t))], the expert critic's
+    advantage of the segment's actions (a segment whose actions the expert rates highly wins)."""
+    def score(seg):
+        q = q_fn(seg.obs, seg.action)
+        v = q_fn(seg.obs, policy_fn(seg.obs))
+        return jnp.sum(q - v, axis=-1)
+    return returns_labeller(score, beta)

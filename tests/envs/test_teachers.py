@@ -1,0 +1,98 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import teachers as T
+
+N, H = 20_000, 10
+
+
+def _rewards(key, scale=1.0):
+    ka, kb = jax.random.split(key)
+    return scale * jax.random.normal(ka, (N, H)), scale * jax.random.normal(kb, (N, H))
+
+
+def test_oracle_prefers_the_higher_return():
+    ra, rb = _rewards(jax.random.PRNGKey(0))
+    label, answered = T.teacher_label(jax.random.PRNGKey(1), T.make_teacher("oracle"), ra, rb)
+    np.testing.assert_array_equal(label, (ra.sum(-1) > rb.sum(-1)).astype(np.float32))
+    assert bool(answered.all())
+
+
+def test_mistake_rate_is_within_tolerance_of_eps():
+    ra, rb = _rewards(jax.random.PRNGKey(0))
+    oracle, _ = T.teacher_label(jax.random.PRNGKey(1), T.make_teacher("oracle"), ra, rb)
+    for eps in (0.1, 0.3):
+        label, _ = T.teacher_label(jax.random.PRNGKey(2), T.make_teacher("mistake", eps=eps), ra, rb)
+        rate = float((label != oracle).mean())
+        assert abs(rate - eps) < 4 * np.sqrt(eps * (1 - eps) / N), (eps, rate)
+
+
+def test_boltzmann_teacher_matches_sigmoid_of_return_gap():
+    ra, rb = _rewards(jax.random.PRNGKey(3), scale=0.3)
+    beta = 0.7
+    label, _ = T.teacher_label(jax.random.PRNGKey(4), T.make_teacher("stochastic", beta=beta), ra, rb)
+    diff = np.asarray(ra.sum(-1) - rb.sum(-1))
+    p = 1 / (1 + np.exp(-beta * diff))
+    for lo, hi in ((-1.0, -0.3), (-0.3, 0.3), (0.3, 1.0)):  # calibration within bins of the gap
+        sel = (diff > lo) & (diff < hi)
+        assert abs(float(np.asarray(label)[sel].mean()) - p[sel].mean()) < 0.03
+
+
+def test_skip_and_equal_thresholds_behave_as_documented():
+    ra, rb = _rewards(jax.random.PRNGKey(5))
+    ret_a, ret_b = np.asarray(ra.sum(-1)), np.asarray(rb.sum(-1))
+    _, answered = T.teacher_label(jax.random.PRNGKey(6), T.make_teacher("skip", skip_threshold=1.0), ra, rb)
+    np.testing.assert_array_equal(answered, np.maximum(ret_a, ret_b) >= 1.0)
+    label, answered = T.teacher_label(jax.random.PRNGKey(6), T.make_teacher("equal", equal_threshold=0.5), ra, rb)
+    tie = np.abs(ret_a - ret_b) < 0.5
+    np.testing.assert_array_equal(np.asarray(label) == 0.5, tie)
+    np.testing.assert_array_equal(np.asarray(label)[~tie], (ret_a > ret_b)[~tie].astype(np.float32))
+    assert bool(answered.all())
+    scaled = T.scaled_thresholds(T.make_teacher("equal"), "equal", typical_return=-20.0, equal_fraction=0.1)
+    assert float(scaled.equal_threshold) == pytest.approx(2.0)
+
+
+def test_myopic_teacher_weighs_late_steps_more():
+    # a is good early, b is good late: equal plain returns, the myopic teacher prefers b
+    ra = jnp.zeros((4, H)).at[:, 0].set(1.0)
+    rb = jnp.zeros((4, H)).at[:, -1].set(1.0)
+    np.testing.assert_allclose(T.discounted_returns(ra, 0.9), 0.9 ** (H - 1), rtol=1e-5)
+    label, _ = T.teacher_label(jax.random.PRNGKey(0), T.make_teacher("myopic", gamma=0.9), ra, rb)
+    assert (np.asarray(label) == 0.0).all()
+
+
+def test_teacher_params_vmap_for_ablations():
+    ra, rb = _rewards(jax.random.PRNGKey(7))
+    params = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]),
+                          T.make_teacher("oracle"), T.make_teacher("mistake", eps=0.25))
+    labels, _ = jax.vmap(T.teacher_label, (None, 0, None, None))(jax.random.PRNGKey(8), params, ra, rb)
+    assert abs(float((labels[0] != labels[1]).mean()) - 0.25) < 0.02
+
+
+def test_rankings_oracle_sorts_and_boltzmann_is_noisy():
+    rewards = jax.random.normal(jax.random.PRNGKey(9), (2000, 4, H))
+    ret = np.asarray(rewards.sum(-1))
+    order = np.asarray(T.teacher_rank(jax.random.PRNGKey(0), T.make_teacher("oracle"), rewards))
+    np.testing.assert_array_equal(order, np.argsort(-ret, axis=-1))
+    noisy = np.asarray(T.teacher_rank(jax.random.PRNGKey(0), T.make_teacher("stochastic", beta=0.5), rewards))
+    assert (np.sort(noisy, -1) == np.arange(4)).all()
+    top_right = (noisy[:, 0] == order[:, 0]).mean()
+    assert 0.3 < top_right < 0.95  # better than chance (0.25), worse than the oracle
+
+
+def test_ai_labeller_reads_only_model_predictions_and_agreement_counts():
+    from agents.preference import make_reward_model, PreferenceConfig
+    from rl_core.types import Segment
+    rm = make_reward_model(PreferenceConfig(hidden_sizes=(8,)))
+    st = rm.init(jax.random.PRNGKey(0), 3, 2)
+    seg = Segment(obs=jnp.ones((5, H, 3)), action=jnp.zeros((5, H, 2)), next_obs=jnp.ones((5, H, 3)),
+                  reward=jnp.full((5, H), jnp.nan))  # a labeller that read the hidden reward would give NaN ties
+    other = seg.replace(obs=-seg.obs)
+    lab, answered = T.reward_model_labeller(rm, st).label(jax.random.PRNGKey(1), seg, other)
+    want = (rm.segment_returns(st, seg).mean(0) > rm.segment_returns(st, other).mean(0)).astype(jnp.float32)
+    np.testing.assert_array_equal(lab, want)
+    assert float(T.agreement(jnp.array([1.0, 0.0, 0.5]), jnp.array([1.0, 1.0, 0.5]))) == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="unknown teacher"):
+        T.make_teacher("psychic")
