@@ -7,7 +7,7 @@ with `label` the P(a ≻ b) target in {0, 0.5, 1} and `answered` False where the
 al. 2021) in this order:
 1. myopic: returns are Σ_t γ^(H-1-t) r_t, so late steps weigh more (γ = 1: not myopic);
 2. skip: no answer when both segments' (discounted) returns are below `skip_threshold`;
-3. equal: a tie (0.5) when |R_a - R_b| < `equal_threshold`;
+3. equal: a tie (0.5) when |R_a - R_b| < `equal_threshold` (every teacher ties exactly equal returns);
 4. Boltzmann-rational: P(a ≻ b) = σ(β (R_a - R_b)), sampled; β = inf is the oracle (a ≻ b iff R_a > R_b);
 5. mistake: a decided label is flipped with probability ε.
 The presets in `TEACHERS` are B-Pref's six. Thresholds are absolute returns; `scaled_thresholds`
@@ -86,7 +86,7 @@ def label_from_returns(key: jax.Array, params: TeacherParams, ret_a: jax.Array, 
     decided = jnp.where(rational, (diff > 0).astype(jnp.float32), sampled)
     flip = jax.random.uniform(k_flip, diff.shape) < params.eps
     decided = jnp.where(flip, 1.0 - decided, decided)
-    tie = jnp.abs(diff) < params.equal_threshold
+    tie = jnp.logical_or(jnp.abs(diff) < params.equal_threshold, diff == 0)  # exactly equal returns tie
     label = jnp.where(tie, 0.5, decided)
     return label, answered
 

@@ -234,6 +234,25 @@ def make_teacher(name: str, typical_segment_return: float = 1.0) -> teachers_lib
     return teachers_lib.scaled_thresholds(params, name, typical_segment_return)
 
 
+def train_ai_labeller(config: PrefLoopConfig, args) -> tuple[teachers_lib.Labeller, dict]:
+    """RLAIF's "stronger model": the same loop run first with the oracle and a budget of `--ai-labels`
+    (5x the ensemble, queries spread over the whole run); its reward model labels the real run."""
+    iterations = config.buffer_rows
+    rounds = -(-args.ai_labels // config.queries_per_round)
+    ai_config = config._replace(budget=args.ai_labels, ensemble_size=5,
+                                feedback_every=max(1, (iterations - config.warmup_steps) // rounds))
+    init, step, _, rm = make_preference_rl(ai_config, teachers_lib.TeacherParams())
+    carry = jax.jit(init)(jax.random.PRNGKey(args.seed + 1000))
+    res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=max(1, iterations // 10),
+                                                      progress=not args.no_progress))
+    last = res.history[-1]
+    summary = {"oracle_labels": int(last["labels_stored_total"]), "heldout_accuracy": last["heldout_accuracy"],
+               "reward_correlation": last["reward_correlation"], "true_return": last["true_return"]}
+    print(f"AI labeller trained on {summary['oracle_labels']} oracle labels: held-out accuracy "
+          f"{summary['heldout_accuracy']:.3f}", flush=True)
+    return teachers_lib.reward_model_labeller(rm, res.carry.rm), summary
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="hopper", choices=envs.available())
@@ -246,7 +265,9 @@ def main(argv=None) -> dict:
                                                                    "the first half of training")
     p.add_argument("--segment-length", type=int, default=50)
     p.add_argument("--selection", default="disagreement", choices=("uniform", "disagreement", "entropy"))
-    p.add_argument("--teacher", default="oracle", choices=[t for t in TEACHER_NAMES if t != "ai"])
+    p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
+                   help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
+    p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
     p.add_argument("--typical-segment-return", type=float, default=None,
                    help="scale of the skip/equal teachers' thresholds (default: segment_length)")
     p.add_argument("--updates-per-step", type=int, default=4)
@@ -268,8 +289,13 @@ def main(argv=None) -> dict:
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
                             reward_updates=args.reward_updates, teacher=args.teacher)
-    teacher = make_teacher(args.teacher, args.typical_segment_return or float(args.segment_length))
-    init, step, _, _ = make_preference_rl(config, teacher)
+    labeller, ai_summary = None, None
+    if args.teacher == "ai":
+        labeller, ai_summary = train_ai_labeller(config, args)
+        teacher = None
+    else:
+        teacher = make_teacher(args.teacher, args.typical_segment_return or float(args.segment_length))
+    init, step, _, _ = make_preference_rl(config, teacher, labeller)
     log_dir = args.log_dir or os.path.join("runs", f"pref-{args.env}-{args.teacher}-{args.selection}-{args.budget}")
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)
@@ -278,6 +304,7 @@ def main(argv=None) -> dict:
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
     summary = {"env": args.env, "teacher": args.teacher, "selection": args.selection, "budget": args.budget,
+               "ai_labeller": ai_summary,
                "env_steps": iterations * args.num_envs, "final": final, "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}
     os.makedirs(log_dir, exist_ok=True)

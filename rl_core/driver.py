@@ -45,6 +45,7 @@ class RunResult(NamedTuple):
     # counters), plus eval metrics
     trace_count: int  # times the step function was traced (1 = compiled once)
     start_iteration: int  # 0, or the iteration resumed from
+    run_history: list[dict] | None = None  # for vmapped steps (metrics [chunk, runs...]): per-run chunk values
 
 
 def _tree_all_finite(tree: Any) -> jax.Array:
@@ -86,6 +87,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         bar = tqdm(total=num_chunks * chunk, initial=start, unit="it", dynamic_ncols=True)
 
     history: list[dict] = []
+    run_history: list[dict] = []
     first_chunk = start // chunk
     try:
         for c_idx in range(first_chunk, num_chunks):
@@ -97,6 +99,10 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             row = {"iteration": it_end, **{k: float(np.asarray(v)[-1].mean() if k.endswith("_total") else np.mean(v))
                                            for k, v in metrics.items()}}
             row["iterations_per_s"] = chunk / (time.perf_counter() - t0)
+            per_run = {k: (np.asarray(v)[-1] if k.endswith("_total") else np.asarray(v).mean(0))
+                       for k, v in metrics.items() if np.ndim(v) > 1}
+            if per_run:
+                run_history.append({"iteration": it_end, **per_run})
             is_last = c_idx == num_chunks - 1
             if eval_fn is not None and config.eval_every_chunks and ((c_idx + 1) % config.eval_every_chunks == 0
                                                                      or is_last):
@@ -117,7 +123,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             logger.close()
         if ckpt:
             ckpt.close()
-    return RunResult(carry=carry, history=history, trace_count=traces[0], start_iteration=start)
+    return RunResult(carry=carry, history=history, trace_count=traces[0], start_iteration=start,
+                     run_history=run_history or None)
 
 
 def _check_finite(metrics: dict, first_iteration: int, chunk: int, params_ok) -> None:

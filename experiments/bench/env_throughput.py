@@ -8,6 +8,8 @@ Variants, each one `lax.scan` of `--steps` vector steps under one `jit`:
 - `raw`: the same with uniform random actions read from a pre-sampled array. Random actions make
   the contact solver work like it does under a policy (a zero-action hopper lies still on the
   floor and the solver converges at once), so this is the fair baseline for the ratio.
+- `brax_wrapped`: Brax's own training wrappers (`brax.envs.wrappers.training.wrap`: episode
+  limit, auto-reset from the first state, vmap) with the same actions: what Brax's trainers pay.
 - `ours_actions`: `envs.make(...)` (auto-reset, episode statistics, time limit) with the same
   pre-sampled actions: the wrapper's own cost.
 - `ours_policy`: our wrapper with a SAC-sized tanh-Gaussian actor (2x256) sampling every action
@@ -31,9 +33,10 @@ import jax
 import jax.numpy as jnp
 
 import envs
+import envs.registry
 from agents.sac import SACConfig, make_sac
 
-VARIANTS = ("raw_zero", "raw", "ours_actions", "ours_policy", "ours_policy_full")
+VARIANTS = ("raw_zero", "raw", "brax_wrapped", "ours_actions", "ours_policy", "ours_policy_full")
 
 
 def _brax_env(name: str, backend: str):
@@ -47,18 +50,33 @@ def build(variant: str, name: str, backend: str, n: int, steps: int):
     """(jitted fn, args) for one variant; the fn returns the per-step rewards [steps, n]."""
     key = jax.random.PRNGKey(0)
     if variant.startswith("raw"):
-        env = _brax_env(name, backend)
-        state = jax.jit(jax.vmap(env.reset))(jax.random.split(key, n))
+        if name in envs.registry.BRAX_ENVS:
+            env = _brax_env(name, backend)
+            reset, raw_step, action_size = env.reset, lambda s, a: (lambda s2: (s2, s2.reward))(env.step(s, a)), \
+                env.action_size
+        else:  # a task defined here: its own single-env functions, vmapped, without our wrapper
+            fns = envs.registry.make_fns(name, backend)
+            reset = lambda k: fns.reset(k)[0]  # noqa: E731
+            raw_step = lambda s, a: (lambda out: (out[0], out[2]))(fns.step(s, a))  # noqa: E731
+            action_size = fns.spec.action_size
+        state = jax.jit(jax.vmap(reset))(jax.random.split(key, n))
         if variant == "raw_zero":
-            actions = jnp.zeros((steps, n, env.action_size))
+            actions = jnp.zeros((steps, n, action_size))
         else:
-            actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, env.action_size), minval=-1.0, maxval=1.0)
+            actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, action_size), minval=-1.0, maxval=1.0)
 
         def roll(s, acts):
-            def body(s, a):
-                s = jax.vmap(env.step)(s, a)
-                return s, s.reward
-            return jax.lax.scan(body, s, acts)[1]
+            return jax.lax.scan(lambda s, a: jax.vmap(raw_step)(s, a), s, acts)[1]
+        return jax.jit(roll), (state, actions)
+
+    if variant == "brax_wrapped":
+        from brax.envs.wrappers import training as brax_training
+        env = brax_training.wrap(_brax_env(name, backend), episode_length=1000)
+        state = jax.jit(env.reset)(jax.random.split(key, n))
+        actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, env.action_size), minval=-1.0, maxval=1.0)
+
+        def roll(s, acts):
+            return jax.lax.scan(lambda s, a: (lambda s2: (s2, s2.reward))(env.step(s, a)), s, acts)[1]
         return jax.jit(roll), (state, actions)
 
     autoreset = "full" if variant == "ours_policy_full" else "cached"

@@ -1,26 +1,36 @@
 #!/usr/bin/env bash
-# One GPU session's worth of foundation + CQL-speed benchmarks; writes logs and JSON to $OUT.
-# Usage on the device: source ../shared/gpu/device_setup.sh && bash experiments/bench/gpu_foundation.sh [part]
+# GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
+# Usage on the device, after installing the wheels (README, "GPU"):
+#   bash experiments/bench/gpu_foundation.sh env-cql|sac|goal
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
 mkdir -p "$OUT"
 filter() { grep -v -i -E "warp|ncon|warn|it/s\]|it/s,"; }
-part=${1:-1}
+part=${1:-env-cql}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-if [[ $part == 1 ]]; then
-  timeout 200 python -m experiments.bench.env_throughput --envs hopper ant --num-envs 1 256 4096 \
-    --out "$OUT/env_throughput.json" 2>&1 | filter | tee "$OUT/env_throughput.log"
-  timeout 110 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 8 32 --precision default highest \
-    --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log"
-  timeout 260 python -m experiments.bench.sac_learning --envs hopper --steps 1000000 --out /tmp/sac 2>&1 | filter \
-    | tee "$OUT/sac_hopper.log"
-  cp /tmp/sac/hopper/metrics.csv "$OUT/sac_hopper_metrics.csv" 2>/dev/null
-  cp /tmp/sac/sac_learning.json "$OUT/sac_hopper.json" 2>/dev/null
-else
-  timeout 280 python -m experiments.bench.sac_learning --envs halfcheetah --steps 1000000 --out /tmp/sac 2>&1 \
-    | filter | tee "$OUT/sac_halfcheetah.log"
-  cp /tmp/sac/halfcheetah/metrics.csv "$OUT/sac_halfcheetah_metrics.csv" 2>/dev/null
-  cp /tmp/sac/sac_learning.json "$OUT/sac_halfcheetah.json" 2>/dev/null
-fi
+case $part in
+  env-cql)
+    for env in hopper ant; do
+      timeout 170 python -m experiments.bench.env_throughput --envs $env --num-envs 1 256 4096 \
+        --compile-threads 16 --out "$OUT/env_throughput_$env.json" 2>&1 | filter | tee "$OUT/env_throughput_$env.log"
+    done
+    timeout 230 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 32 --unroll 1 4 \
+      --precision default bf16-critic --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log" ;;
+  sac)  # hopper and halfcheetah side by side on the one GPU (each wall-clock is with the other running)
+    for env in hopper halfcheetah; do
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout 570 python -m experiments.bench.sac_learning --envs $env \
+        --steps 1000000 --out /tmp/sac_$env > "$OUT/sac_$env.raw.log" 2>&1 &
+    done
+    wait
+    for env in hopper halfcheetah; do
+      filter < "$OUT/sac_$env.raw.log" > "$OUT/sac_$env.log"; rm -f "$OUT/sac_$env.raw.log"; tail -3 "$OUT/sac_$env.log"
+      cp /tmp/sac_$env/$env/metrics.csv "$OUT/sac_${env}_metrics.csv" 2>/dev/null
+      cp /tmp/sac_$env/sac_learning.json "$OUT/sac_$env.json" 2>/dev/null
+    done ;;
+  goal)
+    timeout 570 python -m experiments.goal_compare --task reacher --seeds 3 --num-envs 256 --steps 1024000 \
+      --updates-per-step 16 --variants oracle adversarial naive no-balance no-regularisation raq \
+      --out "$OUT/goal_compare" 2>&1 | filter | tee "$OUT/goal_compare.log" ;;
+esac
 true

@@ -1,0 +1,172 @@
+"""The goal-example experiment: does an adversarial, balanced, regularised classifier avoid being fooled?
+
+    python -m experiments.goal_compare --task reacher --seeds 4 --steps 2000000 --num-envs 1024
+
+Runs, on one task and with the same environment-step budget, seeds vmapped in one program each:
+1. oracle: SAC on the environment's true reward;
+2. naive: the classifier trained once (success examples vs initial states), then frozen;
+3. adversarial: policy states join the negatives, retrained every K iterations;
+4. adversarial without 50/50 balancing;
+5. adversarial without regularisation (no weight decay, mixup, label smoothing, gradient penalty);
+6. adversarial + active queries (VICE-RAQ).
+Writes <out>/<task>-results.json (per-chunk mean and std over seeds of the true success rate and
+the classifier reward, plus wall-clock), a PNG plot of both curves, and a markdown table, and
+checks the issue's targets: adversarial >= 80% of the oracle's final success rate, and the naive
+run's classifier reward rising while its true success stays below the adversarial run's.
+Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
+several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from agents.goal_classifier import ClassifierHparams
+from agents.sac import SACHparams
+from experiments.goal_classifier import GoalConfig, make_goal_rl
+from rl_core import driver
+
+VARIANTS = {
+    "oracle": dict(mode="oracle"),
+    "naive": dict(mode="naive"),
+    "adversarial": dict(mode="adversarial"),
+    "no-balance": dict(mode="adversarial", balanced=False),
+    "no-regularisation": dict(mode="adversarial", regularise=False),
+    "raq": dict(mode="raq"),
+}
+NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
+
+
+def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0) -> dict:
+    spec = dict(VARIANTS[name])
+    regularise = spec.pop("regularise", True)
+    config = base._replace(**spec)
+    clf_hp = ClassifierHparams(**({} if regularise else NO_REG))
+    init, step, env, _ = make_goal_rl(config)
+    keys = jax.numpy.stack([jax.random.PRNGKey(seed0 + i) for i in range(seeds)])
+    t0 = time.perf_counter()
+    carry = jax.jit(jax.vmap(init, in_axes=(0, None, None)))(keys, SACHparams(), clf_hp)
+    res = driver.run(jax.vmap(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
+                                                                progress=False))
+    wall = time.perf_counter() - t0
+    curves = {k: {"mean": [float(np.mean(r[k])) for r in res.run_history],
+                  "std": [float(np.std(r[k])) for r in res.run_history]}
+              for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
+                        "positive_fraction")}
+    steps = [int(r["iteration"]) * config.num_envs for r in res.run_history]
+    chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in res.history])
+    elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
+    return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
+            "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(), "env_steps_per_s": steps[-1] * seeds / wall,
+            "queries_used": float(np.mean(res.run_history[-1]["queries_used_total"])),
+            "device": jax.devices()[0].device_kind, "traces": res.trace_count}
+
+
+def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
+    m, s = row["curves"][key]["mean"][-chunks:], row["curves"][key]["std"][-chunks:]
+    return float(np.mean(m)), float(np.mean(s))
+
+
+def check_targets(rows: dict, chunks: int) -> list[str]:
+    lines = []
+    if "oracle" in rows and "adversarial" in rows:
+        o, a = final(rows["oracle"], "true_success_rate", chunks)[0], final(rows["adversarial"], "true_success_rate",
+                                                                          chunks)[0]
+        verdict = "INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1 else "PASS" if a >= 0.8 * o else "FAIL"
+        lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f})")
+    if "naive" in rows and "adversarial" in rows:
+        cr = rows["naive"]["curves"]["classifier_reward"]["mean"]
+        rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
+        n = final(rows["naive"], "true_success_rate", chunks)[0]
+        a = final(rows["adversarial"], "true_success_rate", chunks)[0]
+        ok = rising and n < a
+        lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} -> "
+                     f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), true success "
+                     f"{n:.3f} vs adversarial {a:.3f}")
+    return lines
+
+
+def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name, r in rows.items():
+        x = np.asarray(r["env_steps"])
+        for ax, key in zip(axes, ("true_success_rate", "classifier_reward")):
+            if name == "oracle" and key == "classifier_reward":
+                continue  # the oracle's classifier is never trained: its reward means nothing
+            m, s = np.asarray(r["curves"][key]["mean"]), np.asarray(r["curves"][key]["std"])
+            ax.plot(x, m, label=name)
+            ax.fill_between(x, m - s, m + s, alpha=0.2)
+    axes[0].set_title(f"{task}: true success rate (task predicate)")
+    axes[1].set_title(f"{task}: mean classifier reward on policy states")
+    for ax in axes:
+        ax.set_xlabel("environment steps per seed")
+    axes[0].legend()
+    fig.tight_layout()
+    png = os.path.join(out, f"{task}-goal-compare.png")
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    lines = [f"| variant | true success | classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in rows.items():
+        s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
+        lines.append(f"| {name} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | {r['seeds']} | "
+                     f"{r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
+    lines += [""] + check_targets(rows, chunks)
+    md = "\n".join(lines)
+    with open(os.path.join(out, f"{task}-goal-compare.md"), "w") as f:
+        f.write(md + "\n")
+    return md
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="point_mass")
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=32_000, help="environment steps per seed")
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--updates-per-step", type=int, default=8)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--classifier-every", type=int, default=10)
+    p.add_argument("--classifier-steps", type=int, default=10)
+    p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
+    p.add_argument("--final-chunks", type=int, default=2)
+    p.add_argument("--out", default="runs/goal_compare")
+    args = p.parse_args(argv)
+    if args.seeds <= 0 or args.steps < args.num_envs:
+        p.error("--seeds must be positive and --steps at least --num-envs")
+    iterations = args.steps // args.num_envs
+    chunk = max(1, iterations // args.chunks)
+    iterations = chunk * (iterations // chunk)
+    base = GoalConfig(task=args.task, backend=args.backend, num_envs=args.num_envs, hidden_sizes=tuple(args.hidden),
+                      classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
+                      updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
+                      classifier_steps=args.classifier_steps)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"{args.task}-results.json")
+    rows = json.load(open(path)) if os.path.exists(path) else {}
+    for name in args.variants:
+        if name in rows:
+            continue
+        rows[name] = run_variant(name, base, args.seeds, iterations, chunk)
+        s = final(rows[name], "true_success_rate", args.final_chunks)
+        print(f"[{rows[name]['device']}] {args.task} {name}: success {s[0]:.3f} ± {s[1]:.3f}, "
+              f"{rows[name]['wall_s_incl_compile']:.0f}s", flush=True)
+        with open(path + ".tmp", "w") as f:
+            json.dump(rows, f)
+        os.replace(path + ".tmp", path)
+    print(write_report(rows, args.out, args.task, args.final_chunks))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Offline RL from preferences: learn a reward model from a fixed preference set, relabel, run CQL/IQL.
+
+    python -m experiments.offline_preferences --env hopper --dataset medium-replay --queries 2000 --algo iql
+
+1. The offline dataset is loaded (or generated, as `experiments.cql` does).
+2. Preferences: `--preferences FILE` (our "rl-preferences-v1" format, e.g. written by a human
+   labelling session), or synthesised here: `--queries` pairs of length-H segments drawn from the
+   dataset's episodes (never across an episode boundary), labelled by a B-Pref teacher from the
+   hidden rewards, and written to <log-dir>/preferences.h5 so they can be reused.
+3. A Bradley-Terry reward-model ensemble is trained on them (one compiled scan).
+4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
+5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
+   true-reward dataset, same seeds and settings; the report gives both normalised scores.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model
+from envs import teachers as teachers_lib
+from experiments import cql as cql_cmd
+from rl_core import datasets, preference_data
+from rl_core.types import PreferenceBatch, Segment
+
+
+def segment_starts(ds: datasets.OfflineDataset, length: int) -> np.ndarray:
+    """Indices i such that transitions i .. i+length-1 belong to one episode of the dataset."""
+    ends = np.logical_or(ds.terminals, ds.timeouts).astype(np.int64)
+    # episode id of each transition: episodes end at (and include) a terminal/timeout transition
+    episode = np.concatenate([[0], np.cumsum(ends)[:-1]])
+    n = ds.size
+    if n < length:
+        return np.zeros((0,), np.int64)
+    starts = np.arange(n - length + 1)
+    return starts[episode[starts] == episode[starts + length - 1]]
+
+
+def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length: int, teacher, key) -> PreferenceBatch:
+    starts = segment_starts(ds, length)
+    if starts.size == 0:
+        raise ValueError(f"the dataset has no episode of at least {length} steps; lower --segment-length")
+    k_a, k_b, k_lab = jax.random.split(key, 3)
+    ia = np.asarray(jax.random.choice(k_a, starts, (num_queries,)))
+    ib = np.asarray(jax.random.choice(k_b, starts, (num_queries,)))
+    idx = np.arange(length)
+
+    def seg(i):
+        rows = i[:, None] + idx[None]
+        return Segment(obs=jnp.asarray(ds.observations[rows]), action=jnp.asarray(ds.actions[rows], jnp.float32),
+                       next_obs=jnp.asarray(ds.next_observations[rows]), reward=jnp.asarray(ds.rewards[rows]))
+    a, b = seg(ia), seg(ib)
+    label, answered = teachers_lib.teacher_label(k_lab, teacher, a.reward, b.reward)
+    return PreferenceBatch(a=a, b=b, label=label, weight=answered.astype(jnp.float32))
+
+
+def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
+                       hidden=(256, 256, 256)):
+    rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden)))
+    state = rm.init(key, obs_dim, action_dim, PreferenceHparams())
+    n = prefs.label.shape[0]
+    if n == 0:
+        raise ValueError("the preference set is empty (every query was skipped?)")
+
+    @jax.jit
+    def fit(state):
+        def one(s, k):
+            i = jax.random.randint(k, (batch,), 0, n)
+            return rm.update(s, jax.tree.map(lambda x: x[i], prefs))
+        return jax.lax.scan(one, state, jax.random.split(jax.random.fold_in(key, 1), updates))
+    state, metrics = fit(state)
+    return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
+
+
+def relabel(ds: datasets.OfflineDataset, rm, state, chunk: int = 65536) -> datasets.OfflineDataset:
+    obs, act, nobs = ds.observations, np.asarray(ds.actions, np.float32), ds.next_observations
+    # fit the standardisation on the dataset itself, then relabel every transition in chunks
+    sample = np.random.default_rng(0).integers(0, ds.size, min(ds.size, 65536))
+    state = rm.fit_normalizer(state, jnp.asarray(obs[sample]), jnp.asarray(act[sample]), jnp.asarray(nobs[sample]))
+    r_fn = jax.jit(lambda o, a, no: rm.reward(state, o, a, no))
+    rewards = np.concatenate([np.asarray(r_fn(obs[i:i + chunk], act[i:i + chunk], nobs[i:i + chunk]))
+                              for i in range(0, ds.size, chunk)]).astype(np.float32)
+    meta = {**ds.metadata, "rewards": "learned from preferences (experiments.offline_preferences)"}
+    return dataclasses.replace(ds, rewards=rewards, metadata=meta)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="hopper", choices=envs.available())
+    p.add_argument("--dataset", default="medium-replay")
+    p.add_argument("--dataset-path", default=None)
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--preferences", default=None, help="a preference file; default: synthesise --queries pairs")
+    p.add_argument("--queries", type=int, default=2000)
+    p.add_argument("--segment-length", type=int, default=25)
+    p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS))
+    p.add_argument("--reward-updates", type=int, default=3000)
+    p.add_argument("--reward-batch", type=int, default=128)
+    p.add_argument("--algo", default="iql", choices=("cql", "iql"))
+    p.add_argument("--steps", type=int, default=1_000_000)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--eval-every", type=int, default=100_000)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-dir", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    args, extra = p.parse_known_args(argv)
+    log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
+    os.makedirs(log_dir, exist_ok=True)
+    env1 = envs.make(args.env, 1, backend=args.backend)
+    common = ["--env", args.env, "--backend", args.backend, "--data-dir", args.data_dir, "--algo", args.algo,
+              "--steps", str(args.steps), "--seeds", str(args.seeds), "--eval-every", str(args.eval_every),
+              "--seed", str(args.seed), "--hidden", *map(str, args.hidden)] + (["--no-progress"] if args.no_progress
+                                                                             else []) + extra
+    ds_args = cql_cmd.parse(["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path
+                                                           else []) + common)
+    ds = cql_cmd.load_or_generate(ds_args, env1.spec)
+    key = jax.random.PRNGKey(args.seed)
+    if args.preferences:
+        prefs, meta = preference_data.load(args.preferences, env1.spec.observation_size, env1.spec.action_size)
+        if not isinstance(prefs, PreferenceBatch):
+            from agents.preference import rankings_to_pairs
+            prefs = rankings_to_pairs(prefs)
+        source = args.preferences
+    else:
+        teacher = teachers_lib.scaled_thresholds(teachers_lib.make_teacher(args.teacher), args.teacher,
+                                                 float(np.abs(ds.rewards).mean()) * args.segment_length)
+        prefs = synthesise_preferences(ds, args.queries, args.segment_length, teacher, key)
+        source = os.path.join(log_dir, "preferences.h5")
+        preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
+                                                   "segment_length": args.segment_length})
+        prefs, _ = preference_data.load(source)  # train on exactly what was written (answered pairs only)
+    rm, rm_state, rm_metrics = train_reward_model(prefs, env1.spec.observation_size, env1.spec.action_size,
+                                                  args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7))
+    relabelled = relabel(ds, rm, rm_state)
+    corr = float(np.corrcoef(relabelled.rewards, ds.rewards)[0, 1])
+    rel_path = os.path.join(log_dir, "relabelled.h5")
+    datasets.save(rel_path, relabelled)
+    print(f"reward model: {prefs.label.shape[0]} labelled pairs from {source}, train accuracy "
+          f"{rm_metrics['preference_accuracy']:.3f}; correlation with the true reward {corr:.3f}", flush=True)
+    learned = cql_cmd.main(["--dataset-path", rel_path, "--log-dir", os.path.join(log_dir, "learned-reward")] + common)
+    true = cql_cmd.main(["--dataset", args.dataset, "--log-dir", os.path.join(log_dir, "true-reward")]
+                        + (["--dataset-path", args.dataset_path] if args.dataset_path else []) + common)
+    score = lambda s: (s["final"].get("normalized_score_mean", float("nan")),  # noqa: E731
+                       s["final"].get("normalized_score_std", float("nan")))
+    summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": int(prefs.label.shape[0]),
+               "teacher": args.teacher if not args.preferences else "file", "reward_model": rm_metrics,
+               "reward_correlation": corr, "score_learned_reward": score(learned), "score_true_reward": score(true),
+               "device": jax.devices()[0].device_kind}
+    with open(os.path.join(log_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    (lm, ls), (tm, ts) = summary["score_learned_reward"], summary["score_true_reward"]
+    print(f"| {args.algo} | {args.env}-{args.dataset} | learned reward ({summary['pairs']} pairs) {lm:.1f} ± {ls:.1f} | "
+          f"true reward {tm:.1f} ± {ts:.1f} |")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs.collection import collect_dataset, uniform_policy
+from experiments import offline_preferences as op
+from rl_core import datasets, preference_data
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    env = envs.make("point_mass", 4, max_episode_steps=50)  # a dense, informative reward: -distance to goal
+    ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
+                         {"env": "point_mass", "ref_min_score": -20.0, "ref_max_score": 0.0})
+    path = str(tmp_path_factory.mktemp("data") / "ip.h5")
+    datasets.save(path, ds)
+    return path, ds
+
+
+def test_segment_starts_stay_inside_episodes(dataset):
+    _, ds = dataset
+    starts = op.segment_starts(ds, 4)
+    ends = np.logical_or(ds.terminals, ds.timeouts)
+    assert starts.size > 0
+    for s in starts[:200]:
+        assert not ends[s:s + 3].any()  # an episode may end at the segment's last step, never inside it
+
+
+def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_path):
+    path, ds = dataset
+    log = str(tmp_path / "run")
+    summary = op.main(["--env", "point_mass", "--dataset-path", path,
+                       "--queries", "200", "--segment-length", "4", "--reward-updates", "200", "--reward-batch", "32",
+                       "--algo", "iql", "--steps", "40", "--seeds", "2", "--eval-every", "20", "--hidden", "16", "16",
+                       "--eval-episodes", "2", "--episode-length", "50", "--batch-size", "32", "--no-progress",
+                       "--log-dir", log])
+    assert summary["pairs"] == 200  # the oracle answers every query
+    assert np.isfinite(summary["score_learned_reward"][0]) and np.isfinite(summary["score_true_reward"][0])
+    assert summary["reward_correlation"] > 0.3  # a reward model from 200 oracle pairs tracks the true reward
+    prefs, meta = preference_data.load(os.path.join(log, "preferences.h5"))
+    assert meta["teacher"] == "oracle" and prefs.a.obs.shape[1] == 4
+    relabelled = datasets.load(os.path.join(log, "relabelled.h5"))
+    assert relabelled.size == ds.size and not np.allclose(relabelled.rewards, ds.rewards)
+    assert json.load(open(os.path.join(log, "summary.json")))["algo"] == "iql"
