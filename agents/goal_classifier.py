@@ -13,9 +13,8 @@ smoothing (ε), a gradient penalty λ E‖∇ₓ logit‖² on the mixed batch, 
 since it changes the network). `balanced=False` draws the batch from the concatenated pools
 instead, the ablation the goal-classifier experiment reports.
 
-Left for the rest of issue #4: the adversarial / VICE-RAQ training modes inside the compiled SAC
-loop (agents/goal_classifier.py provides the update those modes call), the experiment and the
-benchmarks.
+The training modes (naive, adversarial, VICE-RAQ) live in the compiled SAC loop of
+`experiments/goal_classifier.py`, which calls this module's `update` and `reward`.
 """
 from __future__ import annotations
 

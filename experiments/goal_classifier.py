@@ -13,8 +13,8 @@ Modes: "oracle" (SAC on the environment's own reward), "naive" (classifier pre-t
 examples against initial states, then frozen), "adversarial", "raq" (adversarial + active
 queries, VICE-RAQ). Every mode starts from the same pre-trained classifier.
 
-Not finished here (issue #4 stays open): the comparison experiment over all modes and ablations
-with its plot and table, the reacher/pusher runs, and the GPU speed benchmark.
+The comparison over all modes and ablations (plot, table, target checks) is
+`experiments/goal_compare.py`; the loop's speed benchmark is `experiments/bench/goal_speed.py`.
 """
 from __future__ import annotations
 

@@ -1,0 +1,3 @@
+from experiments.rlhf.pipeline import main
+
+main()
