@@ -143,7 +143,10 @@ def make_goal_rl(config: GoalConfig):
                 slot = jnp.where(good, num_pos + jnp.cumsum(good) - 1, capacity)  # out of range = dropped
                 positives = positives.at[slot].set(cand, mode="drop")
                 return positives, num_pos + good.sum(), used + allowed.sum()
-            do_q = jnp.logical_and(c.iteration % config.query_every == 0, used < config.query_budget)
+            # iteration-only schedule (shared by vmapped runs): each round spends min(per_round, budget left)
+            per_round = min(config.queries_per_round, config.num_envs)
+            do_q = jnp.logical_and(c.iteration % config.query_every == 0,
+                                   c.iteration // config.query_every < -(-config.query_budget // per_round))
             positives, num_pos, used = jax.lax.cond(do_q, query, lambda a: a, (positives, num_pos, used))
 
         def learn(sac_state):

@@ -29,7 +29,7 @@ import numpy as np
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.goal_classifier import GoalConfig, make_goal_rl
-from rl_core import driver
+from rl_core import driver, sweep
 
 VARIANTS = {
     "oracle": dict(mode="oracle"),
@@ -50,8 +50,8 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     init, step, env, _ = make_goal_rl(config)
     keys = jax.numpy.stack([jax.random.PRNGKey(seed0 + i) for i in range(seeds)])
     t0 = time.perf_counter()
-    carry = jax.jit(jax.vmap(init, in_axes=(0, None, None)))(keys, SACHparams(), clf_hp)
-    res = driver.run(jax.vmap(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
+    carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, None)))(keys, SACHparams(), clf_hp))
+    res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                                 progress=False))
     wall = time.perf_counter() - t0
     curves = {k: {"mean": [float(np.mean(r[k])) for r in res.run_history],

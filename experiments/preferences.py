@@ -69,6 +69,7 @@ class PrefLoopConfig(NamedTuple):
     reward_inputs: str = "sa"
     heldout_pairs: int = 256
     teacher: str = "oracle"
+    true_reward: bool = False  # baseline: SAC on the environment's reward, no queries (same loop, same budget)
 
 
 @struct.dataclass
@@ -112,6 +113,7 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
                                             inputs=config.reward_inputs))
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     h, q = config.segment_length, config.queries_per_round
+    rounds = -(-config.budget // q)
 
     def empty_store():
         def seg():
@@ -195,9 +197,13 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         env_state, tr, info = env.step(c.env, action)
         buf = buffer.add(c.buffer, tr, info.episode_step)
 
-        due = jnp.logical_and(jnp.logical_and(c.iteration >= config.warmup_steps,
-                                              (c.iteration - config.warmup_steps) % config.feedback_every == 0),
-                              c.queries_used < config.budget)
+        # The schedule depends on the iteration only (the same in every vmapped run, see
+        # rl_core.sweep.vmap_runs): round r asks min(q, budget - r q) queries, so rounds >= `rounds` ask none.
+        since = c.iteration - config.warmup_steps
+        due = jnp.logical_and(jnp.logical_and(since >= 0, since % config.feedback_every == 0),
+                              since // config.feedback_every < rounds)
+        if config.true_reward:
+            due = jnp.zeros((), bool)
         rm_state, store, stored, used, fb = jax.lax.cond(
             due, lambda: feedback_round(c, buf, k_fb),
             lambda: (c.rm, c.store, c.stored, c.queries_used, c.feedback))
@@ -205,11 +211,12 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         def learn(sac_state):
             def one(s, k):
                 batch = buffer.sample(buf, k, config.sac_batch_size)
-                batch = batch.replace(reward=rm.reward(rm_state, batch.obs, batch.action, batch.next_obs))
+                if not config.true_reward:
+                    batch = batch.replace(reward=rm.reward(rm_state, batch.obs, batch.action, batch.next_obs))
                 return sac.update(s, batch)
             s, m = jax.lax.scan(one, sac_state, jax.random.split(k_upd, config.updates_per_step))
             return s, m["critic_loss"].mean()
-        ready = jnp.logical_and(c.iteration >= config.warmup_steps, stored > 0)
+        ready = c.iteration >= config.warmup_steps + (0 if config.true_reward else 1)  # after the first feedback
         sac_state, critic_loss = jax.lax.cond(ready, learn, lambda s: (s, jnp.float32(0.0)), c.sac)
 
         r_hat = rm.reward(rm_state, tr.obs, tr.action, tr.next_obs)

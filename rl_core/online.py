@@ -74,7 +74,9 @@ def make_online_step(env: VecEnv, agent: Agent, config: OnlineConfig):
             agent_state, metrics = jax.lax.scan(one_update, agent_state, keys)
             return agent_state, jax.tree.map(jnp.mean, metrics)
 
-        ready = jnp.logical_and(carry.env_steps >= config.warmup_steps, buffer.can_sample(buf, config.batch_size))
+        # depends on the step counter only, so vmapped runs keep a real cond (rl_core.sweep.vmap_runs)
+        ready = jnp.logical_and(carry.env_steps >= config.warmup_steps,
+                                (carry.env_steps + 1) * env.num_envs >= config.batch_size)
         _, metric_shape = jax.eval_shape(learn, carry.agent)
         zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shape)
         agent_state, metrics = jax.lax.cond(ready, learn, lambda a: (a, zeros), carry.agent)

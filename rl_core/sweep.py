@@ -66,3 +66,34 @@ def gather(outputs: Any, configs: Sequence[dict], seeds: int) -> list[dict]:
             row[f"{name}_std"] = float(per_run.std())
         rows.append(row)
     return rows
+
+
+def vmap_runs(step: Callable, shared: Sequence[str] = ("iteration",)) -> Callable:
+    """`jax.vmap` a loop's `step(carry) -> (carry, metrics)` over runs (seeds, configurations), keeping
+    the carry fields named in `shared` unbatched.
+
+    Under a plain `jax.vmap`, a `lax.cond` whose predicate is batched becomes a `select` that runs
+    both branches every step, so a "retrain the reward model every K iterations" branch would run
+    every iteration. Loops here make such predicates depend only on a schedule counter (for example
+    `iteration`), which is the same in every run; passing it through unbatched keeps the conds real.
+    Use `share(carry, shared)` on the vmapped initial carry first.
+    """
+    def axes(c):
+        return c.replace(**{f: None for f in shared})
+
+    def batched(c):
+        in_axes = jax.tree.map(lambda _: 0, axes(c))
+        in_axes = in_axes.replace(**{f: None for f in shared})
+        return jax.vmap(step, in_axes=(in_axes,), out_axes=(in_axes, 0))(c)
+    return batched
+
+
+def share(carry: Any, shared: Sequence[str] = ("iteration",)) -> Any:
+    """Drop the run axis of the `shared` fields of a vmapped carry (they must agree across runs)."""
+    out = {}
+    for f in shared:
+        v = np.asarray(getattr(carry, f))
+        if not (v == v.reshape(v.shape[0], -1)[0].reshape(v.shape[1:])).all():
+            raise ValueError(f"carry field {f!r} differs across runs, so it cannot be shared")
+        out[f] = getattr(carry, f)[0]
+    return carry.replace(**out)

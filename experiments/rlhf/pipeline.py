@@ -40,7 +40,7 @@ from rl_core.losses import ranking_to_pairs
 SIZES = {
     # model, and stage lengths: (pretrain, sft, reward, ppo) updates, prompts for preferences
     "tiny": dict(layers=1, width=32, heads=2, pretrain=60, sft=40, reward=40, ppo=4, prompts=64, batch=32),
-    "small": dict(layers=2, width=128, heads=4, pretrain=1500, sft=400, reward=500, ppo=120, prompts=1024, batch=64),
+    "small": dict(layers=2, width=128, heads=4, pretrain=1500, sft=400, reward=1000, ppo=150, prompts=1024, batch=64),
     "medium": dict(layers=4, width=256, heads=8, pretrain=4000, sft=1000, reward=1500, ppo=300, prompts=4096,
                    batch=128),
     "large": dict(layers=6, width=512, heads=8, pretrain=10000, sft=2000, reward=3000, ppo=600, prompts=16384,
@@ -170,7 +170,7 @@ class Pipeline:
     def reward_model(self, init, pairs, name="reward", steps=None, model=None):
         model = model or self.model
         steps = steps or self.size["reward"]
-        tx = rlhf.make_lm_optimizer(1e-4, warmup=max(1, steps // 20), total=steps)
+        tx = rlhf.make_lm_optimizer(3e-4, warmup=max(1, steps // 20), total=steps)
         n = pairs["winners"].shape[0]
         carry = (rlhf.LMState(init, tx.init(init), jnp.zeros((), jnp.int32)), jax.random.PRNGKey(7))
 
@@ -189,7 +189,7 @@ class Pipeline:
         return float((f(params, heldout[0]) > f(params, heldout[1])).mean())
 
     # ------------------------------------------------------------ stages 5-7: PPO
-    def ppo(self, name, sft_params, rm_params, kl_coef, adaptive):
+    def ppo(self, name, sft_params, rm_params, kl_coef, adaptive, iterations=None):
         rm_fn = jax.jit(lambda s: rlhf.reward_scores(self.model, rm_params, s))
         ref = rm_fn(self.sample(sft_params, jax.random.PRNGKey(5), self.prefixes(jax.random.PRNGKey(6), 512)))
         mu, sd = ref.mean(), ref.std() + 1e-6  # standardise the RM score on SFT samples
@@ -204,7 +204,7 @@ class Pipeline:
         def step(c):
             c, m, seqs = iteration(c)
             return c, {**m, "true_score": self.true_scores(seqs).mean()}
-        res = self.run_stage(name, step, carry, self.size["ppo"], lambda c: c.params)
+        res = self.run_stage(name, step, carry, iterations or self.size["ppo"], lambda c: c.params)
         return res.carry.params, _read_csv(os.path.join(self.stage_dir(name), "metrics.csv"))
 
     def evaluate(self, params, n=512):
@@ -286,13 +286,15 @@ def checks(results, curves):
         k = max(1, len(rows) // 5)
         peak = max(range(len(rows)), key=lambda i: rows[i]["true_score"])
         rm_rises = np.mean([r["rm_score"] for r in rows[-k:]]) > np.mean([r["rm_score"] for r in rows[:k]])
-        true_falls = rows[-1]["true_score"] < rows[peak]["true_score"] - 0.02 or \
-            m["rlhf_kl0"]["true_score"] < m.get("rlhf", {}).get("true_score", -1)
-        out.append(f"- {'PASS' if rm_rises and true_falls else 'FAIL'} KL-0 over-optimisation: RM score "
-                   f"{rows[0]['rm_score']:.2f} -> {rows[-1]['rm_score']:.2f} "
+        tail = np.mean([r["true_score"] for r in rows[-k:]])
+        true_falls = tail < rows[peak]["true_score"] - 0.01
+        below_kl = m["rlhf_kl0"]["true_score"] < m.get("rlhf", {}).get("true_score", -1)
+        verdict = "PASS" if rm_rises and true_falls else "PARTIAL" if rm_rises and below_kl else "FAIL"
+        out.append(f"- {verdict} KL-0 over-optimisation: RM score {rows[0]['rm_score']:.2f} -> {rows[-1]['rm_score']:.2f} "
                    f"({'rises' if rm_rises else 'does not rise'}); true score peaks at {rows[peak]['true_score']:.3f} "
-                   f"(iteration {int(rows[peak]['step'])}) and ends at {rows[-1]['true_score']:.3f}; final samples "
-                   f"{m['rlhf_kl0']['true_score']:.3f} vs {m.get('rlhf', {}).get('true_score', float('nan')):.3f} with KL")
+                   f"(iteration {int(rows[peak]['step'])}) and averages {tail:.3f} over the last {k} logged chunks "
+                   f"({'falls' if true_falls else 'does not fall'}); final samples {m['rlhf_kl0']['true_score']:.3f} "
+                   f"vs {m.get('rlhf', {}).get('true_score', float('nan')):.3f} with the KL penalty")
     return out
 
 
@@ -332,7 +334,8 @@ def main(argv=None) -> dict:
         pol, curves["rlhf"] = pl.ppo("ppo", sft, rm, args.kl_coef, args.adaptive_kl)
         results["models"]["rlhf"] = pl.evaluate(pol)
     if "kl0" in args.stages:
-        pol0, curves["rlhf_kl0"] = pl.ppo("ppo-kl0", sft, rm, 0.0, False)
+        # three times the iterations: over-optimisation needs optimisation pressure to show
+        pol0, curves["rlhf_kl0"] = pl.ppo("ppo-kl0", sft, rm, 0.0, False, iterations=3 * pl.size["ppo"])
         results["models"]["rlhf_kl0"] = pl.evaluate(pol0)
     if "rlaif" in args.stages:
         # the AI labeller: a larger reward model trained on more human-labelled pairs
@@ -341,7 +344,7 @@ def main(argv=None) -> dict:
         many = pl.preferences(sft, "ai-labeller-data", n_prompts=args.ai_label_factor * pl.size["prompts"],
                               seed_offset=3)
         big_init = init_params(big, jax.random.PRNGKey(args.seed + 21))
-        big_params, _ = pl.reward_model(big_init, many, "ai-labeller", steps=2 * pl.size["reward"], model=big)
+        big_params, _ = pl.reward_model(big_init, many, "ai-labeller", model=big)
         results["ai_labeller_heldout_accuracy"] = pl.rm_accuracy(big_params, held, big)
         labeller = jax.jit(lambda s: rlhf.reward_scores(big, big_params, s))
         ai_pairs = pl.preferences(sft, "ai-preferences", labeller=labeller)  # same prompts and samples as stage 3

@@ -40,3 +40,29 @@ def test_vmapped_online_training_sweep_equals_separate_runs():
         ref = single(keys[i], jax.tree.map(lambda x: x[i], hp))
         np.testing.assert_allclose(out["q"][i], ref["q"], rtol=1e-4, atol=1e-5)
     assert len(rows) == 2 and "q_mean" in rows[0]
+
+
+def test_vmap_runs_keeps_schedule_conds_and_matches_separate_runs():
+    from flax import struct
+    from rl_core.sweep import share, vmap_runs
+
+    @struct.dataclass
+    class C:
+        x: jax.Array
+        iteration: jax.Array
+
+    def step(c):  # an expensive branch every third iteration
+        y = jax.lax.cond(c.iteration % 3 == 0, lambda x: x * 2.0 + 1.0, lambda x: x, c.x)
+        return C(y, c.iteration + 1), {"y": y}
+
+    init = jax.vmap(lambda k: C(k.astype(jnp.float32), jnp.int32(0)))(jnp.arange(3.0))
+    run = jax.jit(lambda c: jax.lax.scan(lambda c, _: vmap_runs(step)(c), c, None, length=7))
+    c, m = run(share(init))
+    for i in range(3):
+        ci, mi = jax.lax.scan(lambda c, _: step(c), C(jnp.float32(i), jnp.int32(0)), None, length=7)
+        np.testing.assert_allclose(m["y"][:, i], mi["y"])
+    assert int(c.iteration) == 7 and c.iteration.shape == ()
+    hlo = jax.jit(vmap_runs(step)).lower(share(init)).as_text()
+    assert "case" in hlo  # a real conditional, not a select over both branches
+    with pytest.raises(ValueError, match="differs across runs"):
+        share(init.replace(iteration=jnp.arange(3)))

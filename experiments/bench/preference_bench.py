@@ -1,0 +1,107 @@
+"""Preference-learning benchmarks (GPU): return vs query budget, teacher ablation, query selection.
+
+    python -m experiments.bench.preference_bench --envs hopper halfcheetah walker2d --steps 1000000 --seeds 3
+
+Every entry is one run of the compiled loop of `experiments/preferences.py` with its seeds vmapped:
+- "true-reward": SAC on the environment's reward in the same loop and step budget (the baseline);
+- budgets: oracle teacher, disagreement selection, `--budgets` queries (default 100, 500, 1000);
+- teachers at the largest budget: stochastic, myopic, mistake, skip, equal (B-Pref presets);
+- selection at the largest budget: uniform and entropy (disagreement is the budget run).
+Finished entries are appended to `--results` as they complete and skipped on a rerun. The table
+gives the final true return (mean ± std over seeds), its ratio to the true-reward baseline, the
+reward model's held-out accuracy, queries used and wall-clock; the target line checks ≥ 70% of
+the baseline with 1000 oracle queries on at least two environments. Each entry records the wall
+clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 queries < 10 min).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher
+from rl_core import driver, sweep
+
+
+def run_entry(env: str, kind: str, value, args) -> dict:
+    iterations = args.steps // args.num_envs
+    warmup = max(1, 5000 // args.num_envs)
+    budget = value if kind == "budget" else max(args.budgets)
+    rounds = -(-budget // args.queries_per_round)
+    cfg = PrefLoopConfig(env=env, backend=args.backend, num_envs=args.num_envs, buffer_rows=iterations,
+                         warmup_steps=warmup, updates_per_step=args.updates_per_step,
+                         segment_length=args.segment_length, queries_per_round=min(args.queries_per_round, budget),
+                         budget=budget, feedback_every=max(1, (iterations // 2 - warmup) // rounds),
+                         selection=value if kind == "selection" else "disagreement",
+                         true_reward=kind == "true-reward")
+    teacher = make_teacher(value if kind == "teacher" else "oracle", float(args.segment_length))
+    init, step, _, _ = make_preference_rl(cfg, teacher)
+    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+    t0 = time.perf_counter()
+    carry = sweep.share(jax.jit(jax.vmap(init))(keys))
+    res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations,
+                                                                chunk_size=max(1, iterations // 10), progress=False))
+    wall = time.perf_counter() - t0
+    last = res.run_history[-1]
+    ret = np.asarray(last["true_return"])
+    return {"env": env, "kind": kind, "value": value, "seeds": args.seeds, "env_steps": iterations * args.num_envs,
+            "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
+            "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
+            "queries_used": float(np.mean(last["queries_used_total"])), "wall_s": wall,
+            "env_steps_per_s": iterations * args.num_envs * args.seeds / wall,
+            "device": jax.devices()[0].device_kind}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--envs", nargs="+", default=["hopper", "halfcheetah", "walker2d"])
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--steps", type=int, default=1_000_000)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=32)
+    p.add_argument("--updates-per-step", type=int, default=8)
+    p.add_argument("--segment-length", type=int, default=50)
+    p.add_argument("--queries-per-round", type=int, default=50)
+    p.add_argument("--budgets", type=int, nargs="+", default=[100, 500, 1000])
+    p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal"])
+    p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
+    p.add_argument("--results", default="runs/preference_bench/results.json")
+    args = p.parse_args(argv)
+    rows = json.load(open(args.results)) if os.path.exists(args.results) else []
+    done = {(r["env"], r["kind"], r["value"]) for r in rows}
+    plan = [(e, "true-reward", "sac") for e in args.envs] + [(e, "budget", b) for e in args.envs for b in args.budgets] \
+        + [(e, "teacher", t) for e in args.envs for t in args.teachers] \
+        + [(e, "selection", s) for e in args.envs for s in args.selections]
+    for env, kind, value in plan:
+        if (env, kind, value) in done:
+            continue
+        row = run_entry(env, kind, value, args)
+        rows.append(row)
+        print(f"[{row['device']}] {env} {kind}={value}: true return {row['true_return_mean']:.1f} ± "
+              f"{row['true_return_std']:.1f}, {row['wall_s']:.0f}s", flush=True)
+        os.makedirs(os.path.dirname(os.path.abspath(args.results)), exist_ok=True)
+        with open(args.results + ".tmp", "w") as f:
+            json.dump(rows, f, indent=2)
+        os.replace(args.results + ".tmp", args.results)
+    base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
+    lines = ["| env | run | true return | vs true reward | held-out acc. | queries | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"]) else float("nan")
+        lines.append(f"| {r['env']} | {r['kind']}={r['value']} | {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} "
+                     f"| {ratio:.2f} | {r['heldout_accuracy']:.3f} | {r['queries_used']:.0f} | {r['wall_s']:.0f} |")
+    top = max(args.budgets)
+    hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top and base.get(r["env"])
+            and r["true_return_mean"] >= 0.7 * base[r["env"]]]
+    lines += ["", f"{'PASS' if len(hits) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top} oracle queries "
+                  f"on {len(hits)} environment(s): {hits}"]
+    print("\n".join(lines))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
