@@ -113,7 +113,7 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     png = os.path.join(out, f"{task}-goal-compare.png")
     fig.savefig(png, dpi=120)
     plt.close(fig)
-    lines = [f"| variant | true success | classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
+    lines = ["| variant | true success | classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))

@@ -163,7 +163,7 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         new = asked.replace(label=lab, weight=jnp.ones(q))
         store = jax.tree.map(lambda s, x: s.at[slot].set(x, mode="drop"), c.store, new)
         stored = c.stored + keep.sum()
-        used = c.queries_used + room.sum()
+        used = c.queries_used + jnp.sum(room & (asked.weight > 0))  # pairs shown to the teacher (skips count)
 
         def one(state, k):
             k_i, k_u = jax.random.split(k)
@@ -275,6 +275,7 @@ def main(argv=None) -> dict:
     p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
                    help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
+    p.add_argument("--true-reward", action="store_true", help="baseline: SAC on the environment's reward, no queries")
     p.add_argument("--typical-segment-return", type=float, default=None,
                    help="scale of the skip/equal teachers' thresholds (default: segment_length)")
     p.add_argument("--updates-per-step", type=int, default=4)
@@ -295,15 +296,16 @@ def main(argv=None) -> dict:
                             warmup_steps=warmup, updates_per_step=args.updates_per_step, sac_hidden=tuple(args.hidden),
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
-                            reward_updates=args.reward_updates, teacher=args.teacher)
+                            reward_updates=args.reward_updates, teacher=args.teacher, true_reward=args.true_reward)
     labeller, ai_summary = None, None
-    if args.teacher == "ai":
+    if args.teacher == "ai" and not args.true_reward:
         labeller, ai_summary = train_ai_labeller(config, args)
         teacher = None
     else:
         teacher = make_teacher(args.teacher, args.typical_segment_return or float(args.segment_length))
     init, step, _, _ = make_preference_rl(config, teacher, labeller)
-    log_dir = args.log_dir or os.path.join("runs", f"pref-{args.env}-{args.teacher}-{args.selection}-{args.budget}")
+    log_dir = args.log_dir or os.path.join("runs", f"pref-{args.env}-" + ("true-reward" if args.true_reward else
+                                                                      f"{args.teacher}-{args.selection}-{args.budget}"))
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,

@@ -10,8 +10,6 @@ their ratio. Both are timed after compilation (best of 3 chunks). Prints the dev
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
@@ -20,6 +18,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.bench.env_throughput import build, time_compiled
 from experiments.goal_classifier import GoalConfig, make_goal_rl
+from rl_core.logging import write_json
 
 
 def loop_sps(task: str, backend: str, n: int, iterations: int, updates: int) -> float:
@@ -60,9 +59,7 @@ def main(argv=None):
         print(f"[{device}] {args.task} N={n}: whole loop {loop:,.0f} env steps/s, raw env {raw:,.0f} steps/s, "
               f"ratio {loop / raw:.3f}", flush=True)
         if args.out:
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=2)
+            write_json(args.out, rows)
     return rows
 
 

@@ -64,7 +64,8 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=32)
     p.add_argument("--updates-per-step", type=int, default=8)
-    p.add_argument("--segment-length", type=int, default=50)
+    p.add_argument("--segment-length", type=int, default=25,
+                   help="hopper/walker2d episodes under early policies are short: longer windows are often invalid")
     p.add_argument("--queries-per-round", type=int, default=50)
     p.add_argument("--budgets", type=int, nargs="+", default=[100, 500, 1000])
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal"])

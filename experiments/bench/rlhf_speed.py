@@ -10,8 +10,6 @@ the KV cache) and of `generate_uncached`, their ratio, and tokens/s of the full 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
@@ -20,6 +18,7 @@ import jax.numpy as jnp
 from agents import rlhf
 from agents.transformer import Transformer, TransformerConfig, generate, generate_uncached, init_params
 from envs import number_lists as task
+from rl_core.logging import write_json
 from experiments.rlhf.pipeline import SIZES
 
 
@@ -74,9 +73,7 @@ def main(argv=None):
           f"tok/s (scan + KV cache) vs {row['generate_naive_tokens_per_s']:,.0f} tok/s (Python loop, no cache): "
           f"x{row['scan_vs_naive']:.1f}; whole PPO iteration {row['ppo_iteration_tokens_per_s']:,.0f} tok/s", flush=True)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(row, f, indent=2)
+        write_json(args.out, row)
     return row
 
 

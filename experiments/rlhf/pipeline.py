@@ -12,7 +12,7 @@ skips finished stages and resumes an interrupted one from its last checkpoint):
    with the Bradley-Terry loss; held-out accuracy on pairs from unseen prompts, against the true score;
 5. ppo: PPO against the frozen reward model with a per-token KL penalty to the frozen SFT model
    (fixed β, or adaptive with `--adaptive-kl`);
-6. ppo-kl0: the same with β = 0, to show over-optimisation of the learned reward;
+6. ppo-kl0: the same with β = 0 and six times the iterations, to show over-optimisation of the learned reward;
 7. rlaif: an "AI labeller", a larger reward model trained on `--ai-label-factor` times more
    human-labelled pairs, ranks the same queries as stage 3; a reward model trained on its labels,
    then PPO as in stage 5. Its agreement with the hidden-score ordering is reported.
@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import time
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -100,7 +101,7 @@ class Pipeline:
     def lm_stage(self, name, init_params_, batch_fn, steps, lr, loss_from):
         tx = rlhf.make_lm_optimizer(lr, warmup=max(1, steps // 20), total=steps)
         carry = (rlhf.LMState(init_params_, tx.init(init_params_), jnp.zeros((), jnp.int32)),
-                 jax.random.PRNGKey(hash(name) % 2**31))
+                 jax.random.PRNGKey(zlib.crc32(name.encode()) + self.args.seed))
 
         def step(c):
             state, key = c
@@ -334,8 +335,8 @@ def main(argv=None) -> dict:
         pol, curves["rlhf"] = pl.ppo("ppo", sft, rm, args.kl_coef, args.adaptive_kl)
         results["models"]["rlhf"] = pl.evaluate(pol)
     if "kl0" in args.stages:
-        # three times the iterations: over-optimisation needs optimisation pressure to show
-        pol0, curves["rlhf_kl0"] = pl.ppo("ppo-kl0", sft, rm, 0.0, False, iterations=3 * pl.size["ppo"])
+        # six times the iterations: over-optimisation needs optimisation pressure to show
+        pol0, curves["rlhf_kl0"] = pl.ppo("ppo-kl0", sft, rm, 0.0, False, iterations=6 * pl.size["ppo"])
         results["models"]["rlhf_kl0"] = pl.evaluate(pol0)
     if "rlaif" in args.stages:
         # the AI labeller: a larger reward model trained on more human-labelled pairs
