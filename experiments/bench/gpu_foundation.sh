@@ -12,10 +12,10 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.t
 case $part in
   env-cql)
     for env in hopper ant; do
-      timeout 170 python -m experiments.bench.env_throughput --envs $env --num-envs 1 256 4096 \
+      timeout 150 python -m experiments.bench.env_throughput --envs $env --num-envs 1 256 4096 \
         --compile-threads 16 --out "$OUT/env_throughput_$env.json" 2>&1 | filter | tee "$OUT/env_throughput_$env.log"
     done
-    timeout 230 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 32 --unroll 1 4 \
+    timeout 200 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 32 --unroll 1 4 \
       --precision default bf16-critic --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log" ;;
   sac)  # hopper and halfcheetah side by side on the one GPU (each wall-clock is with the other running)
     for env in hopper halfcheetah; do
