@@ -11,9 +11,13 @@ part=${1:-env-cql}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 case $part in
   env-cql)
+    # one invocation per (env, N): MJX compiles on the GPU are slow (18 hopper programs took > 150 s),
+    # so each setting gets its own limit and a cut-off run keeps what the others measured
     for env in hopper ant; do
-      timeout 150 python -m experiments.bench.env_throughput --envs $env --num-envs 1 256 4096 \
-        --compile-threads 16 --out "$OUT/env_throughput_$env.json" 2>&1 | filter | tee "$OUT/env_throughput_$env.log"
+      for n in 256 4096 1; do
+        timeout 110 python -m experiments.bench.env_throughput --envs $env --num-envs $n --compile-threads 16 \
+          --out "$OUT/env_throughput_${env}_$n.json" 2>&1 | filter | tee -a "$OUT/env_throughput.log"
+      done
     done
     timeout 200 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 32 --unroll 1 4 \
       --precision default bf16-critic --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log" ;;
