@@ -25,6 +25,7 @@ from flax import struct
 
 from agents.transformer import Transformer, generate, token_logprobs
 from rl_core import hparams as hp_lib
+from rl_core import optim
 from rl_core.losses import bradley_terry_loss
 
 PAD, EOS = 0, 2
@@ -248,10 +249,8 @@ def make_ppo(model: Transformer, reward_fn: Callable, prompt_fn: Callable, prefi
 
 
 def _set_lr(opt, lr):
-    clip_state, inj = opt
-    hp = dict(inj.hyperparams)
-    hp["learning_rate"] = jnp.asarray(lr, hp["learning_rate"].dtype)
-    return (clip_state, inj._replace(hyperparams=hp))
+    clip_state, inj = opt  # the state of ppo_optimizer's chain
+    return (clip_state, optim.set_learning_rate(inj, lr))
 
 
 def ppo_optimizer(clip: float = 1.0):

@@ -22,6 +22,7 @@ seen by any learner) and `<out>/report.md` plus PNG plots are written.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -77,9 +78,8 @@ class Pipeline:
         prompts = task.sample_prompts(key, n)
         return jnp.concatenate([jnp.full((n, 1), task.BOS, jnp.int32), prompts], axis=1)
 
-    def sample(self, params, key, prefix, temperature=1.0, model=None):
-        model = model or self.model
-        return jax.jit(lambda p, k, x: generate(model, p, k, x, self.task.max_response, temperature))(params, key, prefix)
+    def sample(self, params, key, prefix, temperature=1.0):
+        return _sampler(self.model, self.task.max_response)(params, key, prefix, temperature)
 
     def true_scores(self, seqs):
         prompts, responses = task.split(seqs)
@@ -213,6 +213,12 @@ class Pipeline:
         s = self.true_scores(seqs)
         return {"true_score": float(s.mean()), "true_score_std_err": float(s.std() / np.sqrt(n)),
                 "examples": [task.decode(x) for x in np.asarray(seqs[:6])]}
+
+
+@functools.lru_cache(maxsize=4)
+def _sampler(model: Transformer, max_new: int):
+    """One jitted sampler per model, so every stage's sampling reuses the same compiled program."""
+    return jax.jit(lambda p, k, x, t: generate(model, p, k, x, max_new, t))
 
 
 def _read_csv(path):
