@@ -22,10 +22,13 @@ POINT_MASS_XML = """
   <option timestep="0.02"/>
   <worldbody>
     <geom name="floor" type="plane" size=".4 .4 .1" contype="0" conaffinity="0"/>
+    <light pos="0 0 1" dir="0 0 -1" diffuse=".8 .8 .8"/>
+    <!-- drawn at the episode's goal by envs.render; a site has no effect on the dynamics -->
+    <site name="goal" type="sphere" size=".03" pos="0 0 .02" rgba="0 .8 0 .6"/>
     <body name="mass" pos="0 0 .02">
       <joint name="x" type="slide" axis="1 0 0" limited="true" range="-.3 .3" damping="1"/>
       <joint name="y" type="slide" axis="0 1 0" limited="true" range="-.3 .3" damping="1"/>
-      <geom name="mass" type="sphere" size=".02" mass=".3" contype="0" conaffinity="0"/>
+      <geom name="mass" type="sphere" size=".02" mass=".3" contype="0" conaffinity="0" rgba=".9 .2 .2 1"/>
     </body>
   </worldbody>
   <actuator>

@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 import envs
@@ -43,7 +44,7 @@ from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
 from rl_core.types import PreferenceBatch, Segment
 
-TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai",)
+TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "human")
 
 
 class PrefLoopConfig(NamedTuple):
@@ -87,6 +88,8 @@ class PrefCarry:
     learned_return: jax.Array  # [num_envs] learned-reward return of the current episode
     last_learned_return: jax.Array  # [num_envs]
     feedback: dict  # metrics of the last feedback round
+    render: jax.Array | None = None  # [buffer_rows, num_envs, D] states to draw frames from (human teacher only)
+    rounds_done: jax.Array | None = None  # [] feedback rounds learned from via `ingest` (human teacher only)
 
 
 def _segments_of(seg_batch) -> Segment:
@@ -94,9 +97,30 @@ def _segments_of(seg_batch) -> Segment:
     return Segment(obs=d.obs, action=d.action, next_obs=d.next_obs, reward=d.reward)
 
 
+class PrefLoop(NamedTuple):
+    """The loop's pure functions. `propose` and `ingest` are the two halves of a feedback round, for
+    a teacher outside the compiled loop (a person): `propose(carry, round) -> (queries, render_a,
+    render_b)` selects the round's queries without changing the carry, and `ingest(carry, round,
+    queries) -> carry` stores the labelled ones (label/weight filled in) and retrains the reward model."""
+
+    init: object
+    step: object
+    env: object
+    reward_model: object
+    propose: object
+    ingest: object
+
+
 def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherParams | None = None,
                        labeller: teachers_lib.Labeller | None = None):
     """(init(key, sac_hp, rm_hp) -> carry, step(carry) -> (carry, metrics), env, reward_model)."""
+    return make_preference_loop(config, teacher, labeller)[:4]
+
+
+def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherParams | None = None,
+                         labeller: teachers_lib.Labeller | None = None) -> PrefLoop:
+    """All of the loop's functions; with `config.teacher == "human"` the step runs no feedback rounds
+    (the host calls `propose` and `ingest` between chunks) and stores render states for the clips."""
     for f in ("num_envs", "segment_length", "feedback_every", "queries_per_round", "budget", "reward_updates",
               "reward_batch", "pool_factor", "buffer_rows"):
         if getattr(config, f) <= 0:
@@ -114,6 +138,11 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     h, q = config.segment_length, config.queries_per_round
     rounds = -(-config.budget // q)
+    human = config.teacher == "human" and not config.true_reward
+    if human:
+        from envs import render as render_lib
+        render_states = render_lib.batched_render_states(config.env)
+        render_size = render_lib.render_state_size(config.env)
 
     def empty_store():
         def seg():
@@ -136,27 +165,36 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
                          env=env_state, buffer=buffer.init(example), store=empty_store(),
                          stored=jnp.zeros((), jnp.int32), queries_used=jnp.zeros((), jnp.int32), key=key,
                          iteration=jnp.zeros((), jnp.int32), last_return=zeros, learned_return=zeros,
-                         last_learned_return=zeros, feedback=feedback)
+                         last_learned_return=zeros, feedback=feedback,
+                         render=jnp.zeros((config.buffer_rows, config.num_envs, render_size)) if human else None,
+                         rounds_done=jnp.zeros((), jnp.int32) if human else None)
 
-    def sample_pairs(buf, key, n):
+    def sample_pairs(buf, key, n, with_rows=False):
         k_a, k_b = jax.random.split(key)
         sa = buffer.sample_episode_segments(buf, k_a, n, h)
         sb = buffer.sample_episode_segments(buf, k_b, n, h)
         valid = jnp.logical_and(sa.valid, sb.valid).astype(jnp.float32)
-        return PreferenceBatch(a=_segments_of(sa), b=_segments_of(sb), label=jnp.zeros(n), weight=valid)
+        pairs = PreferenceBatch(a=_segments_of(sa), b=_segments_of(sb), label=jnp.zeros(n), weight=valid)
+        if with_rows:
+            return pairs, (sa.start_row, sa.env_index), (sb.start_row, sb.env_index)
+        return pairs
 
     def label(key, pairs: PreferenceBatch):
         if labeller is not None:
             return labeller.label(key, pairs.a, pairs.b)
         return teachers_lib.teacher_label(key, teacher, pairs.a.reward, pairs.b.reward)
 
-    def feedback_round(c: PrefCarry, buf, key):
-        k_pool, k_sel, k_lab, k_upd, k_held, k_norm = jax.random.split(key, 6)
-        pool = sample_pairs(buf, k_pool, q * config.pool_factor)
+    def select(c: PrefCarry, buf, key, with_rows=False):
+        k_pool, k_sel = jax.random.split(key)
+        pool, rows_a, rows_b = sample_pairs(buf, k_pool, q * config.pool_factor, with_rows=True)
         idx = select_queries(rm, c.rm, k_sel, pool, q, config.selection)
-        asked = take(pool, idx)
-        lab, answered = label(k_lab, asked)
-        oracle_lab, _ = teachers_lib.teacher_label(k_lab, teachers_lib.TeacherParams(), asked.a.reward, asked.b.reward)
+        return take(pool, idx), take(rows_a, idx), take(rows_b, idx)
+
+    def learn_from(c: PrefCarry, buf, key, asked: PreferenceBatch, lab, answered):
+        """Store the answered queries of one round and retrain the reward model on the store."""
+        k_upd, k_held, k_norm = jax.random.split(key, 3)
+        oracle_lab, _ = teachers_lib.teacher_label(k_held, teachers_lib.TeacherParams(), asked.a.reward,
+                                                   asked.b.reward)
         room = jnp.arange(q) < (config.budget - c.queries_used)  # never exceed the budget
         keep = jnp.logical_and(jnp.logical_and(answered, asked.weight > 0), room)
         slot = jnp.where(keep, c.stored + jnp.cumsum(keep) - 1, config.budget)  # out of range = dropped
@@ -182,18 +220,47 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         held_acc = jnp.sum(((ra > rb) == (held_lab > 0.5)) * decided) / jnp.maximum(decided.sum(), 1)
         learned = rm.reward(rm_state, sample.obs, sample.action, sample.next_obs)
         corr = jnp.corrcoef(learned, sample.reward)[0, 1]
-        valid_asked = (asked.weight > 0).astype(jnp.float32)
+        shown = jnp.logical_and(asked.weight > 0, answered).astype(jnp.float32)
         metrics = {"reward_loss": m["preference_loss"].mean(), "reward_train_accuracy": m["preference_accuracy"][-1],
-                   "heldout_accuracy": held_acc, "labeller_agreement": teachers_lib.agreement(lab, oracle_lab,
-                                                                                               valid_asked),
+                   "heldout_accuracy": held_acc, "labeller_agreement": teachers_lib.agreement(lab, oracle_lab, shown),
                    "reward_correlation": jnp.nan_to_num(corr), "answered_fraction": keep.mean()}
         return rm_state, store, stored, used, metrics
+
+    def feedback_round(c: PrefCarry, buf, key):
+        k_sel, k_lab, k_learn = jax.random.split(key, 3)
+        asked, _, _ = select(c, buf, k_sel)
+        lab, answered = label(k_lab, asked)
+        return learn_from(c, buf, k_learn, asked, lab, jnp.logical_and(answered, asked.weight > 0))
+
+    def round_key(c: PrefCarry, r, salt):
+        return jax.random.fold_in(jax.random.fold_in(c.key, salt), r)
+
+    def propose(c: PrefCarry, r):
+        """Round r's queries (PreferenceBatch [q]) and their render states [q, H, D] for a and b."""
+        asked, (row_a, env_a), (row_b, env_b) = select(c, c.buffer, round_key(c, r, 1))
+        steps = jnp.arange(h)
+
+        def states(row, env):
+            return c.render[(row[:, None] + steps[None]) % config.buffer_rows, env[:, None]]
+        render = (states(row_a, env_a), states(row_b, env_b)) if c.render is not None else (None, None)
+        return asked, render[0], render[1]
+
+    def ingest(c: PrefCarry, r, shown: PreferenceBatch, answered: jax.Array) -> PrefCarry:
+        """Learn from round r's answers: `shown` holds the queries put to the person (weight 1; padding
+        rows 0) with their labels, `answered` [q] is False for unanswered and "can't tell" ones."""
+        rm_state, store, stored, used, fb = learn_from(c, c.buffer, round_key(c, r, 2), shown, shown.label,
+                                                       jnp.logical_and(answered, shown.weight > 0))
+        return c.replace(rm=rm_state, store=store, stored=stored, queries_used=used, feedback=fb,
+                         rounds_done=c.rounds_done + 1)
 
     def step(c: PrefCarry):
         key, k_act, k_rand, k_fb, k_upd = jax.random.split(c.key, 5)
         pol = sac.act(c.sac, c.env.obs, k_act)
         rnd = jax.random.uniform(k_rand, pol.shape, minval=spec.action_low, maxval=spec.action_high)
         action = jnp.where(c.iteration < config.warmup_steps, rnd, pol)
+        render = c.render
+        if render is not None:  # the state each stored obs was observed in, for drawing its frame
+            render = jax.lax.dynamic_update_index_in_dim(render, render_states(c.env.inner), c.buffer.insert_row, 0)
         env_state, tr, info = env.step(c.env, action)
         buf = buffer.add(c.buffer, tr, info.episode_step)
 
@@ -202,7 +269,7 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         since = c.iteration - config.warmup_steps
         due = jnp.logical_and(jnp.logical_and(since >= 0, since % config.feedback_every == 0),
                               since // config.feedback_every < rounds)
-        if config.true_reward:
+        if config.true_reward or human:  # a person's rounds run between chunks (propose / ingest)
             due = jnp.zeros((), bool)
         rm_state, store, stored, used, fb = jax.lax.cond(
             due, lambda: feedback_round(c, buf, k_fb),
@@ -230,9 +297,9 @@ def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherPara
         return PrefCarry(sac=sac_state, rm=rm_state, env=env_state, buffer=buf, store=store, stored=stored,
                          queries_used=used, key=key, iteration=c.iteration + 1, last_return=last_return,
                          learned_return=jnp.where(info.done, 0.0, ep_learned), last_learned_return=last_learned,
-                         feedback=fb), metrics
+                         feedback=fb, render=render, rounds_done=c.rounds_done), metrics
 
-    return init, step, env, rm
+    return PrefLoop(init, step, env, rm, propose, ingest)
 
 
 def make_teacher(name: str, typical_segment_return: float = 1.0) -> teachers_lib.TeacherParams:
@@ -260,6 +327,122 @@ def train_ai_labeller(config: PrefLoopConfig, args) -> tuple[teachers_lib.Labell
     return teachers_lib.reward_model_labeller(rm, res.carry.rm), summary
 
 
+def default_log_dir(args) -> str:
+    return args.log_dir or os.path.join("runs", f"pref-{args.env}-" + (
+        "true-reward" if args.true_reward else f"{args.teacher}-{args.selection}-{args.budget}"))
+
+
+def round_paths(log_dir: str, r: int) -> dict[str, str]:
+    """The files of human feedback round r: queries, answer log, and the exported preferences."""
+    base = os.path.join(log_dir, "queries", f"round_{r:03d}")
+    return {"queries": base + ".h5", "answers": base + ".h5.answers.jsonl", "preferences": base + ".preferences.h5"}
+
+
+def write_round_queries(path: str, config: PrefLoopConfig, r: int, asked: PreferenceBatch, render_a, render_b,
+                        clip_size=(240, 180)) -> int:
+    """Render round r's valid queries to GIF clips and write the query file; returns their count."""
+    from envs.render import SegmentRenderer, frame_rate, to_gif
+    from rl_core import preference_queries as pq
+    asked = jax.device_get(asked)
+    keep = np.flatnonzero(np.asarray(asked.weight) > 0)
+    batch = take(asked, keep)
+    ra, rb = np.asarray(render_a)[keep], np.asarray(render_b)[keep]
+    fps = frame_rate(config.env)
+    with SegmentRenderer(config.env, width=clip_size[0], height=clip_size[1]) as renderer:
+        clips = [[to_gif(renderer.frames(ra[i]), fps), to_gif(renderer.frames(rb[i]), fps)] for i in range(len(keep))]
+    pq.save_queries(path, batch, clips, render=(ra, rb), query_ids=r * config.queries_per_round + keep,
+                    metadata={"env": config.env, "segment_length": config.segment_length, "round": r,
+                              "selection": config.selection, "frames_per_second": fps})
+    return len(keep)
+
+
+def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
+    """Human-in-the-loop training (`--teacher human`), resumable round by round.
+
+    The loop runs, compiled, up to the next feedback round and checkpoints. The round's queries are
+    selected on the device, rendered and written to `<log-dir>/queries/round_NNN.h5`, and the
+    command exits (or waits, with `--wait-for-labels`) until `python -m experiments.label` has
+    collected the answers. Running the same command again restores the checkpoint, learns from the
+    answers and goes on to the next round. Round r happens after `warmup + r * feedback_every`
+    iterations, rounded up to whole chunks.
+    """
+    import math
+    import time
+
+    from rl_core import preference_queries as pq
+    chunk = args.chunk or max(1, config.feedback_every // 4)
+    warmup = math.ceil(config.warmup_steps / chunk) * chunk
+    every = math.ceil(config.feedback_every / chunk) * chunk
+    config = config._replace(warmup_steps=warmup, feedback_every=every)
+    rounds = -(-config.budget // config.queries_per_round)
+    boundaries = [b for b in (warmup + r * every for r in range(rounds)) if b < iterations]
+    loop = make_preference_loop(config)
+    log_dir = default_log_dir(args)
+    propose = jax.jit(loop.propose)
+    ingest = jax.jit(loop.ingest)
+    carry = jax.jit(loop.init)(jax.random.PRNGKey(args.seed))
+
+    def run_to(carry, n, start=None):
+        """Advance to iteration n: from the newest checkpoint (start=None), or from `carry` at `start`."""
+        res = driver.run(loop.step, carry, driver.DriverConfig(num_iterations=n, chunk_size=chunk, log_dir=log_dir,
+                                                               resume=start is None, progress=not args.no_progress),
+                         params_of=lambda c: (c.sac.actor_params, c.rm.params), start_iteration=start)
+        return res.carry, res.history
+
+    print(f"human feedback: {len(boundaries)} rounds of up to {config.queries_per_round} queries, at iterations "
+          f"{boundaries} (chunks of {chunk}); files in {os.path.join(log_dir, 'queries')}", flush=True)
+    # Checkpoints are taken at round boundaries before the round's answers are learned from
+    # (`rounds_done` in the carry says which rounds are in), so a restart redoes exactly the missing work.
+    carry, history = run_to(carry, boundaries[0] if boundaries else iterations)
+    it = int(carry.iteration)
+    for r, boundary in enumerate(boundaries):
+        if int(carry.rounds_done) > r:
+            continue
+        if it < boundary:
+            carry, h = run_to(carry, boundary, start=it)
+            history, it = history + h, boundary
+        paths = round_paths(log_dir, r)
+        if not os.path.exists(paths["queries"]):
+            asked, ra, rb = propose(carry, r)
+            n = write_round_queries(paths["queries"], config, r, asked, ra, rb, tuple(args.clip_size))
+            print(f"round {r}: wrote {n} queries to {paths['queries']}", flush=True)
+        queries = pq.load_queries(paths["queries"])
+        while True:
+            answers = pq.read_answers(paths["answers"], queries)
+            if len(answers) == len(queries) or (args.accept_partial and answers):
+                break
+            if not args.wait_for_labels:
+                print(f"round {r}: {len(answers)} of {len(queries)} queries answered. Label them with\n"
+                      f"    python -m experiments.label --queries {paths['queries']}\n"
+                      "then run this command again to go on training.", flush=True)
+                return {"status": "waiting_for_labels", "round": r, "queries": paths["queries"],
+                        "answered": len(answers), "total": len(queries)}
+            time.sleep(2.0)
+        labelled = pq.to_preferences(queries, answers)
+        answered = labelled.weight > 0
+        pad = config.queries_per_round - len(queries)  # rounds have a fixed size; padding rows get weight 0
+
+        def padded(x):
+            return jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)])
+        shown = jax.tree.map(padded, labelled.replace(weight=jnp.ones(len(queries))))
+        carry = ingest(carry, r, shown, padded(answered))
+        print(f"round {r}: learned from {int(answered.sum())} answers of {len(queries)} "
+              f"(held-out accuracy against the true reward {float(carry.feedback['heldout_accuracy']):.2f})",
+              flush=True)
+    if it < iterations:
+        carry, h = run_to(carry, iterations, start=it)
+        history = history + h
+    final = history[-1] if history else {}
+    summary = {"status": "finished", "env": config.env, "teacher": "human", "rounds": len(boundaries),
+               "env_steps": iterations * config.num_envs, "final": final,
+               "device": jax.devices()[0].device_kind}
+    with open(os.path.join(log_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    print(f"{config.env} preferences (human, {int(final.get('queries_used_total', 0))} queries): true return "
+          f"{final.get('true_return', float('nan')):.1f}", flush=True)
+    return summary
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="hopper", choices=envs.available())
@@ -275,6 +458,11 @@ def main(argv=None) -> dict:
     p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
                    help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
+    p.add_argument("--wait-for-labels", action="store_true",
+                   help="--teacher human: wait for the round's answers instead of exiting after writing its queries")
+    p.add_argument("--accept-partial", action="store_true",
+                   help="--teacher human: train on the answers given so far even if some queries are unanswered")
+    p.add_argument("--clip-size", type=int, nargs=2, default=[240, 180], metavar=("W", "H"))
     p.add_argument("--true-reward", action="store_true", help="baseline: SAC on the environment's reward, no queries")
     p.add_argument("--typical-segment-return", type=float, default=None,
                    help="scale of the skip/equal teachers' thresholds (default: segment_length)")
@@ -297,6 +485,8 @@ def main(argv=None) -> dict:
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
                             reward_updates=args.reward_updates, teacher=args.teacher, true_reward=args.true_reward)
+    if args.teacher == "human" and not args.true_reward:
+        return run_human(config, args, iterations)
     labeller, ai_summary = None, None
     if args.teacher == "ai" and not args.true_reward:
         labeller, ai_summary = train_ai_labeller(config, args)
@@ -304,8 +494,7 @@ def main(argv=None) -> dict:
     else:
         teacher = make_teacher(args.teacher, args.typical_segment_return or float(args.segment_length))
     init, step, _, _ = make_preference_rl(config, teacher, labeller)
-    log_dir = args.log_dir or os.path.join("runs", f"pref-{args.env}-" + ("true-reward" if args.true_reward else
-                                                                      f"{args.teacher}-{args.selection}-{args.budget}"))
+    log_dir = default_log_dir(args)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,

@@ -38,6 +38,7 @@ class Segments(NamedTuple):
     env_index: jax.Array  # [batch] int32
     start_step: jax.Array  # [batch] int32 episode_step of the first item
     valid: jax.Array  # [batch] bool: the whole window lies inside one episode (no boundary inside)
+    start_row: jax.Array  # [batch] int32 buffer row of the first item (row t + i holds item i, mod capacity)
 
 
 class TrajectoryBuffer(NamedTuple):
@@ -108,7 +109,7 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
             mask = jnp.ones((batch_size, length), bool)
         enough = state.rows_filled >= length
         return Segments(data=seg, mask=mask, env_index=envs, start_step=steps[:, 0],
-                        valid=jnp.logical_and(contiguous, enough))
+                        valid=jnp.logical_and(contiguous, enough), start_row=rows[:, 0].astype(jnp.int32))
 
     def sample_episode_segments(state: BufferState, key: jax.Array, batch_size: int, length: int,
                                 oversample: int = 4) -> Segments:

@@ -56,8 +56,13 @@ def _tree_all_finite(tree: Any) -> jax.Array:
 
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
         eval_fn: Callable[[Any], dict] | None = None,
-        params_of: Callable[[Any], Any] = lambda c: c) -> RunResult:
-    """Run `config.num_iterations` steps of `step_fn` from `carry`; see the module docstring."""
+        params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None) -> RunResult:
+    """Run `step_fn` from `carry` until `config.num_iterations` in total; see the module docstring.
+
+    `start_iteration`: `carry` has already done this many iterations (a multiple of the chunk
+    size), e.g. a carry changed on the host between two runs; logs and checkpoints continue from
+    there. Ignored when `resume` finds a checkpoint.
+    """
     if config.num_iterations <= 0 or config.chunk_size <= 0:
         raise ValueError(f"num_iterations and chunk_size must be positive, got {config.num_iterations}, "
                          f"{config.chunk_size}")
@@ -78,7 +83,12 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
     start = 0
     if config.resume and ckpt is not None and ckpt.latest_step() is not None:
         start, carry = ckpt.restore(carry)
-    logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if config.resume else None) \
+    elif start_iteration:
+        if start_iteration % chunk:
+            raise ValueError(f"start_iteration ({start_iteration}) must be a multiple of the chunk size ({chunk})")
+        start = start_iteration
+    continuing = config.resume or bool(start_iteration)
+    logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if continuing else None) \
         if config.log_dir else None
 
     bar = None

@@ -19,10 +19,20 @@ Variants, each one `lax.scan` of `--steps` vector steps under one `jit`:
 Every program is compiled first, in parallel threads (XLA compiles outside the GIL), then timed one
 after the other (best of `--repeats` after a warm-up), so the timings do not overlap. Prints one
 line per setting with the device and writes JSON rows to `--out` as they are measured.
+
+Tracing MJX holds the GIL, so on a many-core GPU host it is faster to run one process per setting
+and let them compile side by side. `--barrier DIR --barrier-count K` makes such processes wait until
+all K have compiled, then time one at a time under an exclusive lock on `DIR/lock`, so no timing
+overlaps another process's compilation (which autotunes on the GPU) or timing:
+
+    for n in 1 256 4096; do python -m experiments.bench.env_throughput --envs hopper --num-envs $n \
+        --barrier /tmp/bar --barrier-count 3 --out hopper_$n.json & done; wait
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import os
 import time
@@ -113,6 +123,48 @@ def time_compiled(compiled, args, repeats: int) -> float:
     return best
 
 
+def _time_all(args, device, settings, built, rows, by):
+    for (name, n, v), (compiled, fargs, compile_s) in zip(settings, built):
+        sps = n * args.steps / time_compiled(compiled, fargs, args.repeats)
+        by[(name, n, v)] = sps
+        row = {"env": name, "backend": args.backend, "num_envs": n, "steps": args.steps, "variant": v,
+               "steps_per_s": sps, "compile_s": compile_s, "device": device, "jax": jax.__version__}
+        if (name, n, "raw") in by:
+            row["vs_raw"] = sps / by[(name, n, "raw")]
+        rows.append(row)
+        print(f"[{device}] {name:10s} N={n:5d} {v:17s} {sps:12.0f} steps/s"
+              + (f"   x{row['vs_raw']:.3f} of raw" if "vs_raw" in row else ""), flush=True)
+        if args.out:  # after every row, so a run cut short keeps what it measured
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out + ".tmp", "w") as f:
+                json.dump(rows, f, indent=2)
+            os.replace(args.out + ".tmp", args.out)
+
+
+@contextlib.contextmanager
+def barrier_then_lock(directory: str | None, count: int, timeout: float):
+    """Wait until `count` processes have reached this point (or `timeout` s), then hold an exclusive
+    lock on `directory/lock` for the body. A no-op without a directory."""
+    if not directory:
+        yield
+        return
+    os.makedirs(directory, exist_ok=True)
+    open(os.path.join(directory, f"ready.{os.getpid()}"), "w").close()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if sum(f.startswith("ready.") for f in os.listdir(directory)) >= count:
+            break
+        time.sleep(0.5)
+    else:
+        print(f"barrier: fewer than {count} processes ready after {timeout:.0f}s; timing anyway", flush=True)
+    with open(os.path.join(directory, "lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--envs", nargs="+", default=["hopper", "ant"])
@@ -123,6 +175,9 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--compile-threads", type=int, default=8)
     p.add_argument("--out", default=None, help="JSON file for the results")
+    p.add_argument("--barrier", default=None, help="directory shared by processes that compile together")
+    p.add_argument("--barrier-count", type=int, default=1, help="processes to wait for before timing")
+    p.add_argument("--barrier-timeout", type=float, default=600.0)
     args = p.parse_args(argv)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     settings = [(name, n, v) for name in args.envs for n in args.num_envs for v in args.variants]
@@ -140,21 +195,8 @@ def main(argv=None):
     print(f"[{device}] compiled {len(settings)} programs in {time.perf_counter() - t0:.0f}s", flush=True)
 
     rows, by = [], {}
-    for (name, n, v), (compiled, fargs, compile_s) in zip(settings, built):
-        sps = n * args.steps / time_compiled(compiled, fargs, args.repeats)
-        by[(name, n, v)] = sps
-        row = {"env": name, "backend": args.backend, "num_envs": n, "steps": args.steps, "variant": v,
-               "steps_per_s": sps, "compile_s": compile_s, "device": device, "jax": jax.__version__}
-        if (name, n, "raw") in by:
-            row["vs_raw"] = sps / by[(name, n, "raw")]
-        rows.append(row)
-        print(f"[{device}] {name:10s} N={n:5d} {v:17s} {sps:12.0f} steps/s"
-              + (f"   x{row['vs_raw']:.3f} of raw" if "vs_raw" in row else ""), flush=True)
-        if args.out:  # after every row, so a run cut short keeps what it measured
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out + ".tmp", "w") as f:
-                json.dump(rows, f, indent=2)
-            os.replace(args.out + ".tmp", args.out)
+    with barrier_then_lock(args.barrier, args.barrier_count, args.barrier_timeout):
+        _time_all(args, device, settings, built, rows, by)
     for name in args.envs:
         for n in args.num_envs:
             if (name, n, "raw") in by and (name, n, "ours_policy") in by:

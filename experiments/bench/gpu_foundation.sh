@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|cql|sac|goal
+#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -11,14 +11,25 @@ part=${1:-env}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 case $part in
   env)
-    # one invocation per (env, N): MJX compiles on the GPU are slow (18 hopper programs took > 150 s),
-    # so each setting gets its own limit and a cut-off run keeps what the others measured
+    # one process per (env, N), all compiling side by side (tracing MJX holds the GIL, so threads in
+    # one process serialise), then timing one at a time behind a barrier and a lock
+    rm -rf /tmp/env_barrier
     for env in hopper ant; do
-      for n in 256 4096 1; do
-        timeout 90 python -m experiments.bench.env_throughput --envs $env --num-envs $n --compile-threads 16 \
-          --out "$OUT/env_throughput_${env}_$n.json" 2>&1 | filter | tee -a "$OUT/env_throughput.log"
+      for n in 1 256 4096; do
+        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${ENV_LIMIT:-330} python -m experiments.bench.env_throughput \
+          --envs $env --num-envs $n --compile-threads 6 --barrier /tmp/env_barrier --barrier-count 6 \
+          --barrier-timeout 240 --out "$OUT/env_throughput_${env}_$n.json" > "$OUT/env_${env}_$n.raw.log" 2>&1 &
       done
-    done ;;
+    done
+    wait
+    for f in "$OUT"/env_*.raw.log; do filter < "$f"; rm -f "$f"; done | tee "$OUT/env_throughput.log" ;;
+  speed)  # RLHF tokens/s and the goal-example loop's env steps/s, each next to its baseline
+    for size in small large; do
+      timeout 100 python -m experiments.bench.rlhf_speed --size $size --out "$OUT/rlhf_speed_$size.json" 2>&1 \
+        | filter | tee -a "$OUT/rlhf_speed.log"
+    done
+    timeout 150 python -m experiments.bench.goal_speed --task reacher --num-envs 1024 4096 \
+      --out "$OUT/goal_speed.json" 2>&1 | filter | tee "$OUT/goal_speed.log" ;;
   cql)
     timeout 560 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 8 32 --unroll 1 4 \
       --precision default bf16-critic --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log" ;;
