@@ -239,6 +239,23 @@ def rankings_to_pairs(batch: RankingBatch) -> PreferenceBatch:
     return PreferenceBatch(a=a, b=b, label=jnp.ones((n,)), weight=weight)
 
 
+def query_scores(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: PreferenceBatch,
+                 method: str = "disagreement") -> jax.Array:
+    """Scores [n] of candidate pairs, higher = more worth asking (see `select_queries`)."""
+    if method not in SELECTIONS:
+        raise ValueError(f"query selection must be one of {SELECTIONS}, got {method!r}")
+    n = candidates.label.shape[0]
+    if method == "uniform":
+        return jax.random.uniform(key, (n,))
+    p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
+    if method == "disagreement":
+        score = p.std(0)
+    else:
+        pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
+        score = -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm))
+    return score + 1e-6 * jax.random.uniform(key, (n,))  # random tie-break
+
+
 def select_queries(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: PreferenceBatch,
                    num_queries: int, method: str = "disagreement") -> jax.Array:
     """Indices [num_queries] of the candidate pairs to ask about, best first.
@@ -247,21 +264,23 @@ def select_queries(model: RewardModel, state: PreferenceState, key: jax.Array, c
     "entropy": largest binary entropy of the ensemble-mean P(a ≻ b). Candidates with weight 0
     (invalid segments) are ranked last.
     """
-    if method not in SELECTIONS:
-        raise ValueError(f"query selection must be one of {SELECTIONS}, got {method!r}")
     n = candidates.label.shape[0]
     if num_queries > n:
         raise ValueError(f"num_queries ({num_queries}) exceeds the candidate pool ({n})")
-    if method == "uniform":
-        score = jax.random.uniform(key, (n,))
-    else:
-        p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
-        if method == "disagreement":
-            score = p.std(0)
-        else:
-            pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
-            score = -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm))
-        score = score + 1e-6 * jax.random.uniform(key, (n,))  # random tie-break
+    score = query_scores(model, state, key, candidates, method)
+    score = jnp.where(candidates.weight > 0, score, -jnp.inf)
+    return jax.lax.top_k(score, num_queries)[1]
+
+
+def select_rankings(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: RankingBatch,
+                    num_queries: int, method: str = "disagreement") -> jax.Array:
+    """Indices [num_queries] of candidate ranking queries (groups of k), by the mean score of their
+    k(k-1)/2 pairs under `method`."""
+    g, k = candidates.order.shape
+    if num_queries > g:
+        raise ValueError(f"num_queries ({num_queries}) exceeds the candidate pool ({g})")
+    pairs = rankings_to_pairs(candidates.replace(order=jnp.broadcast_to(jnp.arange(k), (g, k))))
+    score = query_scores(model, state, key, pairs, method).reshape(g, -1).mean(1)
     score = jnp.where(candidates.weight > 0, score, -jnp.inf)
     return jax.lax.top_k(score, num_queries)[1]
 

@@ -69,3 +69,48 @@ def uniform_policy(env: VecEnv):
     spec = env.spec
     return lambda obs, k: jax.random.uniform(k, (obs.shape[0], spec.action_size), minval=spec.action_low,
                                              maxval=spec.action_high)
+
+
+def same_start_rollouts(fns, act: Callable[[jax.Array, jax.Array], jax.Array], key: jax.Array, groups: int, k: int,
+                        length: int, noise_scales, render_fn: Callable | None = None):
+    """k rollouts of `length` steps from each of `groups` initial states, for ranking queries.
+
+    The k members of a group are reset from the same key, so they start in the same state, and act
+    with `act(obs, key)` plus Gaussian action noise of std `noise_scales[j]` (clipped to the action
+    bounds): the only thing that separates them is the noise. After a member terminates, its state
+    is frozen, its reward is 0 and its actions are 0, so every member has exactly `length` steps.
+    `fns` is single-env `EnvFns` (`envs.registry.make_fns`). Returns (Segment with leaves
+    [groups, k, length, ...], render states [groups, k, length, D] or None); with `render_fn`
+    (`envs.render.render_state_fn`) the state before each step is kept for drawing frames.
+    """
+    import jax.numpy as jnp
+
+    from rl_core.types import Segment
+    spec = fns.spec
+    n = groups * k
+    k_reset, k_run = jax.random.split(key)
+    inner, obs = jax.vmap(fns.reset)(jnp.repeat(jax.random.split(k_reset, groups), k, axis=0))
+    scales = jnp.tile(jnp.asarray(noise_scales, jnp.float32), groups)  # [n]
+
+    def body(carry, kk):
+        inner, obs, alive = carry
+        k_act, k_noise = jax.random.split(kk)
+        a = act(obs, k_act)
+        a = jnp.clip(a + scales[:, None] * jax.random.normal(k_noise, a.shape), spec.action_low, spec.action_high)
+        a = jnp.where(alive[:, None], a, 0.0)
+        drawn = jax.vmap(render_fn)(inner) if render_fn is not None else jnp.zeros((n, 0))
+        new_inner, new_obs, r, term = jax.vmap(fns.step)(inner, a)
+        keep = lambda new, old: jnp.where(alive.reshape(alive.shape + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+        inner = jax.tree.map(keep, new_inner, inner)
+        next_obs = jnp.where(alive[:, None], new_obs, obs)
+        r = jnp.where(alive, r.astype(jnp.float32), 0.0)
+        out = (obs, a, next_obs, r, drawn)
+        return (inner, next_obs, jnp.logical_and(alive, ~term.astype(bool))), out
+
+    _, (o, a, no, r, drawn) = jax.lax.scan(body, (inner, obs, jnp.ones(n, bool)), jax.random.split(k_run, length))
+
+    def shape(x):  # [length, n, ...] -> [groups, k, length, ...]
+        x = jnp.moveaxis(x, 0, 1)
+        return x.reshape((groups, k) + x.shape[1:])
+    seg = Segment(obs=shape(o), action=shape(a), next_obs=shape(no), reward=shape(r))
+    return seg, (shape(drawn) if render_fn is not None else None)

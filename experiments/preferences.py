@@ -19,9 +19,18 @@ Metrics: true return and learned-reward return of finished episodes, reward-mode
 fresh oracle-labelled pairs (never trained on), the Pearson correlation of learned and true
 per-step rewards on a buffer sample, and queries used. Host work happens only between chunks.
 
-Teachers come from `envs.teachers` (oracle, stochastic, myopic, mistake, skip, equal) or are an
-AI labeller (`--teacher ai`): a reward model first trained on `--ai-labels` oracle labels
-(RLAIF); its agreement with the oracle is logged. Deliberately left out: PEBBLE's unsupervised
+With `--ranking-k k` (k >= 2) a query is instead a ranking of k rollouts of the current policy,
+`segment_length` steps each, reset from one shared key (so from the same initial state) and made
+different only by their action noise (std growing from 0 to `--ranking-noise`). A pool of
+`pool_factor` times the round's rankings is rolled out, the most informative are selected by the
+mean score of their pairs, the teacher ranks them (`envs.teachers.teacher_rank`: Boltzmann with
+the teacher's beta and gamma; the skip/equal/mistake settings apply to pairs only), and each
+ranking is stored as its k(k-1)/2 pairs. The budget counts pairs.
+
+Teachers come from `envs.teachers` (oracle, stochastic, myopic, mistake, skip, equal), or are an
+AI labeller (`--teacher ai`: a reward model first trained on `--ai-labels` oracle labels, i.e.
+RLAIF, whose agreement with the oracle is logged), or a person (`--teacher human`: see `run_human`
+and the README). Deliberately left out: PEBBLE's unsupervised
 exploration pre-training.
 """
 from __future__ import annotations
@@ -37,12 +46,15 @@ import numpy as np
 from flax import struct
 
 import envs
-from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, select_queries, take)
+import envs.registry
+from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
+                               select_queries, select_rankings, take)
+from envs.collection import same_start_rollouts
 from agents.sac import SACConfig, SACHparams, make_sac
 from envs import teachers as teachers_lib
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
-from rl_core.types import PreferenceBatch, Segment
+from rl_core.types import PreferenceBatch, RankingBatch, Segment
 
 TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "human")
 
@@ -70,6 +82,8 @@ class PrefLoopConfig(NamedTuple):
     reward_inputs: str = "sa"
     heldout_pairs: int = 256
     teacher: str = "oracle"
+    ranking_k: int = 0  # 0: pairs of buffer segments; k >= 2: rankings of k rollouts from one start state
+    ranking_noise: float = 0.5  # rollout j of a ranking adds Gaussian action noise of std j/(k-1) * this
     true_reward: bool = False  # baseline: SAC on the environment's reward, no queries (same loop, same budget)
 
 
@@ -109,6 +123,7 @@ class PrefLoop(NamedTuple):
     reward_model: object
     propose: object
     ingest: object
+    pairs_per_round: int
 
 
 def make_preference_rl(config: PrefLoopConfig, teacher: teachers_lib.TeacherParams | None = None,
@@ -136,12 +151,29 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
     rm = make_reward_model(PreferenceConfig(hidden_sizes=config.reward_hidden, ensemble_size=config.ensemble_size,
                                             inputs=config.reward_inputs))
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
-    h, q = config.segment_length, config.queries_per_round
+    h = config.segment_length
+    ranking = config.ranking_k > 0
+    if ranking:
+        if config.ranking_k < 2:
+            raise ValueError(f"ranking_k must be 0 (pairs) or at least 2, got {config.ranking_k}")
+        if labeller is not None:
+            raise ValueError("ranking queries take a synthetic or human teacher, not an AI labeller")
+        pairs_per_ranking = config.ranking_k * (config.ranking_k - 1) // 2
+        groups = config.queries_per_round // pairs_per_ranking
+        if groups < 1:
+            raise ValueError(f"queries_per_round ({config.queries_per_round}) is smaller than the "
+                             f"{pairs_per_ranking} pairs one ranking of {config.ranking_k} gives")
+        q = groups * pairs_per_ranking  # pairs per round: every ranking counts as its k(k-1)/2 pairs
+        fns = envs.registry.make_fns(config.env, config.backend)
+        noise = config.ranking_noise * jnp.arange(config.ranking_k) / (config.ranking_k - 1)
+    else:
+        q = config.queries_per_round
     rounds = -(-config.budget // q)
     human = config.teacher == "human" and not config.true_reward
     if human:
         from envs import render as render_lib
         render_states = render_lib.batched_render_states(config.env)
+        render_states_one = render_lib.render_state_fn(config.env)
         render_size = render_lib.render_state_size(config.env)
 
     def empty_store():
@@ -195,10 +227,11 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         k_upd, k_held, k_norm = jax.random.split(key, 3)
         oracle_lab, _ = teachers_lib.teacher_label(k_held, teachers_lib.TeacherParams(), asked.a.reward,
                                                    asked.b.reward)
-        room = jnp.arange(q) < (config.budget - c.queries_used)  # never exceed the budget
+        n = asked.label.shape[0]
+        room = jnp.arange(n) < (config.budget - c.queries_used)  # never exceed the budget
         keep = jnp.logical_and(jnp.logical_and(answered, asked.weight > 0), room)
         slot = jnp.where(keep, c.stored + jnp.cumsum(keep) - 1, config.budget)  # out of range = dropped
-        new = asked.replace(label=lab, weight=jnp.ones(q))
+        new = asked.replace(label=lab, weight=jnp.ones(n))
         store = jax.tree.map(lambda s, x: s.at[slot].set(x, mode="drop"), c.store, new)
         stored = c.stored + keep.sum()
         used = c.queries_used + jnp.sum(room & (asked.weight > 0))  # pairs shown to the teacher (skips count)
@@ -226,8 +259,25 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                    "reward_correlation": jnp.nan_to_num(corr), "answered_fraction": keep.mean()}
         return rm_state, store, stored, used, metrics
 
+    def select_ranked(c: PrefCarry, key, with_render=False):
+        """`groups` ranking queries (RankingBatch, order unset) chosen from a pool of fresh same-start
+        rollouts of the current policy, and their render states (or None)."""
+        k_roll, k_sel = jax.random.split(key)
+        segs, drawn = same_start_rollouts(fns, lambda o, kk: sac.act(c.sac, o, kk), k_roll,
+                                          groups * config.pool_factor, config.ranking_k, h, noise,
+                                          render_states_one if with_render else None)
+        pool = RankingBatch(segments=segs, order=jnp.broadcast_to(jnp.arange(config.ranking_k), segs.reward.shape[:2]),
+                            weight=jnp.ones(segs.reward.shape[0]))
+        idx = select_rankings(rm, c.rm, k_sel, pool, groups, config.selection)
+        return take(pool, idx), (drawn[idx] if drawn is not None else None)
+
     def feedback_round(c: PrefCarry, buf, key):
         k_sel, k_lab, k_learn = jax.random.split(key, 3)
+        if ranking:
+            asked, _ = select_ranked(c, k_sel)
+            order = teachers_lib.teacher_rank(k_lab, teacher, asked.segments.reward)
+            pairs = rankings_to_pairs(asked.replace(order=order))
+            return learn_from(c, buf, k_learn, pairs, pairs.label, pairs.weight > 0)
         asked, _, _ = select(c, buf, k_sel)
         lab, answered = label(k_lab, asked)
         return learn_from(c, buf, k_learn, asked, lab, jnp.logical_and(answered, asked.weight > 0))
@@ -236,7 +286,11 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         return jax.random.fold_in(jax.random.fold_in(c.key, salt), r)
 
     def propose(c: PrefCarry, r):
-        """Round r's queries (PreferenceBatch [q]) and their render states [q, H, D] for a and b."""
+        """Round r's queries and their render states: pairs (PreferenceBatch [q], [q, H, D] for a,
+        [q, H, D] for b), or rankings (RankingBatch [groups, k], [groups, k, H, D], None)."""
+        if ranking:
+            asked, drawn = select_ranked(c, round_key(c, r, 1), with_render=c.render is not None)
+            return asked, drawn, None
         asked, (row_a, env_a), (row_b, env_b) = select(c, c.buffer, round_key(c, r, 1))
         steps = jnp.arange(h)
 
@@ -246,8 +300,9 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         return asked, render[0], render[1]
 
     def ingest(c: PrefCarry, r, shown: PreferenceBatch, answered: jax.Array) -> PrefCarry:
-        """Learn from round r's answers: `shown` holds the queries put to the person (weight 1; padding
-        rows 0) with their labels, `answered` [q] is False for unanswered and "can't tell" ones."""
+        """Learn from round r's answers: `shown` holds the pairs put to the person (weight 1; padding
+        rows 0) with their labels, `answered` [q] is False for unanswered and "can't tell" ones.
+        Rankings come in as their k(k-1)/2 pairs each (`agents.preference.rankings_to_pairs`)."""
         rm_state, store, stored, used, fb = learn_from(c, c.buffer, round_key(c, r, 2), shown, shown.label,
                                                        jnp.logical_and(answered, shown.weight > 0))
         return c.replace(rm=rm_state, store=store, stored=stored, queries_used=used, feedback=fb,
@@ -299,7 +354,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          learned_return=jnp.where(info.done, 0.0, ep_learned), last_learned_return=last_learned,
                          feedback=fb, render=render, rounds_done=c.rounds_done), metrics
 
-    return PrefLoop(init, step, env, rm, propose, ingest)
+    return PrefLoop(init, step, env, rm, propose, ingest, q)
 
 
 def make_teacher(name: str, typical_segment_return: float = 1.0) -> teachers_lib.TeacherParams:
@@ -338,22 +393,50 @@ def round_paths(log_dir: str, r: int) -> dict[str, str]:
     return {"queries": base + ".h5", "answers": base + ".h5.answers.jsonl", "preferences": base + ".preferences.h5"}
 
 
-def write_round_queries(path: str, config: PrefLoopConfig, r: int, asked: PreferenceBatch, render_a, render_b,
+def write_round_queries(path: str, config: PrefLoopConfig, r: int, asked, render_a, render_b,
                         clip_size=(240, 180)) -> int:
-    """Render round r's valid queries to GIF clips and write the query file; returns their count."""
+    """Render round r's queries to GIF clips and write the query file; returns their count. Pairs:
+    `asked` is a PreferenceBatch (invalid pairs are left out), render_a/b [q, H, D]; rankings: a
+    RankingBatch with render_a [groups, k, H, D]."""
     from envs.render import SegmentRenderer, frame_rate, to_gif
     from rl_core import preference_queries as pq
     asked = jax.device_get(asked)
-    keep = np.flatnonzero(np.asarray(asked.weight) > 0)
-    batch = take(asked, keep)
-    ra, rb = np.asarray(render_a)[keep], np.asarray(render_b)[keep]
     fps = frame_rate(config.env)
+    meta = {"env": config.env, "segment_length": config.segment_length, "round": r, "selection": config.selection,
+            "frames_per_second": fps}
     with SegmentRenderer(config.env, width=clip_size[0], height=clip_size[1]) as renderer:
-        clips = [[to_gif(renderer.frames(ra[i]), fps), to_gif(renderer.frames(rb[i]), fps)] for i in range(len(keep))]
+        def gif(states):
+            return to_gif(renderer.frames(states), fps)
+        if isinstance(asked, RankingBatch):
+            drawn = np.asarray(render_a)
+            clips = [[gif(drawn[i, j]) for j in range(drawn.shape[1])] for i in range(drawn.shape[0])]
+            ids = r * config.queries_per_round + np.arange(drawn.shape[0])
+            pq.save_queries(path, asked, clips, render=drawn, query_ids=ids, metadata={**meta, "k": drawn.shape[1]})
+            return drawn.shape[0]
+        keep = np.flatnonzero(np.asarray(asked.weight) > 0)
+        batch = take(asked, keep)
+        ra, rb = np.asarray(render_a)[keep], np.asarray(render_b)[keep]
+        clips = [[gif(ra[i]), gif(rb[i])] for i in range(len(keep))]
     pq.save_queries(path, batch, clips, render=(ra, rb), query_ids=r * config.queries_per_round + keep,
-                    metadata={"env": config.env, "segment_length": config.segment_length, "round": r,
-                              "selection": config.selection, "frames_per_second": fps})
+                    metadata=meta)
     return len(keep)
+
+
+def answers_as_pairs(queries, answers, num_pairs: int):
+    """(shown pairs [num_pairs], answered [num_pairs]) from a round's query set and its answers;
+    rankings become their k(k-1)/2 pairs, and rows past the round's queries are padding (weight 0)."""
+    from rl_core import preference_queries as pq
+    labelled = pq.to_preferences(queries, answers)
+    if queries.kind == "rankings":
+        pairs = rankings_to_pairs(labelled.replace(weight=jnp.ones_like(labelled.weight)))
+        answered = rankings_to_pairs(labelled).weight > 0
+    else:
+        pairs, answered = labelled.replace(weight=jnp.ones_like(labelled.weight)), labelled.weight > 0
+    pad = num_pairs - pairs.label.shape[0]
+
+    def padded(x):
+        return jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)])
+    return jax.tree.map(padded, pairs), padded(answered)
 
 
 def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
@@ -374,9 +457,9 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
     warmup = math.ceil(config.warmup_steps / chunk) * chunk
     every = math.ceil(config.feedback_every / chunk) * chunk
     config = config._replace(warmup_steps=warmup, feedback_every=every)
-    rounds = -(-config.budget // config.queries_per_round)
-    boundaries = [b for b in (warmup + r * every for r in range(rounds)) if b < iterations]
     loop = make_preference_loop(config)
+    rounds = -(-config.budget // loop.pairs_per_round)
+    boundaries = [b for b in (warmup + r * every for r in range(rounds)) if b < iterations]
     log_dir = default_log_dir(args)
     propose = jax.jit(loop.propose)
     ingest = jax.jit(loop.ingest)
@@ -418,15 +501,9 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
                 return {"status": "waiting_for_labels", "round": r, "queries": paths["queries"],
                         "answered": len(answers), "total": len(queries)}
             time.sleep(2.0)
-        labelled = pq.to_preferences(queries, answers)
-        answered = labelled.weight > 0
-        pad = config.queries_per_round - len(queries)  # rounds have a fixed size; padding rows get weight 0
-
-        def padded(x):
-            return jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)])
-        shown = jax.tree.map(padded, labelled.replace(weight=jnp.ones(len(queries))))
-        carry = ingest(carry, r, shown, padded(answered))
-        print(f"round {r}: learned from {int(answered.sum())} answers of {len(queries)} "
+        shown, answered = answers_as_pairs(queries, answers, loop.pairs_per_round)
+        carry = ingest(carry, r, shown, answered)
+        print(f"round {r}: learned from {int(answered.sum())} answered pairs of {len(queries)} queries "
               f"(held-out accuracy against the true reward {float(carry.feedback['heldout_accuracy']):.2f})",
               flush=True)
     if it < iterations:
@@ -455,6 +532,10 @@ def main(argv=None) -> dict:
                                                                    "the first half of training")
     p.add_argument("--segment-length", type=int, default=50)
     p.add_argument("--selection", default="disagreement", choices=("uniform", "disagreement", "entropy"))
+    p.add_argument("--ranking-k", type=int, default=0,
+                   help="0: pairs of buffer segments; k >= 2: each query ranks k rollouts of the current policy "
+                        "from one start state (with growing action noise), giving k(k-1)/2 pairs")
+    p.add_argument("--ranking-noise", type=float, default=0.5, help="largest extra action-noise std in a ranking")
     p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
                    help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
@@ -478,13 +559,18 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     iterations = max(1, args.steps // args.num_envs)
     warmup = args.warmup if args.warmup is not None else max(1, 5000 // args.num_envs)
-    rounds = -(-args.budget // args.queries_per_round)
+    per_round = args.queries_per_round
+    if args.ranking_k >= 2:  # a round asks whole rankings of k(k-1)/2 pairs each
+        pairs = args.ranking_k * (args.ranking_k - 1) // 2
+        per_round = max(1, args.queries_per_round // pairs) * pairs
+    rounds = -(-args.budget // per_round)
     feedback_every = args.feedback_every or max(1, (iterations // 2 - warmup) // rounds)
     config = PrefLoopConfig(env=args.env, backend=args.backend, num_envs=args.num_envs, buffer_rows=iterations,
                             warmup_steps=warmup, updates_per_step=args.updates_per_step, sac_hidden=tuple(args.hidden),
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
-                            reward_updates=args.reward_updates, teacher=args.teacher, true_reward=args.true_reward)
+                            reward_updates=args.reward_updates, teacher=args.teacher, true_reward=args.true_reward,
+                            ranking_k=args.ranking_k, ranking_noise=args.ranking_noise)
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)
     labeller, ai_summary = None, None

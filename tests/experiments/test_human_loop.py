@@ -44,3 +44,24 @@ def test_round_trip_through_query_file_and_answers(tmp_path):
     assert final["queries_used_total"] == n
     assert final["labeller_agreement"] == 1.0  # these answers follow the true reward
     assert final["env_steps_total"] == 1200
+
+
+def test_ranking_round_for_a_person(tmp_path):
+    # 2 rankings of k = 3 rollouts from one start each; the person orders them by true return
+    args = ARGS + ["--ranking-k", "3", "--log-dir", str(tmp_path)]
+    first = preferences.main(args)
+    assert first["status"] == "waiting_for_labels"
+    paths = preferences.round_paths(str(tmp_path), 0)
+    queries = pq.load_queries(paths["queries"])
+    assert queries.kind == "rankings" and len(queries) == 2 and queries.slots == 3
+    assert queries.render.shape == (2, 3, 8, 4) and len(queries.clips[1]) == 3
+    obs = np.asarray(queries.batch.segments.obs)
+    np.testing.assert_allclose(obs[:, 1:, 0], obs[:, :1, 0].repeat(2, 1))  # same start state
+    returns = np.asarray(queries.batch.segments.reward).sum(-1)
+    log = pq.AnswerLog(paths["answers"], queries)
+    for i, qid in enumerate(queries.query_ids.tolist()):
+        log.record({"query_id": qid, "order": np.argsort(-returns[i]).tolist()})
+    log.close()
+    done = preferences.main(args)
+    assert done["status"] == "finished"
+    assert done["final"]["labels_stored_total"] == 6 and done["final"]["labeller_agreement"] == 1.0

@@ -36,3 +36,60 @@ def test_bad_loop_settings_fail_clearly():
         make_preference_rl(PrefLoopConfig(**{**SMALL, "queries_per_round": 50}))
     with pytest.raises(ValueError, match="segment_length"):
         make_preference_rl(PrefLoopConfig(**{**SMALL, "segment_length": 0}))
+
+
+def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
+    # k = 3 rollouts per ranking (3 pairs each); 8 pairs per round -> 2 rankings = 6 pairs a round
+    config = PrefLoopConfig(**{**SMALL, "ranking_k": 3, "budget": 18})
+    init, step, _, _ = make_preference_rl(config)
+    carry = jax.jit(init)(jax.random.PRNGKey(1))
+    res = driver.run(step, carry, driver.DriverConfig(num_iterations=120, chunk_size=60, progress=False))
+    assert res.trace_count == 1
+    c = res.carry
+    assert int(c.queries_used) == 18 and int(c.stored) == 18  # 3 rounds x 2 rankings x 3 pairs
+    n = int(c.stored)
+    a, b = c.store.a, c.store.b
+    # a pair of one ranking shares its first observation (same reset key), and the oracle puts the
+    # higher true return first
+    np.testing.assert_allclose(np.asarray(a.obs)[:n, 0], np.asarray(b.obs)[:n, 0])
+    assert (np.asarray(a.reward).sum(-1)[:n] >= np.asarray(b.reward).sum(-1)[:n]).all()
+    assert (np.asarray(c.store.label)[:n] == 1.0).all()
+    # rankings of different groups start in different states
+    firsts = np.asarray(a.obs)[:n:3, 0]
+    assert len({tuple(np.round(x, 5)) for x in firsts}) > 1
+
+
+def test_same_start_rollouts_share_the_start_differ_by_noise_and_freeze_after_termination():
+    import jax.numpy as jnp
+
+    from envs.collection import same_start_rollouts
+    from envs.core import EnvFns
+    from rl_core.types import EnvSpec
+
+    def reset(key):  # a 1-d walker: position is the observation, terminates past x = 1
+        x = jax.random.uniform(key, (1,), minval=-0.1, maxval=0.1)
+        return x, x
+
+    def step(x, a):
+        x2 = x + a
+        return x2, x2, x2[0], x2[0] > 1.0
+
+    fns = EnvFns(reset=reset, step=step, spec=EnvSpec(name="line", observation_size=1, action_size=1,
+                                                      max_episode_steps=100))
+    act = lambda obs, key: jnp.full(obs.shape, 0.3)  # noqa: E731
+    seg, drawn = same_start_rollouts(fns, act, jax.random.PRNGKey(0), groups=2, k=3, length=6,
+                                     noise_scales=jnp.array([0.0, 0.1, 0.2]), render_fn=lambda x: x)
+    assert seg.obs.shape == (2, 3, 6, 1) and drawn.shape == (2, 3, 6, 1)
+    obs = np.asarray(seg.obs)[..., 0]
+    np.testing.assert_allclose(obs[:, :, 0], obs[:, :1, 0].repeat(3, 1))  # one start state per group
+    assert obs[0, 0, 0] != obs[1, 0, 0]
+    np.testing.assert_allclose(np.diff(obs[:, 0], axis=-1)[:, :3], 0.3, atol=1e-6)  # member 0 has no noise
+    assert np.abs(obs[:, 1] - obs[:, 0]).max() > 1e-3  # the noise separates the others
+    np.testing.assert_allclose(np.asarray(drawn)[..., 0], obs)  # render states are the pre-step states
+    # member 0 passes x = 1 at its 4th step (x0 + 1.2): after that nothing moves and rewards are 0
+    rew, nxt = np.asarray(seg.reward)[:, 0], np.asarray(seg.next_obs)[..., 0][:, 0]
+    done_at = np.argmax(nxt > 1.0, axis=-1)
+    for g in range(2):
+        t = done_at[g]
+        assert (rew[g, t + 1:] == 0).all() and (nxt[g, t:] == nxt[g, t]).all()
+        assert (np.asarray(seg.action)[g, 0, t + 1:] == 0).all()
