@@ -163,11 +163,11 @@ def make_eval_fn(args, agent, q_fn, ds, group):
             return out
         return jax.vmap(one)(agent_states)
 
-    count = [0]
-
     def eval_fn(carry):
-        count[0] += 1
-        per_run = jax.device_get(eval_runs(carry.agent, jax.random.PRNGKey(10_000 + count[0])))
+        # the key depends on the agents' update count only, so a resumed run evaluates exactly as an
+        # uninterrupted one would
+        updates = int(np.asarray(carry.agent.step).reshape(-1)[0])
+        per_run = jax.device_get(eval_runs(carry.agent, jax.random.fold_in(jax.random.PRNGKey(10_000), updates)))
         if has_refs:
             per_run["normalized_score"] = ds.normalized_score(per_run["return"])
         per_run = group(per_run)

@@ -65,3 +65,15 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
     with pytest.raises(ValueError, match="cql_alpha"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])
+
+
+def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
+    base = TINY + ["--dataset-path", dataset_path, "--algo", "cql"]
+    whole = cql_cmd.main(base + ["--log-dir", str(tmp_path / "whole")])
+    # the same run stopped after its first chunk (30 updates, checkpointed), then resumed to 60
+    cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut")])
+    resumed = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    for k, v in whole["final"].items():
+        assert resumed["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
+    rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
+    assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
