@@ -26,7 +26,7 @@ from agents import sac
 from agents.bc import BCConfig, BCHparams, make_bc
 from agents.cql import CQLConfig, CQLHparams, make_cql
 from agents.iql import IQLConfig, IQLHparams, make_iql
-from rl_core import datasets, driver
+from rl_core import datasets, driver, sweep
 from rl_core.evaluation import evaluate
 from rl_core.offline import make_offline_step
 
@@ -60,6 +60,10 @@ def parse(argv=None):
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--log-dir", default=None, help="default runs/<algo>-<env>-<dataset>")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--devices", type=int, default=0,
+                   help="split the runs (seeds, or configurations x seeds) over this many devices; 0 = all")
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (cluster settings from the environment)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--collect-sac-steps", type=int, default=1_000_000, help="when generating the dataset")
     p.add_argument("--collect-size", type=int, default=1_000_000, help="when generating the dataset")
@@ -130,9 +134,10 @@ def main(argv=None) -> dict:
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     keys = jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(args.seeds)])
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
-    eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run)
+    carry, step_fn, real_runs = place_runs(args, carry, jax.vmap(step), args.seeds)
+    eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs)
     chunk = min(args.eval_every, args.steps)
-    result = driver.run(jax.vmap(step), carry, driver.DriverConfig(
+    result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
     final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
@@ -143,7 +148,29 @@ def main(argv=None) -> dict:
     return summary
 
 
-def make_eval_fn(args, agent, q_fn, ds, group):
+def place_runs(args, carry, vmapped_step, num_runs: int):
+    """Split the runs over `--devices` devices (all by default) with `rl_core.sweep`'s sharding.
+
+    Returns (carry, step, runs): with one device, the carry and step unchanged; with D > 1, the run
+    axis padded to a multiple of D (copies of the last run, dropped from every report), each
+    device holding its slice, and the step `shard_map`ped so that no device touches another's runs.
+    """
+    sweep.initialize_distributed(args.distributed)
+    devices = jax.devices()
+    n = len(devices) if args.devices == 0 else args.devices
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"--devices {args.devices}: this machine has {len(devices)} device(s)")
+    if n == 1:
+        return carry, vmapped_step, num_runs
+    mesh = sweep.run_mesh(devices[:n])
+    padded = sweep.padded_runs(num_runs, mesh)
+    carry = sweep.shard_runs(sweep.pad_runs(carry, padded), mesh)
+    print(f"{num_runs} runs over {n} devices ({padded // n} per device"
+          + (f", {padded - num_runs} padding runs" if padded > num_runs else "") + ")", flush=True)
+    return carry, sweep.sharded_step(vmapped_step, mesh, carry), num_runs
+
+
+def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None):
     """A host-side eval function over a vmapped carry: evaluates every run's deterministic policy.
 
     `group(per_run: dict[str, np.ndarray [R]]) -> dict[str, np.ndarray]` reshapes per-run values
@@ -167,7 +194,9 @@ def make_eval_fn(args, agent, q_fn, ds, group):
         # the key depends on the agents' update count only, so a resumed run evaluates exactly as an
         # uninterrupted one would
         updates = int(np.asarray(carry.agent.step).reshape(-1)[0])
-        per_run = jax.device_get(eval_runs(carry.agent, jax.random.fold_in(jax.random.PRNGKey(10_000), updates)))
+        per_run = sweep.gather_runs(eval_runs(carry.agent, jax.random.fold_in(jax.random.PRNGKey(10_000), updates)))
+        if num_runs is not None:  # drop the padding runs of a sharded sweep
+            per_run = {k: np.asarray(v)[:num_runs] for k, v in per_run.items()}
         if has_refs:
             per_run["normalized_score"] = ds.normalized_score(per_run["return"])
         per_run = group(per_run)

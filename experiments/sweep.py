@@ -67,9 +67,11 @@ def main(argv=None) -> dict:
     hp, keys, index = sweep.batch(base, configs, args.seeds, seed_offset=args.seed)
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
+    carry, step_fn, runs = cql_cmd.place_runs(args, carry, jax.vmap(step), len(index))
     n_cfg = len(configs)
     inner = cql_cmd.make_eval_fn(args, agent, q_fn, ds,
-                                 lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()})
+                                 lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()},
+                                 runs)
 
     def eval_fn(c):  # flatten per-config arrays into scalar metrics for the driver's logs
         out = inner(c)
@@ -77,7 +79,7 @@ def main(argv=None) -> dict:
         flat.update({f"cfg{i}/{k}": float(v[i]) for k, v in out.items() for i in range(n_cfg)})
         return flat
 
-    result = driver.run(jax.vmap(step), carry, driver.DriverConfig(
+    result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
         eval_every_chunks=1, resume=args.resume, progress=not args.no_progress), eval_fn=eval_fn,
         params_of=lambda c: c.agent)

@@ -60,7 +60,12 @@ class Checkpointer:
         except Exception as e:  # orbax raises several types for structure/shape mismatches
             raise CheckpointError(f"checkpoint {step} in {self.directory} does not match this run's "
                                   f"configuration: {e}") from e
-        out = [jax.numpy.asarray(restored[f"leaf_{i:05d}"]) if np.size(x) > 0 else jax.numpy.asarray(x)
+        def place(value, like):  # keep the template's placement (e.g. runs sharded over devices)
+            sharding = getattr(like, "sharding", None)
+            if sharding is not None and len(sharding.device_set) > 1:
+                return jax.make_array_from_callback(np.shape(value), sharding, lambda idx: np.asarray(value)[idx])
+            return jax.numpy.asarray(value)
+        out = [place(restored[f"leaf_{i:05d}"], x) if np.size(x) > 0 else jax.numpy.asarray(x)
                for i, x in enumerate(leaves)]
         return step, jax.tree.unflatten(treedef, out)
 

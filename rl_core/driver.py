@@ -21,6 +21,7 @@ import numpy as np
 
 from rl_core.checkpoint import Checkpointer
 from rl_core.logging import MetricLogger
+from rl_core.sweep import gather_runs
 
 
 class NonFiniteError(FloatingPointError):
@@ -79,7 +80,11 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         c, metrics = jax.lax.scan(counted_step, c, None, length=chunk)
         return c, metrics, _tree_all_finite(params_of(c))
 
-    ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir else None
+    multi_host = jax.process_count() > 1
+    if multi_host and config.log_dir:  # the metrics are gathered to every process; one of them writes
+        print("multi-host run: process 0 writes the logs; checkpoints (and so --resume) are not supported yet "
+              "with several processes", flush=True)
+    ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir and not multi_host else None
     start = 0
     if config.resume and ckpt is not None and ckpt.latest_step() is not None:
         start, carry = ckpt.restore(carry)
@@ -89,7 +94,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         start = start_iteration
     continuing = config.resume or bool(start_iteration)
     logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if continuing else None) \
-        if config.log_dir else None
+        if config.log_dir and jax.process_index() == 0 else None
 
     bar = None
     if config.progress:
@@ -103,7 +108,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         for c_idx in range(first_chunk, num_chunks):
             t0 = time.perf_counter()
             carry, metrics, params_ok = run_chunk(carry)
-            metrics = jax.device_get(metrics)
+            metrics = gather_runs(metrics)
             it_end = (c_idx + 1) * chunk
             _check_finite(metrics, it_end - chunk, chunk, params_ok)
             row = {"iteration": it_end, **{k: float(np.asarray(v)[-1].mean() if k.endswith("_total") else np.mean(v))

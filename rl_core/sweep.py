@@ -97,3 +97,105 @@ def share(carry: Any, shared: Sequence[str] = ("iteration",)) -> Any:
             raise ValueError(f"carry field {f!r} differs across runs, so it cannot be shared")
         out[f] = getattr(carry, f)[0]
     return carry.replace(**out)
+
+
+# ----------------------------------------------------------------------------- sharding over devices
+# A sweep's runs are independent, so the run axis (configurations x seeds) can be split over every
+# device with no communication at all: each device keeps its slice of the carries (agents, buffers,
+# environment states) and steps it with the vmapped step. `shard_map` makes that explicit (each
+# device runs `vmap(step)` on its local runs), and `NamedSharding` places the slices. Works across
+# hosts after `jax.distributed.initialize()` (see `initialize_distributed`), since the mesh is
+# built from the global device list and arrays are assembled from per-device pieces.
+
+RUN_AXIS = "runs"
+
+
+def _shard_map():
+    if hasattr(jax, "shard_map"):
+        return jax.shard_map
+    from jax.experimental.shard_map import shard_map  # older jax
+    return shard_map
+
+
+def run_mesh(devices: Sequence | None = None, axis: str = RUN_AXIS) -> jax.sharding.Mesh:
+    """A 1-d mesh over `devices` (default: every device of every process) named `axis`."""
+    devs = np.asarray(list(devices) if devices is not None else jax.devices())
+    return jax.sharding.Mesh(devs, (axis,))
+
+
+def padded_runs(num_runs: int, mesh: jax.sharding.Mesh) -> int:
+    """The smallest multiple of the mesh size that holds `num_runs` runs."""
+    d = mesh.devices.size
+    return -(-num_runs // d) * d
+
+
+def pad_runs(tree: Any, num_runs: int) -> Any:
+    """Repeat the last run along the leading axis until there are `num_runs` (padding is dropped later)."""
+    def pad(x):
+        x = jnp.asarray(x)
+        extra = num_runs - x.shape[0]
+        if extra < 0:
+            raise ValueError(f"cannot pad {x.shape[0]} runs down to {num_runs}")
+        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+    return jax.tree.map(pad, tree)
+
+
+def _spec(tree: Any, shared: Sequence[str], axis: str):
+    from jax.sharding import PartitionSpec as P
+    specs = jax.tree.map(lambda _: P(axis), tree)
+    if shared:
+        specs = specs.replace(**{f: jax.tree.map(lambda _: P(), getattr(tree, f)) for f in shared})
+    return specs
+
+
+def shard_runs(tree: Any, mesh: jax.sharding.Mesh, shared: Sequence[str] = (), axis: str = RUN_AXIS) -> Any:
+    """Place a batched pytree (leading axis = runs) so that each device holds only its slice.
+
+    The run count must divide evenly over the mesh (`pad_runs` first). Fields named in `shared`
+    (unbatched, e.g. the `iteration` of `vmap_runs`) are replicated. Multi-host safe: every process
+    passes the same full values and each device takes its own piece.
+    """
+    from jax.sharding import NamedSharding
+    specs = _spec(tree, shared, axis)
+    d = mesh.devices.size
+
+    def place(x, spec):
+        x = np.asarray(x)
+        if spec and x.shape[0] % d:
+            raise ValueError(f"{x.shape[0]} runs do not split evenly over {d} devices; pad them with "
+                             f"pad_runs(tree, padded_runs({x.shape[0]}, mesh)) first")
+        sharding = NamedSharding(mesh, spec)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+    return jax.tree.map(place, tree, specs)
+
+
+def sharded_step(step: Callable, mesh: jax.sharding.Mesh, example_carry: Any, shared: Sequence[str] = (),
+                 axis: str = RUN_AXIS) -> Callable:
+    """`step` (already vmapped over runs: carry -> (carry, metrics)) run by every device on its own
+    runs via `shard_map`. Nothing is communicated between devices; outputs stay sharded."""
+    from jax.sharding import PartitionSpec as P
+    specs = _spec(example_carry, shared, axis)
+    metric_specs = P(axis)
+
+    def local(c):
+        return step(c)
+    smap = _shard_map()
+    try:
+        return smap(local, mesh=mesh, in_specs=(specs,), out_specs=(specs, metric_specs), check_vma=False)
+    except TypeError:  # older jax spells it check_rep
+        return smap(local, mesh=mesh, in_specs=(specs,), out_specs=(specs, metric_specs), check_rep=False)
+
+
+def gather_runs(tree: Any) -> Any:
+    """Host copies of (possibly sharded, possibly multi-host) arrays, for logging and reports."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+def initialize_distributed(enabled: bool) -> None:
+    """`jax.distributed.initialize()` for multi-host runs (coordinator, process count and id from the
+    cluster environment, e.g. SLURM, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID)."""
+    if enabled:
+        jax.distributed.initialize()
