@@ -91,3 +91,92 @@ def make_online_step(env: VecEnv, agent: Agent, config: OnlineConfig):
         return new, metrics
 
     return init, step
+
+
+DATA_AXIS = "data"
+
+
+def make_data_parallel_online_step(env: VecEnv, agent: Agent, config: OnlineConfig, mesh=None):
+    """The online step of one large run with its environments split over the devices of `mesh`
+    (default: all local devices, axis "data").
+
+    Each of the D devices steps `env.num_envs // D` environments, keeps its own buffer of their
+    transitions and samples its own `config.batch_size` batch (so the global batch is D times
+    larger). Gradients are averaged over devices (`rl_core.optim.average_gradients_over`), so every
+    device applies the same update and the agent stays replicated. The carry is an `OnlineCarry`
+    whose non-agent leaves have a leading device axis [D, ...], sharded so that each device holds
+    only its slice; metrics are averaged over devices (counters ending in "_total" are summed).
+    Returns (init(key, hparams) -> carry, step(carry) -> (carry, metrics), mesh).
+    """
+    from jax.sharding import PartitionSpec as P
+
+    from envs.core import VecEnv as _VecEnv
+    from rl_core import optim
+    from rl_core.sweep import _shard_map
+    if mesh is None:
+        import numpy as np
+        mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()), (DATA_AXIS,))
+    axis = mesh.axis_names[0]
+    d = mesh.devices.size
+    if env.num_envs % d:
+        raise ValueError(f"num_envs ({env.num_envs}) must be a multiple of the number of devices ({d})")
+    if env.normalize_obs:
+        raise ValueError("observation normalisation keeps per-device statistics; it is not supported with "
+                         "data-parallel environments")
+    local_env = _VecEnv(env.fns, env.num_envs // d, max_episode_steps=env.max_episode_steps,
+                        autoreset=env.autoreset)
+    local_init, local_step = make_online_step(local_env, agent, config)
+    smap = _shard_map()
+
+    def split(c):  # agent replicated, everything else with a leading device axis
+        return c.agent, c.replace(agent=None)
+
+    def specs(c):
+        agent, rest = split(c)
+        return jax.tree.map(lambda _: P(), agent), jax.tree.map(lambda _: P(axis), rest)
+
+    def expand(tree):
+        return jax.tree.map(lambda x: x[None], tree)
+
+    def squeeze(tree):
+        return jax.tree.map(lambda x: x[0], tree)
+
+    def per_device_init(key, hparams):
+        # device 0 starts exactly like a single-device run from `key`; device i > 0 from fold_in(key, i),
+        # so environments differ across devices while the agent (always from `key`) is the same
+        i = jax.lax.axis_index(axis)
+        k_dev = jnp.where(i == 0, key, jax.random.fold_in(key, i))
+        c = local_init(k_dev, hparams).replace(agent=local_init(key, hparams).agent)
+        agent_state, rest = split(c)
+        return agent_state, expand(rest)
+
+    def wrap(fn, **kw):
+        try:
+            return smap(fn, mesh=mesh, check_vma=False, **kw)
+        except TypeError:  # older jax
+            return smap(fn, mesh=mesh, check_rep=False, **kw)
+
+    def init(key, hparams):
+        a_spec, r_spec = specs(jax.eval_shape(local_init, key, hparams))
+        h_spec = jax.tree.map(lambda _: P(), hparams)
+        out = wrap(per_device_init, in_specs=(P(), h_spec), out_specs=(a_spec, r_spec))(key, hparams)
+        return out[1].replace(agent=out[0])
+
+    def per_device_step(agent_state, rest):
+        c = squeeze(rest).replace(agent=agent_state)
+        with optim.average_gradients_over(axis):
+            c, metrics = local_step(c)
+        metrics = {k: (jax.lax.psum(v, axis) if k.endswith("_total") else jax.lax.pmean(v, axis))
+                   for k, v in metrics.items()}
+        agent_state, rest = split(c)
+        return agent_state, expand(rest), metrics
+
+    def step(carry):
+        agent_state, rest = split(carry)
+        a_spec, r_spec = specs(carry)
+        fn = wrap(per_device_step, in_specs=(a_spec, r_spec), out_specs=(a_spec, r_spec, P()))
+        agent_state, rest, metrics = fn(agent_state, rest)
+        return rest.replace(agent=agent_state), metrics
+
+    return init, step, mesh
+

@@ -6,10 +6,26 @@ pytree stays the one source of truth.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import jax
 import optax
+
+_GRAD_AXES: list[str] = []  # mesh axes to average gradients over, set while tracing a data-parallel step
+
+
+@contextlib.contextmanager
+def average_gradients_over(axis_name: str):
+    """While a step is traced inside this context (under `shard_map` with a mesh axis `axis_name`),
+    every `apply_updates` first averages its gradients over that axis with `lax.pmean`. Every agent
+    applies its gradients through `apply_updates`, so data parallelism needs no change to any agent.
+    With equal per-device batches this is the gradient of the loss on the union of the batches."""
+    _GRAD_AXES.append(axis_name)
+    try:
+        yield
+    finally:
+        _GRAD_AXES.pop()
 
 
 def adam(weight_decay: float | None = None) -> optax.GradientTransformation:
@@ -29,6 +45,8 @@ def set_learning_rate(opt_state: Any, learning_rate: jax.Array) -> Any:
 def apply_updates(tx: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any,
                   learning_rate: jax.Array) -> tuple[Any, Any]:
     """One optimiser step at `learning_rate`; returns (new_params, new_opt_state)."""
+    for axis in _GRAD_AXES:
+        grads = jax.lax.pmean(grads, axis)
     opt_state = set_learning_rate(opt_state, learning_rate)
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state

@@ -73,9 +73,70 @@ def check_sweep_command(tmp):
             np.testing.assert_allclose(r3[k], r1[k], rtol=1e-4, atol=1e-4)
 
 
+def check_gradient_averaging():
+    from jax.sharding import PartitionSpec as P
+
+    from rl_core import optim
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
+    tx = optim.adam()
+    params = {"w": jnp.arange(3.0)}
+    grads = jnp.arange(24.0).reshape(8, 3) ** 1.5  # one gradient per device
+
+    def per_device(g):
+        with optim.average_gradients_over("data"):
+            new, _ = optim.apply_updates(tx, {"w": g[0]}, tx.init(params), params, 0.1)
+        return new["w"][None]
+    out = jax.jit(sweep._shard_map()(per_device, mesh=mesh, in_specs=P("data"), out_specs=P("data")))(grads)
+    want, _ = optim.apply_updates(tx, {"w": grads.mean(0)}, tx.init(params), params, 0.1)
+    np.testing.assert_allclose(np.asarray(out), np.tile(np.asarray(want["w"]), (8, 1)), rtol=1e-6)
+
+
+def check_data_parallel_online():
+    import envs
+    from agents.sac import SACConfig, SACHparams, make_sac
+    from rl_core.online import OnlineConfig, make_data_parallel_online_step, make_online_step
+    agent = make_sac(SACConfig(hidden_sizes=(16, 16)))
+    config = OnlineConfig(batch_size=16, buffer_rows=64, warmup_steps=4, updates_per_step=2)
+    hp = SACHparams()
+
+    # on a 1-device mesh the data-parallel step is exactly the plain one
+    env2 = envs.make("point_mass", 2)
+    init, step = make_online_step(env2, agent, config)
+    mesh1 = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("data",))
+    dinit, dstep, _ = make_data_parallel_online_step(env2, agent, config, mesh1)
+    plain = run_chunks(step, jax.jit(init)(jax.random.PRNGKey(0), hp), n=20)
+    dp = run_chunks(dstep, jax.jit(dinit)(jax.random.PRNGKey(0), hp), n=20)
+    for k in ("critic_loss", "episode_return", "env_steps_total"):
+        np.testing.assert_allclose(dp.history[-1][k], plain.history[-1][k], rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(plain.carry.agent.actor_params), jax.tree.leaves(dp.carry.agent.actor_params)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+
+    # 16 environments over 8 devices: 2 each, own buffers, one replicated agent
+    env16 = envs.make("point_mass", 16)
+    dinit, dstep, mesh = make_data_parallel_online_step(env16, agent, config)
+    res = run_chunks(dstep, jax.jit(dinit)(jax.random.PRNGKey(0), hp), n=20)
+    assert res.trace_count == 1
+    c = res.carry
+    assert res.history[-1]["env_steps_total"] == 20 * 16
+    obs = c.env.obs
+    assert obs.shape == (8, 2, 8) and len(obs.addressable_shards) == 8
+    assert all(s.data.shape == (1, 2, 8) for s in obs.addressable_shards)
+    firsts = np.asarray(obs)[:, 0]
+    assert len({tuple(np.round(x, 5)) for x in firsts}) == 8  # every device runs different environments
+    buf = c.buffer.data.obs
+    assert buf.shape == (8, 64, 2, 8) and all(s.data.shape == (1, 64, 2, 8) for s in buf.addressable_shards)
+    for leaf in jax.tree.leaves(c.agent.critic_params):  # replicated, and equal on every device
+        shards = [np.asarray(s.data) for s in leaf.addressable_shards]
+        assert len(shards) == 8 and all(np.array_equal(shards[0], x) for x in shards[1:])
+    # learning starts once a device holds a batch: (steps + 1) * 2 envs >= 16, i.e. from step 7
+    assert int(np.asarray(c.agent.step)) == 2 * (20 - 7)
+
+
 if __name__ == "__main__":
     assert len(jax.devices()) == 8, jax.devices()
     check_sharded_equals_unsharded(runs=8, devices=8)
     check_sharded_equals_unsharded(runs=6, devices=4)  # padded to 8
+    check_gradient_averaging()
+    check_data_parallel_online()
     check_sweep_command(sys.argv[1])
     print("sharding checks passed")
