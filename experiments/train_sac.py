@@ -18,7 +18,8 @@ import envs
 from agents.sac import SACConfig, SACHparams, make_sac
 from rl_core import driver
 from rl_core.evaluation import evaluate
-from rl_core.online import OnlineConfig, make_online_step
+from rl_core.online import DATA_AXIS, OnlineConfig, make_data_parallel_online_step, make_online_step
+from rl_core.sweep import initialize_distributed
 
 
 def build(args):
@@ -28,7 +29,18 @@ def build(args):
     agent = make_sac(SACConfig(hidden_sizes=tuple(args.hidden)))
     online = OnlineConfig(batch_size=args.batch_size, buffer_rows=max(args.steps // args.num_envs, 1),
                           warmup_steps=args.warmup, updates_per_step=args.updates_per_step)
-    init, step = make_online_step(env, agent, online)
+    initialize_distributed(getattr(args, "distributed", False))
+    devices = jax.devices()
+    n = len(devices) if getattr(args, "devices", 1) == 0 else getattr(args, "devices", 1)
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"--devices {args.devices}: this machine has {len(devices)} device(s)")
+    if n == 1:
+        init, step = make_online_step(env, agent, online)
+    else:  # the environments (and their buffers) split over devices, gradients averaged
+        import numpy as np
+        mesh = jax.sharding.Mesh(np.asarray(devices[:n]), (DATA_AXIS,))
+        init, step, _ = make_data_parallel_online_step(env, agent, online, mesh)
+        init = jax.jit(init)  # shard_map needs its closed-over constants staged, not committed to one device
     return env, eval_env, agent, init, step
 
 
@@ -49,6 +61,11 @@ def parse(argv=None):
     p.add_argument("--chunk", type=int, default=500, help="vector steps per compiled chunk")
     p.add_argument("--log-dir", default="runs/sac")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--devices", type=int, default=1,
+                   help="split --num-envs over this many devices (0 = all), averaging gradients; the batch size "
+                        "is per device")
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (cluster settings from the environment)")
     args = p.parse_args(argv)
     if args.steps < args.num_envs:
         p.error(f"--steps ({args.steps}) must be at least --num-envs ({args.num_envs})")

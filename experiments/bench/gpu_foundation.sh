@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal
+#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -44,6 +44,9 @@ case $part in
       cp /tmp/sac_$env/$env/metrics.csv "$OUT/sac_${env}_metrics.csv" 2>/dev/null
       cp /tmp/sac_$env/sac_learning.json "$OUT/sac_$env.json" 2>/dev/null
     done ;;
+  scaling)  # needs a kind with several GPUs (issue #8); NCCL's NVLink multicast stays off
+    NCCL_NVLS_ENABLE=0 timeout 570 python -m experiments.bench.sweep_scaling --runs 64 --devices 1 2 4 8 \
+      --out "$OUT/sweep_scaling.json" 2>&1 | filter | tee "$OUT/sweep_scaling.log" ;;
   goal)
     timeout 570 python -m experiments.goal_compare --task reacher --seeds 3 --num-envs 256 --steps 1024000 \
       --updates-per-step 16 --variants oracle adversarial naive no-balance no-regularisation raq \
