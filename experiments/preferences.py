@@ -115,7 +115,7 @@ class PrefLoop(NamedTuple):
     """The loop's pure functions. `propose` and `ingest` are the two halves of a feedback round, for
     a teacher outside the compiled loop (a person): `propose(carry, round) -> (queries, render_a,
     render_b)` selects the round's queries without changing the carry, and `ingest(carry, round,
-    queries) -> carry` stores the labelled ones (label/weight filled in) and retrains the reward model."""
+    shown, answered) -> carry` stores the answered ones and retrains the reward model."""
 
     init: object
     step: object
@@ -198,7 +198,8 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          stored=jnp.zeros((), jnp.int32), queries_used=jnp.zeros((), jnp.int32), key=key,
                          iteration=jnp.zeros((), jnp.int32), last_return=zeros, learned_return=zeros,
                          last_learned_return=zeros, feedback=feedback,
-                         render=jnp.zeros((config.buffer_rows, config.num_envs, render_size)) if human else None,
+                         render=(jnp.zeros((config.buffer_rows, config.num_envs, render_size))
+                                 if human and not ranking else None),  # rankings draw their own rollouts
                          rounds_done=jnp.zeros((), jnp.int32) if human else None)
 
     def sample_pairs(buf, key, n, with_rows=False):
@@ -289,7 +290,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         """Round r's queries and their render states: pairs (PreferenceBatch [q], [q, H, D] for a,
         [q, H, D] for b), or rankings (RankingBatch [groups, k], [groups, k, H, D], None)."""
         if ranking:
-            asked, drawn = select_ranked(c, round_key(c, r, 1), with_render=c.render is not None)
+            asked, drawn = select_ranked(c, round_key(c, r, 1), with_render=human)
             return asked, drawn, None
         asked, (row_a, env_a), (row_b, env_b) = select(c, c.buffer, round_key(c, r, 1))
         steps = jnp.arange(h)
