@@ -134,9 +134,11 @@ def check_data_parallel_online():
 
 if __name__ == "__main__":
     assert len(jax.devices()) == 8, jax.devices()
-    check_sharded_equals_unsharded(runs=8, devices=8)
-    check_sharded_equals_unsharded(runs=6, devices=4)  # padded to 8
-    check_gradient_averaging()
-    check_data_parallel_online()
-    check_sweep_command(sys.argv[1])
-    print("sharding checks passed")
+    part = sys.argv[2]
+    if part == "core":
+        check_sharded_equals_unsharded(runs=8, devices=8)
+        check_gradient_averaging()
+        check_data_parallel_online()
+    else:  # the sweep command, with padding (4 runs over 3 devices)
+        check_sweep_command(sys.argv[1])
+    print(f"sharding checks passed: {part}")
