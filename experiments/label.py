@@ -181,8 +181,11 @@ def create_app(queries_path: str, answers_path: str | None = None, export_path: 
 
 
 def _clip_size(queries: pq.QuerySet) -> tuple[int, int]:
-    from PIL import Image
     import io
+
+    from PIL import Image
+    if len(queries) == 0:  # a round whose candidate segments were all invalid: nothing to show
+        return 240, 180
     with Image.open(io.BytesIO(queries.clips[0][0])) as im:
         return im.size
 
