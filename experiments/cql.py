@@ -156,13 +156,11 @@ def place_runs(args, carry, vmapped_step, num_runs: int):
     device holding its slice, and the step `shard_map`ped so that no device touches another's runs.
     """
     sweep.initialize_distributed(args.distributed)
-    devices = jax.devices()
-    n = len(devices) if args.devices == 0 else args.devices
-    if not 1 <= n <= len(devices):
-        raise ValueError(f"--devices {args.devices}: this machine has {len(devices)} device(s)")
+    devices = sweep.select_devices(args.devices)
+    n = len(devices)
     if n == 1:
         return carry, vmapped_step, num_runs
-    mesh = sweep.run_mesh(devices[:n])
+    mesh = sweep.run_mesh(devices)
     padded = sweep.padded_runs(num_runs, mesh)
     carry = sweep.shard_runs(sweep.pad_runs(carry, padded), mesh)
     print(f"{num_runs} runs over {n} devices ({padded // n} per device"

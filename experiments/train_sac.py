@@ -19,7 +19,7 @@ from agents.sac import SACConfig, SACHparams, make_sac
 from rl_core import driver
 from rl_core.evaluation import evaluate
 from rl_core.online import DATA_AXIS, OnlineConfig, make_data_parallel_online_step, make_online_step
-from rl_core.sweep import initialize_distributed
+from rl_core.sweep import initialize_distributed, select_devices
 
 
 def build(args):
@@ -30,15 +30,12 @@ def build(args):
     online = OnlineConfig(batch_size=args.batch_size, buffer_rows=max(args.steps // args.num_envs, 1),
                           warmup_steps=args.warmup, updates_per_step=args.updates_per_step)
     initialize_distributed(getattr(args, "distributed", False))
-    devices = jax.devices()
-    n = len(devices) if getattr(args, "devices", 1) == 0 else getattr(args, "devices", 1)
-    if not 1 <= n <= len(devices):
-        raise ValueError(f"--devices {args.devices}: this machine has {len(devices)} device(s)")
-    if n == 1:
+    devices = select_devices(getattr(args, "devices", 1))
+    if len(devices) == 1:
         init, step = make_online_step(env, agent, online)
     else:  # the environments (and their buffers) split over devices, gradients averaged
         import numpy as np
-        mesh = jax.sharding.Mesh(np.asarray(devices[:n]), (DATA_AXIS,))
+        mesh = jax.sharding.Mesh(np.asarray(devices), (DATA_AXIS,))
         init, step, _ = make_data_parallel_online_step(env, agent, online, mesh)
         init = jax.jit(init)  # shard_map needs its closed-over constants staged, not committed to one device
     return env, eval_env, agent, init, step

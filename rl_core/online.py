@@ -112,7 +112,7 @@ def make_data_parallel_online_step(env: VecEnv, agent: Agent, config: OnlineConf
 
     from envs.core import VecEnv as _VecEnv
     from rl_core import optim
-    from rl_core.sweep import _shard_map
+    from rl_core.sweep import shard_map_unchecked
     if mesh is None:
         import numpy as np
         mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()), (DATA_AXIS,))
@@ -126,7 +126,6 @@ def make_data_parallel_online_step(env: VecEnv, agent: Agent, config: OnlineConf
     local_env = _VecEnv(env.fns, env.num_envs // d, max_episode_steps=env.max_episode_steps,
                         autoreset=env.autoreset)
     local_init, local_step = make_online_step(local_env, agent, config)
-    smap = _shard_map()
 
     def split(c):  # agent replicated, everything else with a leading device axis
         return c.agent, c.replace(agent=None)
@@ -150,11 +149,8 @@ def make_data_parallel_online_step(env: VecEnv, agent: Agent, config: OnlineConf
         agent_state, rest = split(c)
         return agent_state, expand(rest)
 
-    def wrap(fn, **kw):
-        try:
-            return smap(fn, mesh=mesh, check_vma=False, **kw)
-        except TypeError:  # older jax
-            return smap(fn, mesh=mesh, check_rep=False, **kw)
+    def wrap(fn, in_specs, out_specs):
+        return shard_map_unchecked(fn, mesh, in_specs, out_specs)
 
     def init(key, hparams):
         a_spec, r_spec = specs(jax.eval_shape(local_init, key, hparams))

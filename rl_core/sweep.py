@@ -110,11 +110,26 @@ def share(carry: Any, shared: Sequence[str] = ("iteration",)) -> Any:
 RUN_AXIS = "runs"
 
 
-def _shard_map():
+def shard_map_unchecked(fn: Callable, mesh: jax.sharding.Mesh, in_specs, out_specs) -> Callable:
+    """`shard_map` without replication checking, on both jax versions we support: `jax.shard_map`
+    with `check_vma`, or the older `jax.experimental.shard_map` with `check_rep`."""
     if hasattr(jax, "shard_map"):
-        return jax.shard_map
-    from jax.experimental.shard_map import shard_map  # older jax
-    return shard_map
+        smap = jax.shard_map
+    else:
+        from jax.experimental.shard_map import shard_map as smap
+    try:
+        return smap(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+    except TypeError:
+        return smap(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
+
+
+def select_devices(requested: int) -> list:
+    """The first `requested` devices (0 = all of them), with a clear error past the machine's count."""
+    devices = jax.devices()
+    n = len(devices) if requested == 0 else requested
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"--devices {requested}: this machine has {len(devices)} device(s)")
+    return devices[:n]
 
 
 def run_mesh(devices: Sequence | None = None, axis: str = RUN_AXIS) -> jax.sharding.Mesh:
@@ -175,15 +190,7 @@ def sharded_step(step: Callable, mesh: jax.sharding.Mesh, example_carry: Any, sh
     runs via `shard_map`. Nothing is communicated between devices; outputs stay sharded."""
     from jax.sharding import PartitionSpec as P
     specs = _spec(example_carry, shared, axis)
-    metric_specs = P(axis)
-
-    def local(c):
-        return step(c)
-    smap = _shard_map()
-    try:
-        return smap(local, mesh=mesh, in_specs=(specs,), out_specs=(specs, metric_specs), check_vma=False)
-    except TypeError:  # older jax spells it check_rep
-        return smap(local, mesh=mesh, in_specs=(specs,), out_specs=(specs, metric_specs), check_rep=False)
+    return shard_map_unchecked(step, mesh, in_specs=(specs,), out_specs=(specs, P(axis)))
 
 
 def gather_runs(tree: Any) -> Any:

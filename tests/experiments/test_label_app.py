@@ -106,6 +106,15 @@ class Server:
         self.app.config["labelling"]["log"].close()
 
 
+def open_page(browser, qpath, first_line):
+    """A server for `qpath` and a page showing it, once `first_line` is on screen."""
+    server = Server(qpath)
+    page = browser.new_page()
+    page.goto(server.url)
+    page.wait_for_selector(f"text={first_line}")
+    return server, page
+
+
 def _answers(path):
     return [json.loads(x) for x in open(path).read().splitlines()[1:]]
 
@@ -113,10 +122,7 @@ def _answers(path):
 def test_pairs_by_click_and_keyboard_and_resume_after_restart(tmp_path, browser):
     qpath = tmp_path / "q.h5"
     write_pairs(qpath)
-    server = Server(qpath)
-    page = browser.new_page()
-    page.goto(server.url)
-    page.wait_for_selector("text=Answered 0 of 4")
+    server, page = open_page(browser, qpath, "Answered 0 of 4")
     assert page.eval_on_selector("#clip-0 img", "img => img.complete && img.naturalWidth") == 64
     page.click("#btn-left")
     page.wait_for_selector("text=Answered 1 of 4")
@@ -142,10 +148,7 @@ def test_pairs_by_click_and_keyboard_and_resume_after_restart(tmp_path, browser)
 def test_ranking_by_click_and_keys(tmp_path, browser):
     qpath = tmp_path / "r.h5"
     write_rankings(qpath)
-    server = Server(qpath)
-    page = browser.new_page()
-    page.goto(server.url)
-    page.wait_for_selector("text=Answered 0 of 2")
+    server, page = open_page(browser, qpath, "Answered 0 of 2")
     page.click("#btn-submit")  # not all ranked yet: an error, nothing saved
     page.wait_for_selector("text=Rank all 3 clips first.")
     page.click("#clip-2")

@@ -86,7 +86,7 @@ def check_gradient_averaging():
         with optim.average_gradients_over("data"):
             new, _ = optim.apply_updates(tx, {"w": g[0]}, tx.init(params), params, 0.1)
         return new["w"][None]
-    out = jax.jit(sweep._shard_map()(per_device, mesh=mesh, in_specs=P("data"), out_specs=P("data")))(grads)
+    out = jax.jit(sweep.shard_map_unchecked(per_device, mesh, in_specs=P("data"), out_specs=P("data")))(grads)
     want, _ = optim.apply_updates(tx, {"w": grads.mean(0)}, tx.init(params), params, 0.1)
     np.testing.assert_allclose(np.asarray(out), np.tile(np.asarray(want["w"]), (8, 1)), rtol=1e-6)
 
