@@ -11,9 +11,18 @@ values at next states rather than at s.
 Lagrange mode (`lagrange=True`) multiplies the penalty by α' = clip(exp(log α'), 0, 1e6), trained
 by dual descent to hold the gap near `target_action_gap`.
 
-All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in one
-call on [B, 1+3N] actions, so the critics' forward pass over all sampled actions is one set of
-batched matmuls.
+Speed (experiments/bench/cql_speed.py measures each choice):
+- All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in
+  one call on [B, 1+3N] actions, so the critics' pass over all sampled actions is one set of
+  batched matmuls. The state enters that call once per state, not once per action: the first layer
+  computes s·W_s once and adds it to a·W_a (`rl_core.networks.ConcatDense`).
+- `fused_update=True` (default): critic, actor and temperature losses are differentiated in one
+  backward pass at the pre-update parameters, so the actor's objective uses the critic from before
+  this step's critic update. That is the order of the authors' code (its policy loss is computed
+  before the Q-function step) and of JaxCQL. `fused_update=False` keeps the sequential order (actor
+  against the freshly updated critic), which costs a second dependent pass per update.
+- `critic_dtype="bfloat16"` runs the critics' matmuls and activations in bf16 with float32
+  parameters and losses.
 
 Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
 and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,
@@ -68,6 +77,7 @@ class CQLConfig(NamedTuple):
     next_action_scoring: str = "current"  # "current": Q(s, a'~π(s')); "next": Q(s', a'~π(s'))
     autotune_alpha: bool = True
     critic_dtype: str | None = None  # "bfloat16" runs the critics' matmuls in bf16 (speed; measure learning)
+    fused_update: bool = True  # one backward pass for critic, actor and temperature (see the module doc)
 
 
 @struct.dataclass
@@ -123,14 +133,12 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         b = batch.obs.shape[0]
         at_s = [batch.action[:, None], rand_a, pi_a] + ([next_a] if config.next_action_scoring == "current" else [])
         actions = jnp.concatenate(at_s, axis=1)  # [B, 1+2N(+N), d]
-        obs = jnp.broadcast_to(batch.obs[:, None], (b, actions.shape[1], batch.obs.shape[-1]))
-        q_all = nets.critic.apply(critic_params, obs, actions)  # [K, B, 1+...]
+        q_all = nets.critic.apply(critic_params, batch.obs[:, None], actions)  # [K, B, 1+...]
         q_data, q_rand, q_pi = q_all[..., 0], q_all[..., 1:1 + n], q_all[..., 1 + n:1 + 2 * n]
         if config.next_action_scoring == "current":
             q_next = q_all[..., 1 + 2 * n:]
         else:
-            nobs = jnp.broadcast_to(batch.next_obs[:, None], (b, n, batch.obs.shape[-1]))
-            q_next = nets.critic.apply(critic_params, nobs, next_a)
+            q_next = nets.critic.apply(critic_params, batch.next_obs[:, None], next_a)
         td = jnp.mean((q_data - target[None]) ** 2, axis=1)  # [K]
         lse = cql_importance_sampled_logsumexp(q_rand, q_pi, q_next, pi_logp[None], next_logp[None],
                                                state.spec.action_size, hp.cql_temperature)  # [K, B]
@@ -151,31 +159,60 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         key, k_rand, k_pi, k_next, k_tgt, k_actor = jax.random.split(state.key, 6)
         b, d = batch.action.shape
 
-        # Policy proposals at s and s' from one actor pass over [s; s'] (no gradient to the actor here).
-        mean, log_std = nets.actor.apply(state.actor_params, jnp.concatenate([batch.obs, batch.next_obs]))
-        mean, log_std = jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std)
-        pi_a, pi_logp = _sample_n(k_pi, mean[:b], log_std[:b], n, spec)
-        next_a, next_logp = _sample_n(k_next, mean[b:], log_std[b:], n, spec)
         rand_a = jax.random.uniform(k_rand, (b, n, d), minval=spec.action_low, maxval=spec.action_high)
-
-        # Backup: min over critics; optionally max over the N proposals at s' (max-backup).
         alpha = jnp.exp(state.log_alpha)
-        if config.max_backup:
-            nobs = jnp.broadcast_to(batch.next_obs[:, None], (b, n, batch.obs.shape[-1]))
-            tq = nets.critic.apply(state.target_critic_params, nobs, next_a).min(axis=0)  # [B, N]
-            best = jnp.argmax(tq, axis=-1)
-            next_q = jnp.take_along_axis(tq, best[:, None], -1)[:, 0]
-            nlogp = jnp.take_along_axis(next_logp, best[:, None], -1)[:, 0]
-        else:
-            a1, nlogp = sample_tanh_gaussian(k_tgt, mean[b:], log_std[b:], spec.action_low, spec.action_high)
-            next_q = nets.critic.apply(state.target_critic_params, batch.next_obs, a1).min(axis=0)
-        if config.backup_entropy:
-            next_q = next_q - alpha * nlogp
-        target = jax.lax.stop_gradient(hp.reward_scale * batch.reward + hp.discount * batch.discount_mask * next_q)
+        target_entropy = -hp.target_entropy_scale * d
 
-        samples = (rand_a, pi_a, pi_logp, next_a, next_logp)
-        (c_loss, aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, batch, target, samples)
+        def proposals_and_target(mean, log_std):
+            """Policy proposals at s and s' and the backup target, from the actor's outputs on [s; s']."""
+            mean, log_std = jax.lax.stop_gradient(mean), jax.lax.stop_gradient(log_std)
+            pi_a, pi_logp = _sample_n(k_pi, mean[:b], log_std[:b], n, spec)
+            next_a, next_logp = _sample_n(k_next, mean[b:], log_std[b:], n, spec)
+            # Backup: min over critics; optionally max over the N proposals at s' (max-backup).
+            if config.max_backup:
+                tq = nets.critic.apply(state.target_critic_params, batch.next_obs[:, None], next_a).min(axis=0)
+                best = jnp.argmax(tq, axis=-1)  # tq: [B, N]
+                next_q = jnp.take_along_axis(tq, best[:, None], -1)[:, 0]
+                nlogp = jnp.take_along_axis(next_logp, best[:, None], -1)[:, 0]
+            else:
+                a1, nlogp = sample_tanh_gaussian(k_tgt, mean[b:], log_std[b:], spec.action_low, spec.action_high)
+                next_q = nets.critic.apply(state.target_critic_params, batch.next_obs, a1).min(axis=0)
+            if config.backup_entropy:
+                next_q = next_q - alpha * nlogp
+            target = jax.lax.stop_gradient(hp.reward_scale * batch.reward + hp.discount * batch.discount_mask * next_q)
+            return (rand_a, pi_a, pi_logp, next_a, next_logp), target
+
+        # Actor: behaviour cloning for the first bc_steps updates, then the SAC objective.
+        def actor_loss_from(m, ls, critic_params):
+            a, logp = sample_tanh_gaussian(k_actor, m, ls, spec.action_low, spec.action_high)
+            q = nets.critic.apply(critic_params, batch.obs, a).min(axis=0)
+            sac_loss = jnp.mean(alpha * logp - q)
+            bc_loss = jnp.mean(alpha * logp - tanh_gaussian_log_prob(batch.action, m, ls, spec.action_low,
+                                                                     spec.action_high))
+            return jnp.where(state.step < config.bc_steps, bc_loss, sac_loss), logp
+
+        both_obs = jnp.concatenate([batch.obs, batch.next_obs])
+        if config.fused_update:
+            # One backward pass for every loss, all at the pre-update parameters (the actor sees the
+            # critic before this step's critic update, as in the authors' code and JaxCQL). One actor
+            # pass over [s; s'] gives the proposals (without gradient) and the actor loss at s.
+            def total_loss(params):
+                actor_p, critic_p, log_alpha = params
+                mean, log_std = nets.actor.apply(actor_p, both_obs)
+                samples, target = proposals_and_target(mean, log_std)
+                c_loss, aux = critic_loss(critic_p, state, batch, target, samples)
+                a_loss, logp = actor_loss_from(mean[:b], log_std[:b], jax.lax.stop_gradient(critic_p))
+                t_loss = sac.alpha_loss(log_alpha, logp, target_entropy) if config.autotune_alpha else 0.0
+                return c_loss + a_loss + t_loss, (c_loss, a_loss, logp, aux)
+
+            grads, (c_loss, a_loss, logp, aux) = jax.grad(total_loss, has_aux=True)(
+                (state.actor_params, state.critic_params, state.log_alpha))
+            a_grads, c_grads, g_alpha = grads
+        else:
+            # The actor and temperature step after the critic step, against the updated critic.
+            samples, target = proposals_and_target(*nets.actor.apply(state.actor_params, both_obs))
+            (c_loss, aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+                state.critic_params, state, batch, target, samples)
         critic_params, critic_opt = optim.apply_updates(nets.tx, c_grads, state.critic_opt, state.critic_params,
                                                         hp.critic_lr)
         log_ap, ap_opt = state.log_alpha_prime, state.alpha_prime_opt
@@ -184,27 +221,18 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
                                                                     hp.cql_alpha).sum())(log_ap)
             log_ap, ap_opt = optim.apply_updates(nets.tx, ap_grad, ap_opt, log_ap, hp.alpha_prime_lr)
             log_ap = jnp.clip(log_ap, -10.0, jnp.log(1e6))
-        state = state.replace(critic_params=critic_params, critic_opt=critic_opt, log_alpha_prime=log_ap,
-                              alpha_prime_opt=ap_opt)
-
-        # Actor: behaviour cloning for the first bc_steps updates, then the SAC objective.
-        def actor_loss(actor_params):
-            m, ls = nets.actor.apply(actor_params, batch.obs)
-            a, logp = sample_tanh_gaussian(k_actor, m, ls, spec.action_low, spec.action_high)
-            q = nets.critic.apply(state.critic_params, batch.obs, a).min(axis=0)
-            sac_loss = jnp.mean(alpha * logp - q)
-            bc_loss = jnp.mean(alpha * logp - tanh_gaussian_log_prob(batch.action, m, ls, spec.action_low,
-                                                                     spec.action_high))
-            return jnp.where(state.step < config.bc_steps, bc_loss, sac_loss), logp
-
-        (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor_params)
+        if not config.fused_update:
+            (a_loss, logp), a_grads = jax.value_and_grad(
+                lambda p: actor_loss_from(*nets.actor.apply(p, batch.obs), critic_params), has_aux=True)(
+                state.actor_params)
+            g_alpha = jax.grad(sac.alpha_loss)(state.log_alpha, logp, target_entropy)
         actor_params, actor_opt = optim.apply_updates(nets.tx, a_grads, state.actor_opt, state.actor_params,
                                                       hp.actor_lr)
         log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
         if config.autotune_alpha:
-            g = jax.grad(sac.alpha_loss)(log_alpha, logp, -hp.target_entropy_scale * d)
-            log_alpha, alpha_opt = optim.apply_updates(nets.tx, g, alpha_opt, log_alpha, hp.alpha_lr)
+            log_alpha, alpha_opt = optim.apply_updates(nets.tx, g_alpha, alpha_opt, log_alpha, hp.alpha_lr)
         state = state.replace(
+            critic_params=critic_params, critic_opt=critic_opt, log_alpha_prime=log_ap, alpha_prime_opt=ap_opt,
             actor_params=actor_params, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
             target_critic_params=optim.polyak(state.target_critic_params, critic_params, hp.tau),
             key=key, step=state.step + 1)

@@ -13,10 +13,12 @@ segments of one episode can be sampled; preference learning needs that. Each ite
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -135,3 +137,46 @@ def sample_from_arrays(data: Any, key: jax.Array, batch_size: int) -> Any:
     n = jax.tree.leaves(data)[0].shape[0]
     idx = jax.random.randint(key, (batch_size,), 0, n)
     return jax.tree.map(lambda x: x[idx], data)
+
+
+def make_packed_sampler(data: Any) -> Callable[[jax.Array, int], Any]:
+    """`sample(key, batch_size)`, equal to `sample_from_arrays(data, key, batch_size)`, from one gather.
+
+    The leaves of `data` (flat arrays [N, ...]) are packed once into a float32 matrix [N, F], so a
+    batch is a single row gather instead of one per leaf (six for a `Transition`); on a GPU each
+    gather is a separate kernel. Booleans and integers come back with their own dtype and value.
+    Leaves that float32 cannot hold exactly (float64, integers beyond 2^24) are gathered on their own.
+    """
+    leaves, treedef = jax.tree.flatten(data)
+    if not leaves:
+        raise ValueError("make_packed_sampler: data has no arrays")
+    n = leaves[0].shape[0]
+    for i, leaf in enumerate(leaves):
+        if leaf.ndim == 0 or leaf.shape[0] != n:
+            raise ValueError(f"make_packed_sampler: leaf {i} has shape {leaf.shape}, expected a leading axis of {n}")
+
+    def packable(leaf) -> bool:
+        dt = jnp.dtype(leaf.dtype)
+        if dt == jnp.bool_ or (jnp.issubdtype(dt, jnp.floating) and dt.itemsize <= 4):
+            return True
+        if jnp.issubdtype(dt, jnp.integer) and not isinstance(leaf, jax.core.Tracer):
+            return leaf.size == 0 or int(np.abs(np.asarray(leaf)).max()) < 2**24
+        return False
+
+    packed = [i for i, leaf in enumerate(leaves) if packable(leaf)]
+    widths = [int(math.prod(leaves[i].shape[1:])) for i in packed]
+    matrix = jnp.concatenate([jnp.asarray(leaves[i]).reshape(n, -1).astype(jnp.float32) for i in packed], axis=1)
+    loose = {i: jnp.asarray(leaf) for i, leaf in enumerate(leaves) if i not in packed}
+
+    def sample(key: jax.Array, batch_size: int) -> Any:
+        idx = jax.random.randint(key, (batch_size,), 0, n)
+        rows = matrix[idx]
+        out, start = [None] * len(leaves), 0
+        for i, w in zip(packed, widths):
+            out[i] = rows[:, start:start + w].reshape((batch_size,) + leaves[i].shape[1:]).astype(leaves[i].dtype)
+            start += w
+        for i, leaf in loose.items():
+            out[i] = leaf[idx]
+        return jax.tree.unflatten(treedef, out)
+
+    return sample

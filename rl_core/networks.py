@@ -20,8 +20,39 @@ def orthogonal_init(scale: float = jnp.sqrt(2.0)):
     return nn.initializers.orthogonal(scale)
 
 
+class ConcatDense(nn.Module):
+    """`Dense` over the concatenation of `parts`, without materialising it.
+
+    `concat(parts) @ W + b` is computed as `Σ_i part_i @ W_i + b` with `W_i` the matching rows of one
+    kernel, and the parts broadcast against each other. A critic scoring n actions per state then
+    multiplies the state by its rows of W once per state instead of once per action: obs [B, 1, d_s]
+    with actions [B, n, d_a] costs a [B, d_s] and a [B·n, d_a] matmul, not a [B·n, d_s + d_a] one.
+    The parameters (`kernel` [Σ d_i, features], `bias`) are those of `nn.Dense` on the concatenation.
+    """
+
+    features: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, parts: Sequence[jax.Array]) -> jax.Array:
+        sizes = [p.shape[-1] for p in parts]
+        kernel = self.param("kernel", self.kernel_init, (sum(sizes), self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
+        out, start = bias.astype(dtype), 0
+        for part, size in zip(parts, sizes):
+            out = out + part.astype(dtype) @ kernel[start:start + size].astype(dtype)
+            start += size
+        return out
+
+
 class MLP(nn.Module):
-    """Dense layers with an activation between them and optional LayerNorm after each hidden one."""
+    """Dense layers with an activation between them and optional LayerNorm after each hidden one.
+
+    The input is an array, or a tuple of arrays that the first layer treats as their (broadcast)
+    concatenation without building it (`ConcatDense`).
+    """
 
     hidden_sizes: Sequence[int]
     output_size: int | None = None
@@ -32,21 +63,29 @@ class MLP(nn.Module):
     dtype: Any = None  # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x) -> jax.Array:
         kinit = orthogonal_init() if self.orthogonal else nn.initializers.lecun_normal()
-        for size in self.hidden_sizes:
-            x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype)(x)
-            if self.layer_norm:
-                x = nn.LayerNorm(dtype=self.dtype)(x)
-            x = self.activation(x)
-        if self.output_size is not None:
-            final = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
-            x = nn.Dense(self.output_size, kernel_init=final, dtype=self.dtype)(x)
+        sizes = list(self.hidden_sizes) + ([self.output_size] if self.output_size is not None else [])
+        for i, size in enumerate(sizes):
+            if i == len(self.hidden_sizes):  # the output layer
+                kinit = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
+            if isinstance(x, (tuple, list)):
+                x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
+            else:
+                x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
+            if i < len(self.hidden_sizes):
+                if self.layer_norm:
+                    x = nn.LayerNorm(dtype=self.dtype, name=f"LayerNorm_{i}")(x)
+                x = self.activation(x)
         return x.astype(jnp.float32) if self.dtype is not None else x
 
 
 class QNetwork(nn.Module):
-    """Q(s, a) for continuous actions: an MLP over the concatenation [s, a], returning a scalar."""
+    """Q(s, a) for continuous actions: an MLP over the concatenation [s, a], returning a scalar.
+
+    `obs` [..., d_s] and `action` [..., d_a] broadcast against each other: obs [B, 1, d_s] with
+    action [B, n, d_a] scores n actions per state and returns [B, n].
+    """
 
     hidden_sizes: Sequence[int]
     layer_norm: bool = False
@@ -55,7 +94,9 @@ class QNetwork(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, action], axis=-1)
+        # obs may have size-1 axes where action has several (one state, many actions): then the first
+        # layer broadcasts s·W_s instead of copying the state per action. Same function and parameters.
+        x = (obs, action) if obs.shape[:-1] != action.shape[:-1] else jnp.concatenate([obs, action], axis=-1)
         return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, orthogonal=self.orthogonal,
                    final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype)(x)[..., 0]
 

@@ -2,7 +2,8 @@
 
 `make_offline_step(agent, data, batch_size)` returns `(init, step)` with `init(key, spec, hparams)`
 and a pure `step(carry) -> (carry, metrics)` for `rl_core.driver.run`. The dataset (a flat
-`Transition` [N, ...]) is closed over as a device constant, so no host round trip happens per update.
+`Transition` [N, ...]) is closed over as a device constant, packed into one matrix so that a batch is
+one gather (`rl_core.buffer.make_packed_sampler`); no host round trip happens per update.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rl_core.buffer import sample_from_arrays
+from rl_core.buffer import make_packed_sampler
 from rl_core.types import Agent, EnvSpec, Transition
 
 
@@ -31,7 +32,7 @@ def check_batch_size(data: Transition, batch_size: int) -> None:
 def make_offline_step(agent: Agent, data: Transition, batch_size: int):
     """Build `init(key, spec, hparams)` and `step(carry)` for offline training on `data`."""
     check_batch_size(data, batch_size)
-    data = jax.tree.map(jnp.asarray, data)
+    sample = make_packed_sampler(jax.tree.map(jnp.asarray, data))  # one gather per batch
 
     def init(key, spec: EnvSpec, hparams) -> OfflineCarry:
         k_agent, key = jax.random.split(key)
@@ -39,7 +40,7 @@ def make_offline_step(agent: Agent, data: Transition, batch_size: int):
 
     def step(carry: OfflineCarry):
         key, k_batch = jax.random.split(carry.key)
-        agent_state, metrics = agent.update(carry.agent, sample_from_arrays(data, k_batch, batch_size))
+        agent_state, metrics = agent.update(carry.agent, sample(k_batch, batch_size))
         return OfflineCarry(agent=agent_state, key=key), metrics
 
     return init, step

@@ -63,7 +63,8 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
     peak = peak_tflops(device, r["precision"])
     r["peak_tflops"] = peak
     frac = f" ({100 * r['tflops'] / peak:.1f}% of the {peak:g} TFLOP/s peak)" if peak else ""
-    print(f"[{device}] {r['precision']:11s} {r['mode']:17s} {r['updates_per_s']:10.0f} updates/s  "
+    print(f"[{device}] {r.get('label', '')} {r['precision']:11s} {r.get('variant', ''):10s} {r['mode']:14s} "
+          f"{r['updates_per_s']:10.0f} updates/s  "
           f"{r['flops_per_update'] / 1e9:.2f} GFLOP/update  {r['tflops']:.1f} TFLOP/s{frac}", flush=True)
     rows.append(r)
     if out:
@@ -73,68 +74,90 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
         os.replace(out + ".tmp", out)
 
 
-def bench(precision: str, updates: int, seeds_list, batch: int, data: Transition, emit, unrolls=(1,)) -> None:
-    spec = EnvSpec("synthetic", OBS, ACT)
+def _agent(precision: str, variant: str):
     critic_dtype = "bfloat16" if precision == "bf16-critic" else None
-    agent = make_cql(CQLConfig(critic_dtype=critic_dtype))
-    precision = "default" if critic_dtype else precision
-    label = "bf16-critic" if critic_dtype else precision
-    with jax.default_matmul_precision(precision):
-        def run(carry, n, unroll=1):
-            def body(c, _):
-                state, key = c
-                key, k = jax.random.split(key)
-                state, m = agent.update(state, sample_from_arrays(data, k, batch))
-                return (state, key), m["critic_loss"]
-            return jax.lax.scan(body, carry, None, length=n, unroll=unroll)
+    return make_cql(CQLConfig(critic_dtype=critic_dtype, fused_update=variant == "fused"))
 
+
+def update_flops(precision: str, variant: str, batch: int, data: Transition) -> float:
+    """XLA's FLOP count of one jitted update."""
+    agent = _agent(precision, variant)
+    with jax.default_matmul_precision("default" if precision == "bf16-critic" else precision):
+        state = agent.init(jax.random.PRNGKey(0), EnvSpec("synthetic", OBS, ACT), CQLHparams())
+        batch0 = sample_from_arrays(data, jax.random.PRNGKey(1), batch)
+        return flops_of(jax.jit(agent.update).lower(state, batch0).compile())
+
+
+def host_loop(precision: str, variant: str, updates: int, batch: int, data: Transition) -> tuple[float, float]:
+    """The baseline: NumPy batches on the host, one jitted update call each. Returns (updates/s, FLOPs)."""
+    spec = EnvSpec("synthetic", OBS, ACT)
+    agent = _agent(precision, variant)
+    with jax.default_matmul_precision("default" if precision == "bf16-critic" else precision):
         one_update = jax.jit(agent.update)
         state = agent.init(jax.random.PRNGKey(0), spec, CQLHparams())
-        b0 = sample_from_arrays(data, jax.random.PRNGKey(1), batch)
-        flops = flops_of(one_update.lower(state, b0).compile())
-
-        # host-loop baseline: NumPy sampling on the host, one jitted call per update
+        flops = update_flops(precision, variant, batch, data)
         host = jax.device_get(data)
         rng = np.random.default_rng(0)
-        s = state
-        n_host = max(50, updates // 10)
 
         def host_batch():
             idx = rng.integers(0, host.obs.shape[0], batch)
             return jax.tree.map(lambda x: x[idx], host)
 
-        s, m = one_update(s, host_batch())
+        s, m = one_update(state, host_batch())
         jax.block_until_ready(m)
+        n_host = max(50, updates // 10)
         t = time.perf_counter()
         for _ in range(n_host):
             s, m = one_update(s, host_batch())
         jax.block_until_ready(m)
-        ups = n_host / (time.perf_counter() - t)
-        emit({"mode": "host loop", "precision": label, "seeds": 1, "updates_per_s": ups,
-              "flops_per_update": flops, "tflops": ups * flops / 1e12})
+        return n_host / (time.perf_counter() - t), flops
 
-        for unroll, seeds in [(u, s_) for u in unrolls for s_ in seeds_list]:
-            if seeds == 1:
-                carry = (jax.tree.map(jnp.copy, state), jax.random.PRNGKey(2))
-                fn = jax.jit(run, static_argnums=(1, 2), donate_argnums=0)
-            else:
-                states = jax.vmap(agent.init, (0, None, None))(jax.random.split(jax.random.PRNGKey(0), seeds), spec,
-                                                               CQLHparams())
-                carry = (states, jax.random.split(jax.random.PRNGKey(2), seeds))
-                fn = jax.jit(jax.vmap(run, (0, None, None)), static_argnums=(1, 2), donate_argnums=0)
-            t = time.perf_counter()
-            carry, loss = fn(carry, updates, unroll)
+
+def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates: int, batch: int, data: Transition,
+                 sample_packed):
+    """AOT-compile `updates` scanned updates for `seeds` vmapped seeds; returns (compiled, carry, compile_s).
+
+    "fused" samples its batches with one packed gather; "sequential" with one gather per field, as
+    the implementation measured on 2026-12-12/13 did."""
+    spec = EnvSpec("synthetic", OBS, ACT)
+    agent = _agent(precision, variant)
+    sample = sample_packed if variant == "fused" else (lambda k, b: sample_from_arrays(data, k, b))
+
+    def run(carry):
+        def body(c, _):
+            state, key = c
+            key, k = jax.random.split(key)
+            state, m = agent.update(state, sample(k, batch))
+            return (state, key), m["critic_loss"]
+        return jax.lax.scan(body, carry, None, length=updates, unroll=unroll)
+
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    states = jax.vmap(agent.init, (0, None, None))(keys, spec, CQLHparams())
+    carry = (states, jax.random.split(jax.random.PRNGKey(2), seeds))
+    t = time.perf_counter()
+    with jax.default_matmul_precision("default" if precision == "bf16-critic" else precision):
+        if seeds == 1:  # no vmap at all, so the single-seed program is the plain one
+            carry = jax.tree.map(lambda x: x[0], carry)
+        fn = jax.jit(run if seeds == 1 else jax.vmap(run), donate_argnums=0)
+        compiled = fn.lower(carry).compile()
+    return compiled, carry, time.perf_counter() - t
+
+
+def time_loop(compiled, carry, seeds: int, updates: int, profile_dir: str | None = None):
+    carry, loss = compiled(carry)  # warm-up call
+    jax.block_until_ready(loss)
+    t = time.perf_counter()
+    carry, loss = compiled(carry)
+    jax.block_until_ready(loss)
+    dt = time.perf_counter() - t
+    summary = None
+    if profile_dir:
+        from experiments.bench.gpu_profile import kernel_summary
+        with jax.profiler.trace(profile_dir):
+            carry, loss = compiled(carry)
             jax.block_until_ready(loss)
-            compile_and_first = time.perf_counter() - t
-            t = time.perf_counter()
-            carry, loss = fn(carry, updates, unroll)
-            jax.block_until_ready(loss)
-            dt = time.perf_counter() - t
-            ups = seeds * updates / dt
-            mode = "compiled" if seeds == 1 else f"vmap-{seeds}"
-            emit({"mode": mode + (f"/unroll{unroll}" if unroll > 1 else ""), "precision": label, "seeds": seeds,
-                  "unroll": unroll, "updates_per_s": ups, "first_call_s": compile_and_first, "flops_per_update": flops,
-                  "tflops": ups * flops / 1e12, "finite": bool(np.isfinite(np.asarray(loss)).all())})
+        summary = kernel_summary(profile_dir, units=updates)
+    return seeds * updates / dt, bool(np.isfinite(np.asarray(loss)).all()), summary
 
 
 def main(argv=None):
@@ -143,25 +166,69 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--dataset-size", type=int, default=1_000_000)
-    p.add_argument("--precision", nargs="+", default=["default", "highest"],
+    p.add_argument("--precision", nargs="+", default=["default", "bf16-critic"],
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
                         "bf16-critic: default precision with the critics computed in bfloat16")
+    p.add_argument("--variant", nargs="+", default=["fused", "sequential"], choices=["fused", "sequential"],
+                   help="fused: one backward pass per update and one packed batch gather (the default agent); "
+                        "sequential: actor after the critic step and a gather per field")
     p.add_argument("--unroll", type=int, nargs="+", default=[1],
                    help="lax.scan unroll factor(s) of the compiled loop (fewer loop iterations per update on the GPU)")
+    p.add_argument("--host-loop", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time the host-loop baseline for each precision and variant")
+    p.add_argument("--profile", default=None, help="directory: trace one more call of each loop and print its kernels")
+    p.add_argument("--label", default="", help="free text stored with every row (e.g. which XLA_FLAGS were set)")
+    p.add_argument("--barrier", default=None, help="directory shared by processes that compile side by side")
+    p.add_argument("--barrier-count", type=int, default=1, help="processes to wait for before timing")
+    p.add_argument("--barrier-timeout", type=float, default=600.0)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    from experiments.bench.env_throughput import barrier_then_lock
+    from experiments.bench.gpu_profile import print_summary
+    from rl_core.buffer import make_packed_sampler
+
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     data = synthetic_dataset(args.dataset_size, jax.random.PRNGKey(0))
+    sample_packed = make_packed_sampler(data)
     rows: list[dict] = []
+    extra = {"label": args.label, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    programs = []
     for prec in args.precision:
-        bench(prec, args.updates, args.seeds, args.batch_size, data, lambda r: report(r, device, args.out, rows),
-              tuple(args.unroll))
-    for prec in args.precision:
-        base = [r["updates_per_s"] for r in rows if r["mode"] == "host loop" and r["precision"] == prec]
-        for r in rows:
-            if base and r["precision"] == prec:
-                r["vs_host_loop"] = r["updates_per_s"] / base[0]
-                print(f"[{device}] {prec:8s} {r['mode']:10s} x{r['vs_host_loop']:.2f} vs host loop", flush=True)
+        for variant in args.variant:
+            for unroll in args.unroll:
+                for seeds in args.seeds:
+                    compiled, carry, c_s = compile_loop(prec, variant, seeds, unroll, args.updates, args.batch_size,
+                                                        data, sample_packed)
+                    print(f"compiled {prec} {variant} seeds={seeds} unroll={unroll} in {c_s:.1f}s", flush=True)
+                    programs.append((prec, variant, unroll, seeds, compiled, carry, c_s))
+    flops = {}
+    with barrier_then_lock(args.barrier, args.barrier_count, args.barrier_timeout):
+        for prec in args.precision:
+            for variant in args.variant:
+                if args.host_loop:
+                    ups, fl = host_loop(prec, variant, args.updates, args.batch_size, data)
+                    flops[prec, variant] = fl
+                    report({"mode": "host loop", "precision": prec, "variant": variant, "seeds": 1, "updates_per_s": ups,
+                            "flops_per_update": fl, "tflops": ups * fl / 1e12, **extra}, device, args.out, rows)
+        for prec, variant, unroll, seeds, compiled, carry, c_s in programs:
+            if (prec, variant) not in flops:  # XLA counts a loop body once, so count one update on its own
+                flops[prec, variant] = update_flops(prec, variant, args.batch_size, data)
+            fl = flops[prec, variant]
+            pdir = os.path.join(args.profile, f"{prec}_{variant}_{seeds}_{unroll}") if args.profile else None
+            ups, finite, summary = time_loop(compiled, carry, seeds, args.updates, pdir)
+            mode = ("compiled" if seeds == 1 else f"vmap-{seeds}") + (f"/unroll{unroll}" if unroll > 1 else "")
+            report({"mode": mode, "precision": prec, "variant": variant, "seeds": seeds, "unroll": unroll,
+                    "updates_per_s": ups, "compile_s": c_s, "flops_per_update": fl, "tflops": ups * fl / 1e12,
+                    "finite": finite, "profile": summary, **extra}, device, args.out, rows)
+            if summary is not None:
+                print_summary(f"{prec} {variant} {mode}", summary)
+    for r in rows:
+        base = [b["updates_per_s"] for b in rows if b["mode"] == "host loop" and b["precision"] == r["precision"]
+                and b["variant"] == r["variant"]]
+        if base:
+            r["vs_host_loop"] = r["updates_per_s"] / base[0]
+            print(f"[{device}] {r['precision']:11s} {r['variant']:10s} {r['mode']:14s} x{r['vs_host_loop']:.2f} vs host loop",
+                  flush=True)
     return rows
 
 

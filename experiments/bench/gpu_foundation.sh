@@ -31,18 +31,30 @@ case $part in
     timeout 150 python -m experiments.bench.goal_speed --task reacher --num-envs 1024 4096 \
       --out "$OUT/goal_speed.json" 2>&1 | filter | tee "$OUT/goal_speed.log" ;;
   cql)
-    timeout 560 python -m experiments.bench.cql_speed --updates 2000 --seeds 1 8 32 --unroll 1 4 \
-      --precision default bf16-critic --out "$OUT/cql_speed.json" 2>&1 | filter | tee "$OUT/cql_speed.log" ;;
+    # one process per precision, compiling side by side, timing one at a time. (A third process with
+    # the whole while loop in CUDA graphs was tried on 2026-12-14 and gained nothing: NOTES.md.)
+    rm -rf /tmp/cql_barrier
+    common="--updates 1000 --seeds 1 8 32 --unroll 1 4 --barrier /tmp/cql_barrier --barrier-count 2 --barrier-timeout 240"
+    L=${CQL_LIMIT:-540}
+    for prec in default bf16-critic; do
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
+        --variant fused sequential --profile /tmp/cql_prof_$prec --out "$OUT/cql_speed_$prec.json" \
+        > "$OUT/cql_$prec.raw.log" 2>&1 &
+    done
+    wait
+    for f in "$OUT"/cql_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
+    grep -h "updates/s\|vs host\|kernels" "$OUT"/cql_*.log ;;
   sac)  # hopper and halfcheetah side by side on the one GPU (each wall-clock is with the other running)
     for env in hopper halfcheetah; do
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout 570 python -m experiments.bench.sac_learning --envs $env \
-        --steps 1000000 --out /tmp/sac_$env > "$OUT/sac_$env.raw.log" 2>&1 &
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout ${SAC_LIMIT:-540} python -m experiments.bench.sac_learning --envs $env \
+        --steps ${SAC_STEPS:-1000000} --out /tmp/sac_$env > "$OUT/sac_$env.raw.log" 2>&1 &
     done
     wait
     for env in hopper halfcheetah; do
       filter < "$OUT/sac_$env.raw.log" > "$OUT/sac_$env.log"; rm -f "$OUT/sac_$env.raw.log"; tail -3 "$OUT/sac_$env.log"
       cp /tmp/sac_$env/$env/metrics.csv "$OUT/sac_${env}_metrics.csv" 2>/dev/null
       cp /tmp/sac_$env/sac_learning.json "$OUT/sac_$env.json" 2>/dev/null
+      cp /tmp/sac_$env/policy_$env.msgpack "$OUT/" 2>/dev/null  # for a Gymnasium check on the CPU
     done ;;
   scaling)  # needs a kind with several GPUs (issue #8); NCCL's NVLink multicast stays off
     NCCL_NVLS_ENABLE=0 timeout 570 python -m experiments.bench.sweep_scaling --runs 64 --devices 1 2 4 8 \

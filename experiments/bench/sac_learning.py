@@ -5,6 +5,11 @@
 Each run is `experiments.train_sac` (one compiled loop: N vectorised envs, device buffer, updates)
 with the settings below. Reports the deterministic evaluation return, wall-clock including
 compilation, and env steps / gradient updates per second, with the device name.
+
+The final actor is saved as `<out>/policy_<env>.msgpack` (flax serialisation of the parameters; no
+pickle), so the Gymnasium cross-check can also run later on another machine:
+
+    python -m experiments.bench.sac_learning --check-policy runs/bench_sac/policy_hopper.msgpack --envs hopper
 """
 from __future__ import annotations
 
@@ -14,9 +19,57 @@ import os
 import time
 
 import jax
+import numpy as np
+from flax import serialization
 
+from agents.sac import SACConfig, make_sac
 from envs.gym_adapter import GYMNASIUM_IDS, evaluate_in_gymnasium
 from experiments import train_sac
+from rl_core.types import EnvSpec
+
+HIDDEN = (256, 256)
+
+
+def _spec(name: str) -> EnvSpec:
+    """Observation and action sizes of `name`, read from its Gymnasium twin (fast, no MJX tracing)."""
+    import gymnasium as gym
+    env = gym.make(GYMNASIUM_IDS[name])
+    return EnvSpec(name, int(env.observation_space.shape[0]), int(env.action_space.shape[0]))
+
+
+def save_policy(path: str, actor_params) -> None:
+    """Write the actor's parameters atomically (flax msgpack)."""
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(serialization.to_bytes(jax.device_get(actor_params)))
+    os.replace(tmp, path)
+
+
+def gym_check(name: str, actor_params, episodes: int = 5) -> dict:
+    """Returns of the deterministic policy in Gymnasium's own MuJoCo version of `name`."""
+    agent = make_sac(SACConfig(hidden_sizes=HIDDEN))
+    state = agent.init(jax.random.PRNGKey(0), _spec(name))
+    state = state.replace(actor_params=actor_params)
+    act = jax.jit(lambda o: agent.act(state, o[None], jax.random.PRNGKey(0), deterministic=True)[0])
+    rets = evaluate_in_gymnasium(act, GYMNASIUM_IDS[name], episodes=episodes)
+    return {"gymnasium_env": GYMNASIUM_IDS[name], "gymnasium_return_mean": float(rets.mean()),
+            "gymnasium_return_std": float(np.std(rets)), "gymnasium_episodes": episodes}
+
+
+def load_policy(path: str, name: str):
+    """Actor parameters saved by `save_policy` for env `name`; shapes are checked against the env."""
+    agent = make_sac(SACConfig(hidden_sizes=HIDDEN))
+    target = agent.init(jax.random.PRNGKey(0), _spec(name)).actor_params
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        params = serialization.from_bytes(target, raw)
+    except Exception as e:  # noqa: BLE001 - msgpack/structure errors, reported with the file
+        raise ValueError(f"{path}: not a saved {name} SAC actor ({HIDDEN} hidden): {e}") from e
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(target)):
+        if np.shape(a) != np.shape(b):
+            raise ValueError(f"{path}: parameter shape {np.shape(a)} does not match {np.shape(b)} for env {name}")
+    return params
 
 
 def main(argv=None):
@@ -31,7 +84,17 @@ def main(argv=None):
     p.add_argument("--out", default="runs/bench_sac")
     p.add_argument("--no-gym-check", dest="gym_check", action="store_false",
                    help="skip evaluating the final policy in Gymnasium's own MuJoCo env")
+    p.add_argument("--check-policy", default=None,
+                   help="only run the Gymnasium check of a saved policy_<env>.msgpack (for the single env in --envs)")
+    p.add_argument("--gym-episodes", type=int, default=5)
     args = p.parse_args(argv)
+    if args.check_policy:
+        if len(args.envs) != 1 or args.envs[0] not in GYMNASIUM_IDS:
+            raise SystemExit(f"--check-policy needs exactly one --envs among {sorted(GYMNASIUM_IDS)}")
+        row = {"env": args.envs[0], "policy": args.check_policy,
+               **gym_check(args.envs[0], load_policy(args.check_policy, args.envs[0]), args.gym_episodes)}
+        print(json.dumps(row), flush=True)
+        return [row]
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     rows = []
     for name in args.envs:
@@ -39,7 +102,7 @@ def main(argv=None):
         final, carry, agent = train_sac.train(train_sac.parse([
             "--env", name, "--backend", args.backend, "--steps", str(args.steps), "--num-envs", str(args.num_envs),
             "--updates-per-step", str(args.updates_per_step), "--batch-size", str(args.batch_size),
-            "--hidden", "256", "256", "--lr", str(args.lr), "--warmup", str(max(1, 10_000 // args.num_envs)),
+            "--hidden", *map(str, HIDDEN), "--lr", str(args.lr), "--warmup", str(max(1, 10_000 // args.num_envs)),
             "--chunk", "1000", "--eval-envs", "16", "--log-dir", os.path.join(args.out, name)]))
         wall = time.perf_counter() - t0
         updates = (args.steps // args.num_envs) * args.updates_per_step
@@ -47,13 +110,11 @@ def main(argv=None):
                "wall_s_incl_compile": wall, "env_steps_per_s": final["env_steps"] / wall,
                "updates_per_s": updates / wall, "device": device, "jax": jax.__version__,
                "num_envs": args.num_envs, "updates_per_step": args.updates_per_step, "batch": args.batch_size}
+        os.makedirs(args.out, exist_ok=True)
+        save_policy(os.path.join(args.out, f"policy_{name}.msgpack"), carry.agent.actor_params)
         if args.gym_check and name in GYMNASIUM_IDS:
-            act = jax.jit(lambda o: agent.act(carry.agent, o[None], jax.random.PRNGKey(0), deterministic=True)[0])
             try:
-                rets = evaluate_in_gymnasium(act, GYMNASIUM_IDS[name], episodes=5)
-                row["gymnasium_env"] = GYMNASIUM_IDS[name]
-                row["gymnasium_return_mean"] = float(rets.mean())
-                row["gymnasium_return_std"] = float(rets.std())
+                row.update(gym_check(name, carry.agent.actor_params, args.gym_episodes))
             except Exception as e:  # the cross-check is optional; say why it did not run
                 row["gymnasium_error"] = repr(e)
         rows.append(row)
@@ -61,9 +122,10 @@ def main(argv=None):
               f"{wall:.0f}s wall incl. compile ({row['env_steps_per_s']:.0f} env steps/s, "
               f"{row['updates_per_s']:.0f} updates/s); Gymnasium {row.get('gymnasium_env')}: "
               f"{row.get('gymnasium_return_mean', row.get('gymnasium_error'))}", flush=True)
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "sac_learning.json"), "w") as f:
-        json.dump(rows, f, indent=2)
+        path = os.path.join(args.out, "sac_learning.json")  # after every env, so a cut run keeps its rows
+        with open(path + ".tmp", "w") as f:
+            json.dump(rows, f, indent=2)
+        os.replace(path + ".tmp", path)
     return rows
 
 

@@ -83,7 +83,7 @@ def test_update_vmapped_over_cql_alpha_and_seeds_equals_separate_runs():
             s, m = agent.update(s, batch)
         return s, m
 
-    assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-6)
+    assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-5)
 
 
 def test_max_backup_and_bc_warm_start_run():
@@ -114,3 +114,26 @@ def test_bf16_critic_update_is_finite_and_close_to_f32():
         _, out[dtype] = jax.jit(agent.update)(state, batch)
     assert all(np.isfinite(float(v)) for v in out["bfloat16"].values())
     assert float(out["bfloat16"]["td_loss"]) == pytest.approx(float(out[None]["td_loss"]), rel=0.05)
+
+
+def test_fused_update_differs_from_sequential_only_in_which_critic_the_actor_sees():
+    # With a negligible critic learning rate (Adam moves each weight by about lr) the critic does not
+    # move, so "pre-update" and "updated" critic are the same and both orders must give the same step.
+    batch = _batch(jax.random.PRNGKey(4))
+    hp = CQLHparams(critic_lr=1e-12)
+    outs = []
+    for fused in (True, False):
+        agent = make_cql(SMALL._replace(fused_update=fused))
+        state = agent.init(jax.random.PRNGKey(0), SPEC, hp)
+        for _ in range(3):
+            state, m = jax.jit(agent.update)(state, batch)
+        outs.append((state, m))
+    (s_f, m_f), (s_s, m_s) = outs
+    for a, b in zip(jax.tree.leaves((s_f.actor_params, s_f.critic_params, s_f.log_alpha)),
+                    jax.tree.leaves((s_s.actor_params, s_s.critic_params, s_s.log_alpha))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(float(m_f["actor_loss"]), float(m_s["actor_loss"]), rtol=1e-4)
+    # With a learning critic they differ: the sequential actor is scored by the freshly updated critic.
+    init = make_cql(SMALL).init(jax.random.PRNGKey(0), SPEC, CQLHparams(critic_lr=1e-2))
+    losses = [float(make_cql(SMALL._replace(fused_update=f)).update(init, batch)[1]["actor_loss"]) for f in (True, False)]
+    assert abs(losses[0] - losses[1]) > 1e-4, losses

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rl_core.buffer import make_trajectory_buffer
+from rl_core.buffer import make_packed_sampler, make_trajectory_buffer, sample_from_arrays
 from rl_core.types import Transition
 
 
@@ -85,3 +85,20 @@ def test_episode_segments_never_cross_episode_or_env_boundaries():
 def test_bad_capacity_is_rejected():
     with pytest.raises(ValueError, match="capacity"):
         make_trajectory_buffer(0, 2)
+
+
+def test_packed_sampler_returns_the_same_batch_as_per_leaf_gathers():
+    k = jax.random.split(jax.random.PRNGKey(0), 5)
+    n = 50
+    data = Transition(obs=jax.random.normal(k[0], (n, 3, 2)), action=jax.random.randint(k[1], (n,), 0, 5),
+                      reward=jax.random.normal(k[2], (n,)), next_obs=jax.random.normal(k[3], (n, 3, 2)),
+                      terminated=jax.random.bernoulli(k[4], 0.3, (n,)), truncated=jnp.zeros(n, bool))
+    data = data.replace(action=data.action.at[0].set(2**25))  # too large for float32: gathered on its own
+    sample = jax.jit(make_packed_sampler(data), static_argnums=1)
+    for seed in range(3):
+        got, want = sample(jax.random.PRNGKey(seed), 17), sample_from_arrays(data, jax.random.PRNGKey(seed), 17)
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            assert g.dtype == w.dtype and g.shape == w.shape
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    with pytest.raises(ValueError, match="leading axis"):
+        make_packed_sampler({"a": jnp.zeros((4, 2)), "b": jnp.zeros((3,))})

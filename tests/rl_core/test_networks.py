@@ -60,3 +60,18 @@ def test_bf16_critic_compute_keeps_f32_params_and_outputs_close_values():
     q32, q16 = f32.apply(params, obs, act), bf16.apply(params, obs, act)
     assert q16.dtype == jnp.float32
     np.testing.assert_allclose(q16, q32, rtol=0.05, atol=0.05)
+
+
+def test_critic_scores_many_actions_per_state_without_copying_the_state():
+    # obs [B, 1, d_s] against actions [B, n, d_a] (the split first layer) equals the explicit copy.
+    net = CriticEnsemble((16, 16), num_critics=2)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, 3))
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (5, 7, 2), minval=-1, maxval=1)
+    params = net.init(jax.random.PRNGKey(2), obs, acts[:, 0])
+    split = net.apply(params, obs[:, None], acts)
+    copied = net.apply(params, jnp.broadcast_to(obs[:, None], (5, 7, 3)), acts)
+    assert split.shape == (2, 5, 7)
+    np.testing.assert_allclose(np.asarray(split), np.asarray(copied), rtol=1e-5, atol=1e-6)
+    # and the single-action call (the concatenating path) agrees with the split one
+    np.testing.assert_allclose(np.asarray(net.apply(params, obs, acts[:, 3])), np.asarray(split[:, :, 3]),
+                               rtol=1e-5, atol=1e-6)
