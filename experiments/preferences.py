@@ -590,7 +590,8 @@ def main(argv=None) -> dict:
     final = result.history[-1]
     summary = {"env": args.env, "teacher": args.teacher, "selection": args.selection, "budget": args.budget,
                "ai_labeller": ai_summary,
-               "env_steps": iterations * args.num_envs, "final": final, "compiled_step_traces": result.trace_count,
+               "env_steps": int(final["iteration"]) * args.num_envs,  # whole chunks: may pass `iterations`
+               "final": final, "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}
     os.makedirs(log_dir, exist_ok=True)
     with open(os.path.join(log_dir, "summary.json"), "w") as f:

@@ -87,7 +87,8 @@ def train(args):
         num_iterations=iterations, chunk_size=args.chunk, log_dir=args.log_dir, eval_every_chunks=4,
         resume=args.resume), eval_fn=eval_fn, params_of=lambda c: c.agent)
     final = {k: float(v) for k, v in eval_policy(result.carry.agent, jax.random.PRNGKey(args.seed + 2)).items()}
-    final.update(env=args.env, backend=args.backend, env_steps=iterations * args.num_envs,
+    chunk = min(args.chunk, iterations)  # the driver runs whole chunks, so it may pass `iterations`
+    final.update(env=args.env, backend=args.backend, env_steps=-(-iterations // chunk) * chunk * args.num_envs,
                  device=str(jax.devices()[0].device_kind), compiled_step_traces=result.trace_count)
     os.makedirs(args.log_dir, exist_ok=True)
     with open(os.path.join(args.log_dir, "final_eval.json"), "w") as f:

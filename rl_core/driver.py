@@ -58,7 +58,9 @@ def _tree_all_finite(tree: Any) -> jax.Array:
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
         eval_fn: Callable[[Any], dict] | None = None,
         params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None) -> RunResult:
-    """Run `step_fn` from `carry` until `config.num_iterations` in total; see the module docstring.
+    """Run `step_fn` from `carry` for `config.num_iterations` in total, rounded up to whole chunks
+    (ceil(num_iterations / chunk_size) chunks, so one compiled chunk serves the whole run); see the
+    module docstring.
 
     `start_iteration`: `carry` has already done this many iterations (a multiple of the chunk
     size), e.g. a carry changed on the host between two runs; logs and checkpoints continue from

@@ -73,6 +73,9 @@ def main(argv=None):
     p.add_argument("--backend", default="mjx")
     p.add_argument("--collect-sac-steps", type=int, default=1_000_000)
     p.add_argument("--collect-size", type=int, default=1_000_000)
+    p.add_argument("--collect-num-envs", type=int, default=16, help="SAC environments while collecting")
+    p.add_argument("--collect-updates-per-step", type=int, default=None,
+                   help="SAC updates per vector step while collecting (default: one per env step)")
     p.add_argument("--results", default="runs/cql_quality/results.json")
     p.add_argument("--overestimate-factor", type=float, default=3.0)
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="passed on to experiments.cql")
@@ -82,7 +85,10 @@ def main(argv=None):
     for env in args.envs:
         if not all(os.path.exists(os.path.join(args.data_dir, f"{env}-{d}.h5")) for d in args.datasets):
             collect.main(["--env", env, "--backend", args.backend, "--sac-steps", str(args.collect_sac_steps),
-                          "--size", str(args.collect_size), "--out", args.data_dir, "--no-progress"])
+                          "--size", str(args.collect_size), "--num-envs", str(args.collect_num_envs),
+                          "--out", args.data_dir, "--no-progress"]
+                         + (["--updates-per-step", str(args.collect_updates_per_step)]
+                            if args.collect_updates_per_step else []))
         for d in args.datasets:
             for algo in args.algos:
                 if (env, d, algo) in done:

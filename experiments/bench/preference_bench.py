@@ -28,7 +28,7 @@ from rl_core import driver, sweep
 
 
 def run_entry(env: str, kind: str, value, args) -> dict:
-    iterations = args.steps // args.num_envs
+    iterations = max(10, args.steps // args.num_envs // 10 * 10)  # ten whole chunks, so exactly this many run
     warmup = max(1, 5000 // args.num_envs)
     budget = value if kind == "budget" else max(args.budgets)
     rounds = -(-budget // args.queries_per_round)
