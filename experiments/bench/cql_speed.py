@@ -1,6 +1,6 @@
 """CQL update throughput: our compiled loop (1, 8, 32 vmapped seeds) against a host-loop baseline.
 
-    python -m experiments.bench.cql_speed --updates 2000 --precision default highest
+    python -m experiments.bench.cql_speed --updates 1000 --seeds 1 8 32 --precision default bf16-critic --unroll 1 4
 
 The standard continuous configuration: batch 256, twin Q, 10 sampled actions of each kind, 3x256
 networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset resident on the device.
@@ -8,6 +8,12 @@ networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset residen
 - "vmap-S": the same with S seeds vmapped (total updates/s over all seeds).
 - "host loop": a per-update `jax.jit(update)` call with batches sampled by NumPy on the host and
   copied in, which is how most JAX CQL code runs.
+- `--variant fused` is the default agent (one backward pass per update, one packed gather per
+  batch); `sequential` is the older order (actor after the critic step, a gather per field).
+- `--profile DIR` traces one more call of each loop and prints kernels per update, kernel time and
+  how busy the GPU was (`experiments/bench/gpu_profile.py`).
+- `--barrier DIR --barrier-count K` lets K processes (e.g. one per precision or per `XLA_FLAGS`)
+  compile side by side and then time one at a time.
 Also prints FLOPs per update (XLA cost analysis) and the achieved TFLOP/s. Every number in one run
 on one device, so ratios are meaningful; the device is printed.
 """
