@@ -25,6 +25,7 @@ from flax import serialization
 from agents.sac import SACConfig, make_sac
 from envs.gym_adapter import GYMNASIUM_IDS, evaluate_in_gymnasium
 from experiments import train_sac
+from rl_core.logging import write_json
 from rl_core.types import EnvSpec
 
 HIDDEN = (256, 256)
@@ -122,10 +123,7 @@ def main(argv=None):
               f"{wall:.0f}s wall incl. compile ({row['env_steps_per_s']:.0f} env steps/s, "
               f"{row['updates_per_s']:.0f} updates/s); Gymnasium {row.get('gymnasium_env')}: "
               f"{row.get('gymnasium_return_mean', row.get('gymnasium_error'))}", flush=True)
-        path = os.path.join(args.out, "sac_learning.json")  # after every env, so a cut run keeps its rows
-        with open(path + ".tmp", "w") as f:
-            json.dump(rows, f, indent=2)
-        os.replace(path + ".tmp", path)
+        write_json(os.path.join(args.out, "sac_learning.json"), rows)  # after every env: a cut run keeps its rows
     return rows
 
 
