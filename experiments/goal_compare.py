@@ -30,6 +30,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.goal_classifier import GoalConfig, make_goal_rl
 from rl_core import driver, sweep
+from rl_core.logging import write_json
 
 VARIANTS = {
     "oracle": dict(mode="oracle"),
@@ -42,7 +43,28 @@ VARIANTS = {
 NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
 
 
-def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0) -> dict:
+CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
+          "positive_fraction")
+
+
+def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
+         traces: int, partial: bool) -> dict:
+    curves = {k: {"mean": [float(np.mean(r[k])) for r in run_history],
+                  "std": [float(np.std(r[k])) for r in run_history]} for k in CURVES}
+    steps = [int(r["iteration"]) * config.num_envs for r in run_history]
+    chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in history])
+    elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
+    return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
+            "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(),
+            "env_steps_per_s": steps[-1] * seeds / wall,
+            "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
+            "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial}
+
+
+def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
+                on_partial=None) -> dict:
+    """One variant, its seeds vmapped. `on_partial(row)` gets the curves so far after every chunk
+    (marked `"partial": True`), so a killed run still leaves its finished chunks behind."""
     spec = dict(VARIANTS[name])
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
@@ -51,20 +73,12 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     keys = jax.numpy.stack([jax.random.PRNGKey(seed0 + i) for i in range(seeds)])
     t0 = time.perf_counter()
     carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, None)))(keys, SACHparams(), clf_hp))
+    hook = None if on_partial is None else (lambda h, rh: on_partial(
+        _row(name, config, seeds, chunk, h, rh, time.perf_counter() - t0, -1, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
-                                                                progress=False))
-    wall = time.perf_counter() - t0
-    curves = {k: {"mean": [float(np.mean(r[k])) for r in res.run_history],
-                  "std": [float(np.std(r[k])) for r in res.run_history]}
-              for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
-                        "positive_fraction")}
-    steps = [int(r["iteration"]) * config.num_envs for r in res.run_history]
-    chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in res.history])
-    elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
-    return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
-            "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(), "env_steps_per_s": steps[-1] * seeds / wall,
-            "queries_used": float(np.mean(res.run_history[-1]["queries_used_total"])),
-            "device": jax.devices()[0].device_kind, "traces": res.trace_count}
+                                                                progress=False), on_chunk=hook)
+    return _row(name, config, seeds, chunk, res.history, res.run_history, time.perf_counter() - t0,
+                res.trace_count, False)
 
 
 def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
@@ -117,7 +131,8 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
-        lines.append(f"| {name} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | {r['seeds']} | "
+        label = f"{name} (partial: killed before the end)" if r.get("partial") else name
+        lines.append(f"| {label} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | {r['seeds']} | "
                      f"{r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
@@ -141,7 +156,24 @@ def main(argv=None) -> dict:
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--out", default="runs/goal_compare")
+    p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
+                   help="train nothing: merge these <task>-results.json files (e.g. one per variant, run as "
+                        "separate processes) into --out and write the report")
     args = p.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"{args.task}-results.json")
+    if args.merge:
+        rows = {}
+        for f in args.merge:
+            for name, row in json.load(open(f)).items():
+                if row.get("task", args.task) != args.task:
+                    raise ValueError(f"{f}: variant {name!r} is for task {row.get('task')!r}, not --task {args.task!r}")
+                if name not in rows or rows[name].get("partial", False) and not row.get("partial", False):
+                    rows[name] = row
+        rows = {n: rows[n] for n in VARIANTS if n in rows}
+        write_json(path, rows)
+        print(write_report(rows, args.out, args.task, args.final_chunks))
+        return rows
     if args.seeds <= 0 or args.steps < args.num_envs:
         p.error("--seeds must be positive and --steps at least --num-envs")
     iterations = args.steps // args.num_envs
@@ -151,19 +183,23 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps)
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"{args.task}-results.json")
     rows = json.load(open(path)) if os.path.exists(path) else {}
     for name in args.variants:
-        if name in rows:
+        if name in rows and not rows[name].get("partial", False):
             continue
-        rows[name] = run_variant(name, base, args.seeds, iterations, chunk)
+
+        def save_partial(row, name=name):
+            rows[name] = row
+            write_json(path, rows)
+            print(f"  {args.task} {name}: {row['env_steps'][-1]} steps, success "
+                  f"{row['curves']['true_success_rate']['mean'][-1]:.3f}, classifier reward "
+                  f"{row['curves']['classifier_reward']['mean'][-1]:.2f}, {row['wall_s_incl_compile']:.0f}s", flush=True)
+
+        rows[name] = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial)
         s = final(rows[name], "true_success_rate", args.final_chunks)
         print(f"[{rows[name]['device']}] {args.task} {name}: success {s[0]:.3f} ± {s[1]:.3f}, "
               f"{rows[name]['wall_s_incl_compile']:.0f}s", flush=True)
-        with open(path + ".tmp", "w") as f:
-            json.dump(rows, f)
-        os.replace(path + ".tmp", path)
+        write_json(path, rows)
     print(write_report(rows, args.out, args.task, args.final_chunks))
     return rows
 

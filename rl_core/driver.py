@@ -57,10 +57,14 @@ def _tree_all_finite(tree: Any) -> jax.Array:
 
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
         eval_fn: Callable[[Any], dict] | None = None,
-        params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None) -> RunResult:
+        params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None,
+        on_chunk: Callable[[list[dict], list[dict]], None] | None = None) -> RunResult:
     """Run `step_fn` from `carry` for `config.num_iterations` in total, rounded up to whole chunks
     (ceil(num_iterations / chunk_size) chunks, so one compiled chunk serves the whole run); see the
     module docstring.
+
+    `on_chunk(history, run_history)`: called on the host after every chunk with the rows so far,
+    e.g. to save partial curves that survive a killed process.
 
     `start_iteration`: `carry` has already done this many iterations (a multiple of the chunk
     size), e.g. a carry changed on the host between two runs; logs and checkpoints continue from
@@ -133,6 +137,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             if bar:
                 bar.update(chunk)
                 bar.set_postfix({k: f"{row[k]:.3g}" for k in list(row)[1:4]}, refresh=False)
+            if on_chunk is not None:
+                on_chunk(history, run_history)
     finally:
         if bar:
             bar.close()

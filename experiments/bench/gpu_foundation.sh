@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|scaling
+#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|pref|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -60,8 +60,31 @@ case $part in
     NCCL_NVLS_ENABLE=0 timeout 570 python -m experiments.bench.sweep_scaling --runs 64 --devices 1 2 4 8 \
       --out "$OUT/sweep_scaling.json" 2>&1 | filter | tee "$OUT/sweep_scaling.log" ;;
   goal)
-    timeout 570 python -m experiments.goal_compare --task reacher --seeds 3 --num-envs 256 --steps 1024000 \
-      --updates-per-step 16 --variants oracle adversarial naive no-balance no-regularisation raq \
-      --out "$OUT/goal_compare" 2>&1 | filter | tee "$OUT/goal_compare.log" ;;
+    # one process per variant, compiling side by side; each saves its curves after every chunk, so a
+    # variant cut by the limit still reports its finished chunks (marked partial); merged at the end
+    task=${GOAL_TASK:-reacher}
+    for v in ${GOAL_VARIANTS:-oracle adversarial naive no-balance no-regularisation raq}; do
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${GOAL_LIMIT:-520} python -m experiments.goal_compare --task $task \
+        --seeds ${GOAL_SEEDS:-3} --num-envs ${GOAL_ENVS:-256} --steps ${GOAL_STEPS:-1024000} --updates-per-step 16 \
+        --variants $v --out "$OUT/goal_$task/$v" > "$OUT/goal_${task}_$v.raw.log" 2>&1 &
+    done
+    wait
+    for f in "$OUT"/goal_${task}_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; tail -2 "${f%.raw.log}.log"; done
+    python -m experiments.goal_compare --task $task --out "$OUT/goal_$task" --merge "$OUT"/goal_$task/*/$task-results.json \
+      2>&1 | filter | tee "$OUT/goal_$task.md" ;;
+  pref)
+    # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
+    # the total is about the sum of the runs' GPU time; compilation overlaps)
+    common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
+    for env in ${PREF_ENVS:-hopper halfcheetah}; do
+      for e in ${PREF_ENTRIES:-true-reward budget=1000}; do
+        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${PREF_LIMIT:-520} python -m experiments.bench.preference_bench \
+          --envs $env $common --only $e --results "$OUT/pref/${env}_$e.json" > "$OUT/pref_${env}_$e.raw.log" 2>&1 &
+      done
+    done
+    wait
+    for f in "$OUT"/pref_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; tail -2 "${f%.raw.log}.log"; done
+    python -m experiments.bench.preference_bench --merge "$OUT"/pref/*.json --results "$OUT/pref/all.json" \
+      2>&1 | filter | tee "$OUT/pref.md" ;;
 esac
 true

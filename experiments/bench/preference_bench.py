@@ -25,9 +25,10 @@ import numpy as np
 
 from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher
 from rl_core import driver, sweep
+from rl_core.logging import write_json
 
 
-def run_entry(env: str, kind: str, value, args) -> dict:
+def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     iterations = max(10, args.steps // args.num_envs // 10 * 10)  # ten whole chunks, so exactly this many run
     warmup = max(1, 5000 // args.num_envs)
     budget = value if kind == "budget" else max(args.budgets)
@@ -42,18 +43,41 @@ def run_entry(env: str, kind: str, value, args) -> dict:
     init, step, _, _ = make_preference_rl(cfg, teacher)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
     t0 = time.perf_counter()
+
+    def row(run_history, partial):
+        wall, last = time.perf_counter() - t0, run_history[-1]
+        ret, steps = np.asarray(last["true_return"]), int(last["iteration"]) * args.num_envs
+        return {"env": env, "kind": kind, "value": value, "seeds": args.seeds, "env_steps": steps,
+                "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
+                "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
+                "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
+                "queries_used": float(np.mean(last["queries_used_total"])), "wall_s": wall,
+                "env_steps_per_s": steps * args.seeds / wall, "device": jax.devices()[0].device_kind,
+                "partial": partial}
+
     carry = sweep.share(jax.jit(jax.vmap(init))(keys))
+    hook = None if on_partial is None else (lambda h, rh: on_partial(row(rh, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations,
-                                                                chunk_size=max(1, iterations // 10), progress=False))
-    wall = time.perf_counter() - t0
-    last = res.run_history[-1]
-    ret = np.asarray(last["true_return"])
-    return {"env": env, "kind": kind, "value": value, "seeds": args.seeds, "env_steps": iterations * args.num_envs,
-            "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
-            "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
-            "queries_used": float(np.mean(last["queries_used_total"])), "wall_s": wall,
-            "env_steps_per_s": iterations * args.num_envs * args.seeds / wall,
-            "device": jax.devices()[0].device_kind}
+                                                                chunk_size=max(1, iterations // 10), progress=False),
+                     on_chunk=hook)
+    return row(res.run_history, False)
+
+
+def table(rows: list, top_budget: int) -> str:
+    base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
+    lines = ["| env | run | true return | vs true reward | held-out acc. | queries | env steps | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"]) else float("nan")
+        cut = " (partial: killed before the end)" if r.get("partial") else ""
+        lines.append(f"| {r['env']} | {r['kind']}={r['value']}{cut} | {r['true_return_mean']:.1f} ± "
+                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {r['heldout_accuracy']:.3f} | {r['queries_used']:.0f} "
+                     f"| {r['env_steps']} | {r['wall_s']:.0f} |")
+    hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"])
+            and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
+    lines += ["", f"{'PASS' if len(hits) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} oracle "
+                  f"queries on {len(hits)} environment(s): {hits}"]
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -71,36 +95,52 @@ def main(argv=None):
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal"])
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
     p.add_argument("--results", default="runs/preference_bench/results.json")
+    p.add_argument("--only", nargs="+", metavar="KIND=VALUE",
+                   help="run only these entries, e.g. true-reward budget=1000 teacher=mistake (one process each "
+                        "can then share a GPU; merge their results files with --merge)")
+    p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
+                   help="train nothing: merge these results files into --results and print the table")
     args = p.parse_args(argv)
+    if args.merge:
+        rows = {}
+        for f in args.merge:
+            for r in json.load(open(f)):
+                k = (r["env"], r["kind"], r["value"])
+                if k not in rows or rows[k].get("partial") and not r.get("partial"):
+                    rows[k] = r
+        rows = list(rows.values())
+        write_json(args.results, rows)
+        print(table(rows, max(args.budgets)))
+        return rows
     rows = json.load(open(args.results)) if os.path.exists(args.results) else []
-    done = {(r["env"], r["kind"], r["value"]) for r in rows}
     plan = [(e, "true-reward", "sac") for e in args.envs] + [(e, "budget", b) for e in args.envs for b in args.budgets] \
         + [(e, "teacher", t) for e in args.envs for t in args.teachers] \
         + [(e, "selection", s) for e in args.envs for s in args.selections]
+    if args.only:
+        wanted = {tuple(o.split("=", 1)) if "=" in o else (o, "sac") for o in args.only}
+        unknown = wanted - {(k, str(v)) for _, k, v in plan}
+        if unknown:
+            p.error(f"--only: no such entry {sorted(unknown)}; entries are KIND=VALUE from the plan "
+                    f"(true-reward, budget=<--budgets>, teacher=<--teachers>, selection=<--selections>)")
+        plan = [e for e in plan if (e[1], str(e[2])) in wanted]
     for env, kind, value in plan:
-        if (env, kind, value) in done:
+        if any((r["env"], r["kind"], r["value"]) == (env, kind, value) and not r.get("partial") for r in rows):
             continue
-        row = run_entry(env, kind, value, args)
-        rows.append(row)
+
+        def save(row):
+            rows[:] = [r for r in rows if (r["env"], r["kind"], r["value"]) != (env, kind, value)] + [row]
+            write_json(args.results, rows)
+
+        def save_partial(row):
+            save(row)
+            print(f"  {env} {kind}={value}: {row['env_steps']} steps, true return {row['true_return_mean']:.1f}, "
+                  f"{row['wall_s']:.0f}s", flush=True)
+
+        row = run_entry(env, kind, value, args, on_partial=save_partial)
+        save(row)
         print(f"[{row['device']}] {env} {kind}={value}: true return {row['true_return_mean']:.1f} ± "
               f"{row['true_return_std']:.1f}, {row['wall_s']:.0f}s", flush=True)
-        os.makedirs(os.path.dirname(os.path.abspath(args.results)), exist_ok=True)
-        with open(args.results + ".tmp", "w") as f:
-            json.dump(rows, f, indent=2)
-        os.replace(args.results + ".tmp", args.results)
-    base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
-    lines = ["| env | run | true return | vs true reward | held-out acc. | queries | wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"]) else float("nan")
-        lines.append(f"| {r['env']} | {r['kind']}={r['value']} | {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} "
-                     f"| {ratio:.2f} | {r['heldout_accuracy']:.3f} | {r['queries_used']:.0f} | {r['wall_s']:.0f} |")
-    top = max(args.budgets)
-    hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top and base.get(r["env"])
-            and r["true_return_mean"] >= 0.7 * base[r["env"]]]
-    lines += ["", f"{'PASS' if len(hits) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top} oracle queries "
-                  f"on {len(hits)} environment(s): {hits}"]
-    print("\n".join(lines))
+    print(table(rows, max(args.budgets)))
     return rows
 
 

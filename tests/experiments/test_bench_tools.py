@@ -32,3 +32,25 @@ def test_profile_summary_reports_a_trace_without_device_kernels(tmp_path):
     summary = gpu_profile.kernel_summary(str(tmp_path), units=1)
     assert "no device kernel events" in summary["error"]  # a CPU trace has no GPU planes
     assert "no .xplane.pb" in gpu_profile.kernel_summary(str(tmp_path / "empty"))["error"]
+
+
+def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path, capsys):
+    import json
+    from experiments.bench import preference_bench as pb
+
+    def entry(kind, value, ret, partial=False):
+        return {"env": "hopper", "kind": kind, "value": value, "seeds": 2, "env_steps": 100, "true_return_mean": ret,
+                "true_return_std": 1.0, "heldout_accuracy": 0.9, "queries_used": 1000.0, "wall_s": 1.0,
+                "partial": partial}
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps([entry("true-reward", "sac", 1000.0), entry("budget", 1000, 300.0, partial=True)]))
+    b.write_text(json.dumps([entry("budget", 1000, 800.0)]))
+    rows = pb.main(["--merge", str(a), str(b), "--results", str(tmp_path / "all.json")])
+    assert sorted((r["kind"], r["true_return_mean"]) for r in rows) == [("budget", 800.0), ("true-reward", 1000.0)]
+    assert "| 0.80 |" in capsys.readouterr().out  # 800 / 1000 of the true-reward run
+    assert json.loads((tmp_path / "all.json").read_text()) == rows
+    # a partial (killed) budget run never counts towards the target
+    assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith("[]")
+    with pytest.raises(SystemExit):
+        pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
+    assert "no such entry [('budget', '30')]" in capsys.readouterr().err
