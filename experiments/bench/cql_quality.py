@@ -39,6 +39,13 @@ def save_results(path: str, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def overestimates(q: float, mc: float, factor: float) -> bool:
+    """Q exceeds the Monte-Carlo return "factor times over": q - mc > (factor - 1) |mc|. For a
+    positive return that is q > factor * mc; it stays meaningful when returns are negative (a
+    Q of +21 against a return of -4 is an overestimate, a Q of -2 against -4 by a factor 3 is not)."""
+    return q - mc > (factor - 1.0) * abs(mc)
+
+
 def check_targets(rows: list[dict], factor: float) -> list[str]:
     """Lines saying which targets hold, from the finished entries."""
     by = {(r["env"], r["dataset"], r["algo"]): r for r in rows}
@@ -51,7 +58,7 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
             ok = c["score"] >= b["score"] + margin
             lines.append(f"{'PASS' if ok else 'FAIL'} {e}-{d}: CQL {c['score']:.1f} vs BC {b['score']:.1f}"
                          + (" (+10 required)" if margin else ""))
-    over = [(e, d) for e, d in pairs if (s := by.get((e, d, "sac"))) and s["q_s0"] > factor * max(s["mc"], 1e-6)]
+    over = [(e, d) for e, d in pairs if (s := by.get((e, d, "sac"))) and overestimates(s["q_s0"], s["mc"], factor)]
     lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
                  f"{len(over)} datasets {over}")
     cql_ok = [(e, d) for e, d in pairs if (c := by.get((e, d, "cql"))) and c["q_s0"] <= c["mc"]]

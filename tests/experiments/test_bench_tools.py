@@ -54,3 +54,19 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err
+
+
+def test_cql_quality_targets_hold_for_negative_returns_too():
+    from experiments.bench import cql_quality as cq
+    assert cq.overestimates(30.0, 9.0, 3.0) and not cq.overestimates(20.0, 9.0, 3.0)  # positive: q > 3 mc
+    assert cq.overestimates(21.0, -4.0, 3.0) and not cq.overestimates(-2.0, -4.0, 3.0)
+
+    def r(d, algo, score, q, mc):
+        return {"env": "e", "dataset": d, "algo": algo, "score": score, "q_s0": q, "mc": mc}
+    rows = [r("medium", "cql", 80, -13, -9), r("medium", "bc", 60, float("nan"), -15), r("medium", "sac", 90, 21, -4),
+            r("medium-replay", "cql", 70, -10, -8), r("medium-replay", "bc", 65, float("nan"), -20),
+            r("medium-replay", "sac", 90, -3, -4)]
+    lines = cq.check_targets(rows, 3.0)
+    assert lines[0].startswith("PASS e-medium:") and lines[1].startswith("FAIL e-medium-replay")  # +10 needed
+    assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # -3 against -4 is no 3x overestimate
+    assert lines[3].startswith("PASS") and "2/2" in lines[3]
