@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import jax
 
 from envs.core import EnvFns
 from rl_core.types import EnvSpec
@@ -30,6 +31,9 @@ def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
         s = env.step(s, action)
         return s, s.obs, s.reward, s.done > 0.5
 
-    spec = EnvSpec(name=name, observation_size=int(env.observation_size), action_size=int(env.action_size),
+    # Brax's `env.observation_size` runs an eager, op-by-op reset (tens of seconds for MJX on a CPU);
+    # tracing it abstractly gives the same size at no cost
+    obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    spec = EnvSpec(name=name, observation_size=int(obs_size), action_size=int(env.action_size),
                    action_low=-1.0, action_high=1.0, discrete=False, max_episode_steps=1000)
     return EnvFns(reset=reset, step=step, spec=spec)

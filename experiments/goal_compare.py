@@ -30,7 +30,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.goal_classifier import GoalConfig, make_goal_rl
 from rl_core import driver, sweep
-from rl_core.logging import write_json
+from rl_core.logging import merge_results, write_json
 
 VARIANTS = {
     "oracle": dict(mode="oracle"),
@@ -64,7 +64,8 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
 def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
                 on_partial=None) -> dict:
     """One variant, its seeds vmapped. `on_partial(row)` gets the curves so far after every chunk
-    (marked `"partial": True`), so a killed run still leaves its finished chunks behind."""
+    (marked `"partial": True`), so a killed run still leaves its finished chunks behind. A partial
+    row's `"traces"` is -1: the compile count is known only once the run ends."""
     spec = dict(VARIANTS[name])
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
@@ -163,14 +164,14 @@ def main(argv=None) -> dict:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.task}-results.json")
     if args.merge:
-        rows = {}
+        found = []
         for f in args.merge:
             for name, row in json.load(open(f)).items():
                 if row.get("task", args.task) != args.task:
                     raise ValueError(f"{f}: variant {name!r} is for task {row.get('task')!r}, not --task {args.task!r}")
-                if name not in rows or rows[name].get("partial", False) and not row.get("partial", False):
-                    rows[name] = row
-        rows = {n: rows[n] for n in VARIANTS if n in rows}
+                found.append((name, row))
+        merged = merge_results(found)
+        rows = {n: merged[n] for n in VARIANTS if n in merged}
         write_json(path, rows)
         print(write_report(rows, args.out, args.task, args.final_chunks))
         return rows

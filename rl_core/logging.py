@@ -82,3 +82,14 @@ def write_json(path: str, obj) -> None:
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2)
     os.replace(tmp, path)
+
+
+def merge_results(keyed_rows) -> dict:
+    """Join result rows from several files: `keyed_rows` yields (key, row) pairs. A complete row
+    replaces a partial one (`"partial": True`, written after each chunk by a run that may be cut
+    off); otherwise the first row seen for a key stays."""
+    out = {}
+    for k, r in keyed_rows:
+        if k not in out or out[k].get("partial", False) and not r.get("partial", False):
+            out[k] = r
+    return out

@@ -22,6 +22,7 @@ import jax
 
 from experiments import collect
 from experiments import cql as cql_cmd
+from rl_core.logging import write_json
 
 
 def load_results(path: str) -> list[dict]:
@@ -29,14 +30,6 @@ def load_results(path: str) -> list[dict]:
         return []
     with open(path) as f:
         return json.load(f)
-
-
-def save_results(path: str, rows: list[dict]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(rows, f, indent=2)
-    os.replace(tmp, path)
 
 
 def overestimates(q: float, mc: float, factor: float) -> bool:
@@ -111,7 +104,7 @@ def main(argv=None):
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
                              "device": jax.devices()[0].device_kind})
-                save_results(args.results, rows)
+                write_json(args.results, rows)
     lines = ["| env | dataset | algo | normalised score | Q(s0,π(s0)) | MC return |", "| --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {r['env']} | {r['dataset']} | {r['algo']} | {r['score']:.1f} ± {r['score_std']:.1f} | "
               f"{r['q_s0']:.2f} | {r['mc']:.2f} |" for r in rows]

@@ -7,6 +7,8 @@ export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
 mkdir -p "$OUT"
 filter() { grep -v -i -E "warp|ncon|warn|it/s\]|it/s,"; }
+# at most 8 files come back from $OUT: a part that writes a tree packs it into one archive
+pack() { tar czf "$OUT/$1.tgz" -C "$OUT" "$1" && rm -rf "${OUT:?}/$1"; }
 part=${1:-env}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 case $part in
@@ -65,13 +67,15 @@ case $part in
     task=${GOAL_TASK:-reacher}
     for v in ${GOAL_VARIANTS:-oracle adversarial naive no-balance no-regularisation raq}; do
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${GOAL_LIMIT:-520} python -m experiments.goal_compare --task $task \
-        --seeds ${GOAL_SEEDS:-3} --num-envs ${GOAL_ENVS:-256} --steps ${GOAL_STEPS:-1024000} --updates-per-step 16 \
+        --seeds ${GOAL_SEEDS:-3} --num-envs ${GOAL_ENVS:-256} --steps ${GOAL_STEPS:-1024000} --updates-per-step ${GOAL_UPDATES:-16} \
         --variants $v --out "$OUT/goal_$task/$v" > "$OUT/goal_${task}_$v.raw.log" 2>&1 &
     done
     wait
-    for f in "$OUT"/goal_${task}_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; tail -2 "${f%.raw.log}.log"; done
+    for f in "$OUT"/goal_${task}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/goal_$task.log"
+    grep -E "^\[|^== " "$OUT/goal_$task.log"
     python -m experiments.goal_compare --task $task --out "$OUT/goal_$task" --merge "$OUT"/goal_$task/*/$task-results.json \
-      2>&1 | filter | tee "$OUT/goal_$task.md" ;;
+      2>&1 | filter | tee "$OUT/goal_$task.md"
+    pack "goal_$task" ;;
   pref)
     # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
     # the total is about the sum of the runs' GPU time; compilation overlaps)
@@ -83,8 +87,10 @@ case $part in
       done
     done
     wait
-    for f in "$OUT"/pref_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; tail -2 "${f%.raw.log}.log"; done
+    for f in "$OUT"/pref_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/pref.log"
+    grep -E "^\[|^== " "$OUT/pref.log"
     python -m experiments.bench.preference_bench --merge "$OUT"/pref/*.json --results "$OUT/pref/all.json" \
-      2>&1 | filter | tee "$OUT/pref.md" ;;
+      2>&1 | filter | tee "$OUT/pref.md"
+    pack pref ;;
 esac
 true

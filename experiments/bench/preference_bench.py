@@ -25,7 +25,7 @@ import numpy as np
 
 from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher
 from rl_core import driver, sweep
-from rl_core.logging import write_json
+from rl_core.logging import merge_results, write_json
 
 
 def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
@@ -102,13 +102,8 @@ def main(argv=None):
                    help="train nothing: merge these results files into --results and print the table")
     args = p.parse_args(argv)
     if args.merge:
-        rows = {}
-        for f in args.merge:
-            for r in json.load(open(f)):
-                k = (r["env"], r["kind"], r["value"])
-                if k not in rows or rows[k].get("partial") and not r.get("partial"):
-                    rows[k] = r
-        rows = list(rows.values())
+        rows = list(merge_results(((r["env"], r["kind"], r["value"]), r)
+                                  for f in args.merge for r in json.load(open(f))).values())
         write_json(args.results, rows)
         print(table(rows, max(args.budgets)))
         return rows

@@ -135,5 +135,6 @@ def test_fused_update_differs_from_sequential_only_in_which_critic_the_actor_see
     np.testing.assert_allclose(float(m_f["actor_loss"]), float(m_s["actor_loss"]), rtol=1e-4)
     # With a learning critic they differ: the sequential actor is scored by the freshly updated critic.
     init = make_cql(SMALL).init(jax.random.PRNGKey(0), SPEC, CQLHparams(critic_lr=1e-2))
-    losses = [float(make_cql(SMALL._replace(fused_update=f)).update(init, batch)[1]["actor_loss"]) for f in (True, False)]
+    losses = [float(jax.jit(make_cql(SMALL._replace(fused_update=f)).update)(init, batch)[1]["actor_loss"])
+              for f in (True, False)]
     assert abs(losses[0] - losses[1]) > 1e-4, losses

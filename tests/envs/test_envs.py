@@ -29,18 +29,16 @@ def test_required_brax_environments_build_on_mjx(name):
 
 def test_hopper_steps_on_mjx_and_terminates_when_it_falls():
     env = envs.make("hopper", 2, backend="mjx")
-    state = env.reset(jax.random.PRNGKey(0))
     traj = jax.jit(lambda s: rollout(env, lambda o, k: jnp.ones((2, env.spec.action_size)), jax.random.PRNGKey(1),
                                      150))(jax.random.PRNGKey(0))
-    assert traj.obs.shape == (150, 2, 11)
+    assert traj.obs.shape == (150, 2, 11) and env.spec.observation_size == 11  # the spec's size is traced, not run
     assert bool(traj.terminated.any()) and not bool(traj.truncated.any())
     assert np.isfinite(np.asarray(traj.reward)).all()
-    del state
 
 
 def test_time_limit_truncates_and_autoreset_keeps_true_final_obs():
     env = envs.make("point_mass", 3, max_episode_steps=5, autoreset="full")
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     total = np.zeros(3)
     for t in range(5):
@@ -62,7 +60,7 @@ def test_termination_is_not_truncation():
     traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.ones((2, 1)), k, 20))(jax.random.PRNGKey(0))
     assert bool(traj.terminated.any()) and not bool(traj.truncated.any())
     cached = envs.make("inverted_pendulum", 2, backend="generalized", autoreset="cached")
-    s0 = cached.reset(jax.random.PRNGKey(0))
+    s0 = jax.jit(cached.reset)(jax.random.PRNGKey(0))
     traj2 = jax.jit(lambda s: jax.lax.scan(lambda s, _: (lambda r: (r[0], r[0].obs))(cached.step(s, jnp.ones((2, 1)))),
                                            s, None, length=20))(s0)
     first_done = int(np.argmax(np.asarray(traj.terminated[:, 0])))
@@ -71,7 +69,7 @@ def test_termination_is_not_truncation():
 
 def test_observation_normalisation_tracks_running_statistics():
     env = envs.make("point_mass", 64, normalize_obs=True, max_episode_steps=20)
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     for _ in range(10):
         state, tr, _ = step(state, jax.random.uniform(jax.random.PRNGKey(_), (64, 2), minval=-1, maxval=1))
@@ -86,7 +84,7 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
     env = envs.make(task.env_name, 32, backend="generalized")
     assert ex.shape == (32, env.spec.observation_size)
     assert bool(task.success(ex).all())
-    assert float(task.success(env.reset(jax.random.PRNGKey(1)).obs).mean()) < 0.2
+    assert float(task.success(jax.jit(env.reset)(jax.random.PRNGKey(1)).obs).mean()) < 0.2
     assert float(jnp.std(ex, axis=0).max()) > 0.01  # examples are spread out, not one state
 
 

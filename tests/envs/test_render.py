@@ -12,7 +12,7 @@ from envs.render import SegmentRenderer, render_state_fn, render_state_size, to_
 
 def _states(name, steps, key=0):
     env = envs.make(name, 1, backend="mjx")
-    state = env.reset(jax.random.PRNGKey(key))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(key))
     fn = jax.jit(jax.vmap(render_state_fn(name)))
     step = jax.jit(env.step)
     out = []

@@ -83,7 +83,7 @@ def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
 def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):
     from rl_core.checkpoint import Checkpointer
     env = envs.make("point_mass", 2)  # MJX Data holds zero-size arrays (no actuator state)
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     assert any(np.size(x) == 0 for x in jax.tree.leaves(state))
     ck = Checkpointer(str(tmp_path))
     ck.save(3, state)
