@@ -19,7 +19,6 @@ several calls. The "final" numbers are the means over the last `--final-chunks` 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -30,7 +29,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.goal_classifier import GoalConfig, make_goal_rl
 from rl_core import driver, sweep
-from rl_core.logging import merge_results, write_json
+from rl_core.logging import merge_results, read_json, write_json
 
 VARIANTS = {
     "oracle": dict(mode="oracle"),
@@ -166,7 +165,7 @@ def main(argv=None) -> dict:
     if args.merge:
         found = []
         for f in args.merge:
-            for name, row in json.load(open(f)).items():
+            for name, row in read_json(f).items():
                 if row.get("task", args.task) != args.task:
                     raise ValueError(f"{f}: variant {name!r} is for task {row.get('task')!r}, not --task {args.task!r}")
                 found.append((name, row))
@@ -184,7 +183,7 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps)
-    rows = json.load(open(path)) if os.path.exists(path) else {}
+    rows = read_json(path, {})
     for name in args.variants:
         if name in rows and not rows[name].get("partial", False):
             continue

@@ -84,6 +84,20 @@ def write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+_REQUIRED = object()
+
+
+def read_json(path: str, default=_REQUIRED):
+    """The JSON in `path`. A missing file gives `default` where one is passed (a first run, with
+    nothing saved yet), and FileNotFoundError otherwise."""
+    import json
+    import os
+    if default is not _REQUIRED and not os.path.exists(path):
+        return default
+    with open(path) as f:
+        return json.load(f)
+
+
 def merge_results(keyed_rows) -> dict:
     """Join result rows from several files: `keyed_rows` yields (key, row) pairs. A complete row
     replaces a partial one (`"partial": True`, written after each chunk by a run that may be cut

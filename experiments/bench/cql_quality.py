@@ -15,21 +15,13 @@ score mean ± std, Q(s0, π(s0)) against the discounted MC return) and checks th
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
 
 from experiments import collect
 from experiments import cql as cql_cmd
-from rl_core.logging import write_json
-
-
-def load_results(path: str) -> list[dict]:
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return json.load(f)
+from rl_core.logging import read_json, write_json
 
 
 def overestimates(q: float, mc: float, factor: float) -> bool:
@@ -80,7 +72,7 @@ def main(argv=None):
     p.add_argument("--overestimate-factor", type=float, default=3.0)
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="passed on to experiments.cql")
     args = p.parse_args(argv)
-    rows = load_results(args.results)
+    rows = read_json(args.results, [])
     done = {(r["env"], r["dataset"], r["algo"]) for r in rows}
     for env in args.envs:
         if not all(os.path.exists(os.path.join(args.data_dir, f"{env}-{d}.h5")) for d in args.datasets):

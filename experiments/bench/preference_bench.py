@@ -16,8 +16,6 @@ clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 qu
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
@@ -25,7 +23,7 @@ import numpy as np
 
 from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher
 from rl_core import driver, sweep
-from rl_core.logging import merge_results, write_json
+from rl_core.logging import merge_results, read_json, write_json
 
 
 def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
@@ -103,11 +101,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.merge:
         rows = list(merge_results(((r["env"], r["kind"], r["value"]), r)
-                                  for f in args.merge for r in json.load(open(f))).values())
+                                  for f in args.merge for r in read_json(f)).values())
         write_json(args.results, rows)
         print(table(rows, max(args.budgets)))
         return rows
-    rows = json.load(open(args.results)) if os.path.exists(args.results) else []
+    rows = read_json(args.results, [])
     plan = [(e, "true-reward", "sac") for e in args.envs] + [(e, "budget", b) for e in args.envs for b in args.budgets] \
         + [(e, "teacher", t) for e in args.envs for t in args.teachers] \
         + [(e, "selection", s) for e in args.envs for s in args.selections]
