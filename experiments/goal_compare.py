@@ -15,10 +15,17 @@ checks the issue's targets: adversarial >= 80% of the oracle's final success rat
 run's classifier reward rising while its true success stays below the adversarial run's.
 Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
 several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
+
+`--sweep NAME=V1,V2,...` (a classifier hyperparameter, repeatable: the grid of all) runs each listed
+variant once per setting, every (setting, seed) pair vmapped in one program, and names the rows
+`variant[NAME=V]`. One value overrides the default for every variant. The oracle, which never uses
+its classifier, runs once. The targets are checked on the plain `adversarial` row only; swept
+adversarial rows get an informational ratio to the oracle.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -60,25 +67,60 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial}
 
 
+def row_name(name: str, setting: dict) -> str:
+    """`adversarial` or, for a swept setting, `adversarial[grad_penalty=0.0001]`."""
+    return name if not setting else f"{name}[{','.join(f'{k}={v:g}' for k, v in setting.items())}]"
+
+
+def parse_sweep(specs: list[str]) -> list[dict]:
+    """["grad_penalty=0,1e-4", "mixup_alpha=0.2"] -> the grid of classifier settings; [] -> [{}]."""
+    fields = set(ClassifierHparams.__dataclass_fields__)
+    values = {}
+    for spec in specs:
+        name, sep, vals = spec.partition("=")
+        if not sep or not vals:
+            raise ValueError(f"--sweep wants NAME=V1,V2,..., got {spec!r}")
+        if name not in fields:
+            raise ValueError(f"--sweep: {name!r} is not a classifier hyperparameter; choose from {sorted(fields)}")
+        try:
+            values[name] = [float(v) for v in vals.split(",")]
+        except ValueError:
+            raise ValueError(f"--sweep {name}: values must be numbers, got {vals!r}") from None
+    return sweep.grid(**values) if values else [{}]
+
+
 def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
-                on_partial=None) -> dict:
-    """One variant, its seeds vmapped. `on_partial(row)` gets the curves so far after every chunk
-    (marked `"partial": True`), so a killed run still leaves its finished chunks behind. A partial
-    row's `"traces"` is -1: the compile count is known only once the run ends."""
+                on_partial=None, settings: list[dict] | None = None) -> dict:
+    """One variant, its seeds (and classifier `settings`, overrides of ClassifierHparams) vmapped in
+    one program. Returns {row_name: row}. `on_partial(rows)` gets the curves so far after every
+    chunk (each row marked `"partial": True`), so a killed run still leaves its finished chunks
+    behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends."""
     spec = dict(VARIANTS[name])
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
-    clf_hp = ClassifierHparams(**({} if regularise else NO_REG))
+    settings = settings or [{}]
+    hps = [ClassifierHparams(**{**({} if regularise else NO_REG), **s}) for s in settings]
+    clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
     init, step, env, _ = make_goal_rl(config)
-    keys = jax.numpy.stack([jax.random.PRNGKey(seed0 + i) for i in range(seeds)])
     t0 = time.perf_counter()
-    carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, None)))(keys, SACHparams(), clf_hp))
-    hook = None if on_partial is None else (lambda h, rh: on_partial(
-        _row(name, config, seeds, chunk, h, rh, time.perf_counter() - t0, -1, True)))
+    carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp))
+
+    def rows_of(history, run_history, traces, partial):
+        out = {}
+        for i, s in enumerate(settings):  # runs are setting-major: setting i holds runs [i*seeds, (i+1)*seeds)
+            part = [{k: (np.asarray(v)[i * seeds:(i + 1) * seeds] if np.ndim(v) else v) for k, v in r.items()}
+                    for r in run_history]
+            row = _row(name, config, seeds, chunk, history, part, time.perf_counter() - t0, traces, partial)
+            row["classifier_hparams"] = dataclasses.asdict(hps[i])
+            row["runs_in_program"] = len(settings) * seeds
+            row["env_steps_per_s"] *= len(settings)  # the whole program's throughput
+            out[row_name(name, s)] = row
+        return out
+
+    hook = None if on_partial is None else (lambda h, rh: on_partial(rows_of(h, rh, -1, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                                 progress=False), on_chunk=hook)
-    return _row(name, config, seeds, chunk, res.history, res.run_history, time.perf_counter() - t0,
-                res.trace_count, False)
+    return rows_of(res.history, res.run_history, res.trace_count, False)
 
 
 def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
@@ -102,6 +144,12 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} -> "
                      f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), true success "
                      f"{n:.3f} vs adversarial {a:.3f}")
+    if "oracle" in rows:
+        o = final(rows["oracle"], "true_success_rate", chunks)[0]
+        for name, row in rows.items():
+            if name.startswith("adversarial[") and o > 0:
+                a = final(row, "true_success_rate", chunks)[0]
+                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle")
     return lines
 
 
@@ -156,6 +204,8 @@ def main(argv=None) -> dict:
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--out", default="runs/goal_compare")
+    p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2",
+                   help="classifier hyperparameters to sweep (vmapped with the seeds), e.g. grad_penalty=0,1e-4,1e-3")
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
                    help="train nothing: merge these <task>-results.json files (e.g. one per variant, run as "
                         "separate processes) into --out and write the report")
@@ -170,7 +220,7 @@ def main(argv=None) -> dict:
                     raise ValueError(f"{f}: variant {name!r} is for task {row.get('task')!r}, not --task {args.task!r}")
                 found.append((name, row))
         merged = merge_results(found)
-        rows = {n: merged[n] for n in VARIANTS if n in merged}
+        rows = {n: merged[n] for v in VARIANTS for n in merged if n.partition("[")[0] == v}
         write_json(path, rows)
         print(write_report(rows, args.out, args.task, args.final_chunks))
         return rows
@@ -183,22 +233,33 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps)
+    try:
+        settings = parse_sweep(args.sweep)
+    except ValueError as e:
+        p.error(str(e))
     rows = read_json(path, {})
     for name in args.variants:
-        if name in rows and not rows[name].get("partial", False):
+        # the oracle never uses its classifier: one row, not one per setting
+        v_settings = [{}] if VARIANTS[name]["mode"] == "oracle" else settings
+        names = [row_name(name, s) for s in v_settings]
+        if all(n in rows and not rows[n].get("partial", False) for n in names):
             continue
 
-        def save_partial(row, name=name):
-            rows[name] = row
+        def save_partial(new_rows):
+            rows.update(new_rows)
             write_json(path, rows)
-            print(f"  {args.task} {name}: {row['env_steps'][-1]} steps, success "
-                  f"{row['curves']['true_success_rate']['mean'][-1]:.3f}, classifier reward "
-                  f"{row['curves']['classifier_reward']['mean'][-1]:.2f}, {row['wall_s_incl_compile']:.0f}s", flush=True)
+            for n, row in new_rows.items():
+                print(f"  {args.task} {n}: {row['env_steps'][-1]} steps, success "
+                      f"{row['curves']['true_success_rate']['mean'][-1]:.3f}, classifier reward "
+                      f"{row['curves']['classifier_reward']['mean'][-1]:.2f}, {row['wall_s_incl_compile']:.0f}s",
+                      flush=True)
 
-        rows[name] = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial)
-        s = final(rows[name], "true_success_rate", args.final_chunks)
-        print(f"[{rows[name]['device']}] {args.task} {name}: success {s[0]:.3f} ± {s[1]:.3f}, "
-              f"{rows[name]['wall_s_incl_compile']:.0f}s", flush=True)
+        done = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial, settings=v_settings)
+        rows.update(done)
+        for n, row in done.items():
+            s = final(row, "true_success_rate", args.final_chunks)
+            print(f"[{row['device']}] {args.task} {n}: success {s[0]:.3f} ± {s[1]:.3f}, "
+                  f"{row['wall_s_incl_compile']:.0f}s", flush=True)
         write_json(path, rows)
     print(write_report(rows, args.out, args.task, args.final_chunks))
     return rows

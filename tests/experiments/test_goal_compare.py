@@ -23,19 +23,31 @@ def test_targets_pass_fail_and_inconclusive():
     assert gc.check_targets(rows, 1)[0].startswith("INCONCLUSIVE")
 
 
-def test_one_variant_runs_with_vmapped_seeds_and_writes_a_report(tmp_path):
+def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(tmp_path):
     base = GoalConfig(task="point_mass", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
                       warmup_steps=5, sac_batch_size=16, classifier_batch_size=16, pretrain_steps=5,
                       classifier_every=3, classifier_steps=2, query_every=4, queries_per_round=2, query_budget=5)
     partial = []
-    row = gc.run_variant("raq", base, seeds=2, iterations=40, chunk=20, on_partial=partial.append)
+    settings = gc.parse_sweep(["grad_penalty=0,1e3"])
+    rows = gc.run_variant("raq", base, seeds=2, iterations=40, chunk=20, on_partial=partial.append,
+                          settings=settings)
+    assert list(rows) == ["raq[grad_penalty=0]", "raq[grad_penalty=1000]"]
+    row, other = rows.values()
     assert row["traces"] == 1 and len(row["env_steps"]) == 2 and not row["partial"]
-    # a row after every chunk, so a killed process still leaves its finished chunks behind
-    assert [len(r["env_steps"]) for r in partial] == [1, 2] and all(r["partial"] for r in partial)
-    assert partial[-1]["curves"] == row["curves"]
-    assert row["queries_used"] == 5  # the budget, spent over rounds at iterations 0, 4, 8 (2 + 2 + 1)
+    assert row["runs_in_program"] == 4  # 2 settings x 2 seeds, vmapped together
+    assert row["classifier_hparams"]["grad_penalty"] == 0.0 and other["classifier_hparams"]["grad_penalty"] == 1e3
+    assert row["classifier_hparams"]["mixup_alpha"] == other["classifier_hparams"]["mixup_alpha"] > 0  # defaults
+    # both settings use the same seeds, so differing curves mean the setting reached its runs
+    assert row["curves"]["classifier_reward"] != other["curves"]["classifier_reward"]
+    # rows after every chunk, so a killed process still leaves its finished chunks behind
+    assert [len(r["raq[grad_penalty=0]"]["env_steps"]) for r in partial] == [1, 2]
+    assert all(r["partial"] for p_ in partial for r in p_.values())
+    assert partial[-1]["raq[grad_penalty=0]"]["curves"] == row["curves"]
+    assert row["queries_used"] == other["queries_used"] == 5  # the budget, over rounds at iterations 0, 4, 8
     md = gc.write_report({"raq": row}, str(tmp_path), "point_mass", 1)
     assert "| raq |" in md and os.path.exists(tmp_path / "point_mass-goal-compare.png")
+    swept = {"oracle": _row([0.5, 0.5], [0, 0]), "adversarial[grad_penalty=0]": _row([0.1, 0.4], [-1, -1])}
+    assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle" in gc.check_targets(swept, 1)
 
 
 def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
@@ -53,3 +65,14 @@ def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
     import pytest
     with pytest.raises(ValueError, match="task 'pusher'"):
         gc.main(["--task", "reacher", "--out", str(out), "--merge", str(c)])
+
+
+def test_sweep_specs_are_checked():
+    import pytest
+    assert gc.parse_sweep([]) == [{}]
+    assert gc.parse_sweep(["grad_penalty=0,1", "mixup_alpha=0.2"]) == [
+        {"grad_penalty": 0.0, "mixup_alpha": 0.2}, {"grad_penalty": 1.0, "mixup_alpha": 0.2}]
+    for bad, msg in (("gp=1", "not a classifier hyperparameter"), ("grad_penalty", "NAME=V1"),
+                     ("grad_penalty=a", "must be numbers")):
+        with pytest.raises(ValueError, match=msg):
+            gc.parse_sweep([bad])
