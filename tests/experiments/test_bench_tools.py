@@ -70,3 +70,17 @@ def test_cql_quality_targets_hold_for_negative_returns_too():
     assert lines[0].startswith("PASS e-medium:") and lines[1].startswith("FAIL e-medium-replay")  # +10 needed
     assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # -3 against -4 is no 3x overestimate
     assert lines[3].startswith("PASS") and "2/2" in lines[3]
+
+
+def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_path):
+    from experiments.bench import classifier_shape
+    out = tmp_path / "shape.json"
+    res = classifier_shape.main(["--task", "point_mass", "--sweep", "grad_penalty=0,1", "--steps", "1500",
+                                 "--hidden", "64", "--out", str(out)])
+    free, flat = (np.asarray(r["mean_logit"]) for r in res["rows"])
+    # unpenalised, the reward falls with distance to the goal, bin after bin
+    assert free[0] > free[-1] + 0.4 and np.all(np.diff(free) < 0)
+    assert np.ptp(flat) < 0.25 * np.ptp(free)  # a strong penalty flattens it
+    assert res["rows"][1]["classifier_hparams"]["grad_penalty"] == 1.0 and out.exists()
+    with pytest.raises(ValueError, match="supports tasks"):
+        classifier_shape.state_at_distance("pusher")
