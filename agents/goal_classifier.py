@@ -33,13 +33,16 @@ from rl_core.losses import mixup, sigmoid_bce, smooth_labels
 
 @struct.dataclass
 class ClassifierHparams:
-    # Untuned defaults. The gradient penalty acts on d logit / d obs, so its scale depends on the
-    # observation scale: λ = 1 flattened the classifier on point_mass (positions of a few cm).
+    # Weight decay, mixup and label smoothing are on by default. The gradient penalty is off: it
+    # acts on d logit / d obs, so its strength depends on the observation scale, and at 1e-3 it
+    # flattened the classifier on both goal tasks (distances of a few cm), which lowered true
+    # success on reacher (0.08 against 0.14 at 0, one seed on the CPU) and on point_mass
+    # (experiments/bench/NOTES.md, 2026-12-14, fifth session). Sweep it with `goal_compare --sweep`.
     lr: float = 3e-4
     weight_decay: float = 1e-3
     mixup_alpha: float = 0.2
     label_smoothing: float = 0.05
-    grad_penalty: float = 1e-3
+    grad_penalty: float = 0.0
 
 
 class ClassifierConfig(NamedTuple):

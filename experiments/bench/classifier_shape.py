@@ -10,9 +10,9 @@ distance bin, the mean logit and the fraction of states classified as successes,
 on held-out success examples.
 
 A useful reward falls steadily with distance and still separates the success radius from the
-states just outside it. A regulariser that is too strong flattens it: on reacher the default
-gradient penalty (1e-3, set on point_mass) gave logits within 1.1 of each other from 0.5 to
-11.5 cm (NOTES.md, 2026-12-14, fifth session).
+states just outside it. A regulariser that is too strong flattens it: on reacher the old default
+gradient penalty (1e-3, set on point_mass) gave logits within 1.2 of each other from 1 to 14 cm
+and missed 42% of held-out success examples (NOTES.md, 2026-12-14, fifth session).
 """
 from __future__ import annotations
 
