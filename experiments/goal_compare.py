@@ -54,7 +54,9 @@ CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "he
 
 
 def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
-         traces: int, partial: bool) -> dict:
+         traces: int, partial: bool, runs_in_program: int | None = None) -> dict:
+    """One variant's (or swept setting's) row; `env_steps_per_s` is the whole program's throughput."""
+    runs_in_program = runs_in_program or seeds
     curves = {k: {"mean": [float(np.mean(r[k])) for r in run_history],
                   "std": [float(np.std(r[k])) for r in run_history]} for k in CURVES}
     steps = [int(r["iteration"]) * config.num_envs for r in run_history]
@@ -62,7 +64,7 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
     elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
     return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
             "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(),
-            "env_steps_per_s": steps[-1] * seeds / wall,
+            "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial}
 
@@ -110,10 +112,9 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
         for i, s in enumerate(settings):  # runs are setting-major: setting i holds runs [i*seeds, (i+1)*seeds)
             part = [{k: (np.asarray(v)[i * seeds:(i + 1) * seeds] if np.ndim(v) else v) for k, v in r.items()}
                     for r in run_history]
-            row = _row(name, config, seeds, chunk, history, part, time.perf_counter() - t0, traces, partial)
+            row = _row(name, config, seeds, chunk, history, part, time.perf_counter() - t0, traces, partial,
+                       len(settings) * seeds)
             row["classifier_hparams"] = dataclasses.asdict(hps[i])
-            row["runs_in_program"] = len(settings) * seeds
-            row["env_steps_per_s"] *= len(settings)  # the whole program's throughput
             out[row_name(name, s)] = row
         return out
 
