@@ -176,6 +176,33 @@ def make_goal_rl(config: GoalConfig):
     return init, step, env, task
 
 
+EVAL_KEYS = ("success_rate", "final_success")
+
+
+def make_goal_eval(config: GoalConfig, num_envs: int = 16):
+    """`evaluate(sac_state, key) -> {"success_rate", "final_success"}`: the deterministic policy for one
+    full episode in `num_envs` fresh environments (new initial states and goals), scored with the
+    task's true predicate. `success_rate` is the fraction of the episode's steps inside the goal
+    radius (over all environments); `final_success` the fraction of episodes that end inside it.
+    Unlike the training-time `true_success_rate`, neither includes exploration noise. Jittable and
+    vmappable over runs."""
+    if num_envs <= 0:
+        raise ValueError(f"eval num_envs must be positive, got {num_envs}")
+    task = make_goal_task(config.task, backend=config.backend)
+    env = envs.make(task.env_name, num_envs, backend=config.backend, max_episode_steps=config.episode_length)
+    sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
+
+    def evaluate(sac_state, key) -> dict:
+        def body(s, _):
+            s, tr, _ = env.step(s, sac.act(sac_state, s.obs, key, deterministic=True))
+            return s, task.success(tr.next_obs)
+        # exactly one episode: the last step is the truncation step, whose next_obs is the true final state
+        _, success = jax.lax.scan(body, env.reset(key), None, length=env.max_episode_steps)  # [T, num_envs]
+        return {"success_rate": success.mean(), "final_success": success[-1].mean()}
+
+    return evaluate
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="point_mass")
@@ -191,6 +218,8 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-steps", type=int, default=10)
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--chunk", type=int, default=500)
+    p.add_argument("--eval-envs", type=int, default=16,
+                   help="fresh episodes of the deterministic policy after every chunk (0: no evaluation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -205,15 +234,19 @@ def main(argv=None) -> dict:
         if args.no_regularisation else ClassifierHparams()
     init, step, _, _ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed), SACHparams(), clf_hp)
+    evaluate = jax.jit(make_goal_eval(config, args.eval_envs))
+    eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=args.iterations, chunk_size=args.chunk,
-                                                         log_dir=log_dir, progress=not args.no_progress),
-                        params_of=lambda c: (c.sac.actor_params, c.clf.params))
+                                                         log_dir=log_dir, progress=not args.no_progress,
+                                                         eval_every_chunks=1 if args.eval_envs else 0),
+                        eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}
     with open(os.path.join(log_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     f_ = summary["final"]
-    print(f"{args.task} {args.mode}: true success {f_['true_success_rate']:.2f}, classifier reward "
+    ev = f" (deterministic evaluation {f_['eval/success_rate']:.2f})" if "eval/success_rate" in f_ else ""
+    print(f"{args.task} {args.mode}: true success {f_['true_success_rate']:.2f}{ev}, classifier reward "
           f"{f_['classifier_reward']:.2f}, policy-state accuracy {f_['policy_state_accuracy']:.2f}")
     return summary
 

@@ -16,6 +16,14 @@ run's classifier reward rising while its true success stays below the adversaria
 Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
 several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
 
+Two success measures, both from the task's true predicate (which the learner never sees):
+- `true_success_rate`: the fraction of training steps inside the goal radius, under the stochastic
+  training policy (exploration noise included);
+- `eval/success_rate` (and `eval/final_success`, the fraction of episodes that end inside it): the
+  deterministic policy over one full episode in `--eval-envs` fresh environments after every chunk
+  (`goal_classifier.make_goal_eval`; the same episodes for every run). The targets use it when
+  both rows have it; rows from older result files fall back to the training-time measure.
+
 `--sweep NAME=V1,V2,...` (a classifier hyperparameter, repeatable: the grid of all) runs each listed
 variant once per setting, every (setting, seed) pair vmapped in one program, and names the rows
 `variant[NAME=V]`. One value overrides the default for every variant. The oracle, which never uses
@@ -34,7 +42,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_rl
+from experiments.goal_classifier import GoalConfig, make_goal_eval, make_goal_rl
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
 
@@ -50,7 +58,7 @@ NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penal
 
 
 CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
-          "positive_fraction")
+          "positive_fraction", "eval/success_rate", "eval/final_success")  # eval/*: absent with --eval-envs 0
 
 
 def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
@@ -58,7 +66,7 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
     """One variant's (or swept setting's) row; `env_steps_per_s` is the whole program's throughput."""
     runs_in_program = runs_in_program or seeds
     curves = {k: {"mean": [float(np.mean(r[k])) for r in run_history],
-                  "std": [float(np.std(r[k])) for r in run_history]} for k in CURVES}
+                  "std": [float(np.std(r[k])) for r in run_history]} for k in CURVES if k in run_history[-1]}
     steps = [int(r["iteration"]) * config.num_envs for r in run_history]
     chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in history])
     elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
@@ -92,11 +100,13 @@ def parse_sweep(specs: list[str]) -> list[dict]:
 
 
 def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
-                on_partial=None, settings: list[dict] | None = None) -> dict:
+                on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16) -> dict:
     """One variant, its seeds (and classifier `settings`, overrides of ClassifierHparams) vmapped in
     one program. Returns {row_name: row}. `on_partial(rows)` gets the curves so far after every
     chunk (each row marked `"partial": True`), so a killed run still leaves its finished chunks
-    behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends."""
+    behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends.
+    After every chunk each run's deterministic policy plays one episode in `eval_envs` fresh
+    environments (0: no evaluation); wall-clock and throughput include that time."""
     spec = dict(VARIANTS[name])
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
@@ -118,9 +128,15 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
             out[row_name(name, s)] = row
         return out
 
+    eval_fn = None
+    if eval_envs:
+        evaluate = jax.jit(jax.vmap(make_goal_eval(config, eval_envs), in_axes=(0, None)))
+        # the same fresh episodes for every run (the key depends on the shared iteration counter only)
+        eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
     hook = None if on_partial is None else (lambda h, rh: on_partial(rows_of(h, rh, -1, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
-                                                                progress=False), on_chunk=hook)
+                                                                progress=False, eval_every_chunks=int(bool(eval_envs))),
+                     eval_fn=eval_fn, on_chunk=hook)
     return rows_of(res.history, res.run_history, res.trace_count, False)
 
 
@@ -129,28 +145,38 @@ def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
     return float(np.mean(m)), float(np.mean(s))
 
 
+EVAL = "eval/success_rate"
+
+
+def success_key(*rows: dict) -> str:
+    """The deterministic evaluation's success when every row has it, else the training-time one."""
+    return EVAL if all(EVAL in r["curves"] for r in rows) else "true_success_rate"
+
+
 def check_targets(rows: dict, chunks: int) -> list[str]:
     lines = []
     if "oracle" in rows and "adversarial" in rows:
-        o, a = final(rows["oracle"], "true_success_rate", chunks)[0], final(rows["adversarial"], "true_success_rate",
-                                                                          chunks)[0]
+        k = success_key(rows["oracle"], rows["adversarial"])
+        o, a = final(rows["oracle"], k, chunks)[0], final(rows["adversarial"], k, chunks)[0]
         verdict = "INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1 else "PASS" if a >= 0.8 * o else "FAIL"
-        lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f})")
+        lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]")
     if "naive" in rows and "adversarial" in rows:
         cr = rows["naive"]["curves"]["classifier_reward"]["mean"]
         rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
-        n = final(rows["naive"], "true_success_rate", chunks)[0]
-        a = final(rows["adversarial"], "true_success_rate", chunks)[0]
+        k = success_key(rows["naive"], rows["adversarial"])
+        n = final(rows["naive"], k, chunks)[0]
+        a = final(rows["adversarial"], k, chunks)[0]
         ok = rising and n < a
         lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} -> "
-                     f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), true success "
-                     f"{n:.3f} vs adversarial {a:.3f}")
+                     f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "
+                     f"{n:.3f} vs adversarial {a:.3f} [{k}]")
     if "oracle" in rows:
-        o = final(rows["oracle"], "true_success_rate", chunks)[0]
         for name, row in rows.items():
+            k = success_key(rows["oracle"], row)
+            o = final(rows["oracle"], k, chunks)[0]
             if name.startswith("adversarial[") and o > 0:
-                a = final(row, "true_success_rate", chunks)[0]
-                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle")
+                a = final(row, k, chunks)[0]
+                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]")
     return lines
 
 
@@ -158,17 +184,19 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    keys = ("true_success_rate", EVAL, "classifier_reward")
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     for name, r in rows.items():
         x = np.asarray(r["env_steps"])
-        for ax, key in zip(axes, ("true_success_rate", "classifier_reward")):
-            if name == "oracle" and key == "classifier_reward":
+        for ax, key in zip(axes, keys):
+            if (name == "oracle" and key == "classifier_reward") or key not in r["curves"]:
                 continue  # the oracle's classifier is never trained: its reward means nothing
             m, s = np.asarray(r["curves"][key]["mean"]), np.asarray(r["curves"][key]["std"])
             ax.plot(x, m, label=name)
             ax.fill_between(x, m - s, m + s, alpha=0.2)
-    axes[0].set_title(f"{task}: true success rate (task predicate)")
-    axes[1].set_title(f"{task}: mean classifier reward on policy states")
+    axes[0].set_title(f"{task}: true success while training (stochastic)")
+    axes[1].set_title(f"{task}: true success, deterministic evaluation")
+    axes[2].set_title(f"{task}: mean classifier reward on policy states")
     for ax in axes:
         ax.set_xlabel("environment steps per seed")
     axes[0].legend()
@@ -176,13 +204,16 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     png = os.path.join(out, f"{task}-goal-compare.png")
     fig.savefig(png, dpi=120)
     plt.close(fig)
-    lines = ["| variant | true success | classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
+             "| classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
+        ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
+                   for k in (EVAL, "eval/final_success"))
         label = f"{name} (partial: killed before the end)" if r.get("partial") else name
-        lines.append(f"| {label} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | {r['seeds']} | "
-                     f"{r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
+        lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | "
+                     f"{r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
     with open(os.path.join(out, f"{task}-goal-compare.md"), "w") as f:
@@ -204,6 +235,8 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-steps", type=int, default=10)
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
+    p.add_argument("--eval-envs", type=int, default=16,
+                   help="fresh episodes of each run's deterministic policy after every chunk (0: none)")
     p.add_argument("--out", default="runs/goal_compare")
     p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2",
                    help="classifier hyperparameters to sweep (vmapped with the seeds), e.g. grad_penalty=0,1e-4,1e-3")
@@ -227,6 +260,8 @@ def main(argv=None) -> dict:
         return rows
     if args.seeds <= 0 or args.steps < args.num_envs:
         p.error("--seeds must be positive and --steps at least --num-envs")
+    if args.eval_envs < 0:
+        p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
     iterations = args.steps // args.num_envs
     chunk = max(1, iterations // args.chunks)
     iterations = chunk * (iterations // chunk)
@@ -250,16 +285,18 @@ def main(argv=None) -> dict:
             rows.update(new_rows)
             write_json(path, rows)
             for n, row in new_rows.items():
+                ev = f" (eval {row['curves'][EVAL]['mean'][-1]:.3f})" if EVAL in row["curves"] else ""
                 print(f"  {args.task} {n}: {row['env_steps'][-1]} steps, success "
-                      f"{row['curves']['true_success_rate']['mean'][-1]:.3f}, classifier reward "
+                      f"{row['curves']['true_success_rate']['mean'][-1]:.3f}{ev}, classifier reward "
                       f"{row['curves']['classifier_reward']['mean'][-1]:.2f}, {row['wall_s_incl_compile']:.0f}s",
                       flush=True)
 
-        done = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial, settings=v_settings)
+        done = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial, settings=v_settings,
+                           eval_envs=args.eval_envs)
         rows.update(done)
         for n, row in done.items():
-            s = final(row, "true_success_rate", args.final_chunks)
-            print(f"[{row['device']}] {args.task} {n}: success {s[0]:.3f} ± {s[1]:.3f}, "
+            s = final(row, success_key(row), args.final_chunks)
+            print(f"[{row['device']}] {args.task} {n}: success {s[0]:.3f} ± {s[1]:.3f} [{success_key(row)}], "
                   f"{row['wall_s_incl_compile']:.0f}s", flush=True)
         write_json(path, rows)
     print(write_report(rows, args.out, args.task, args.final_chunks))

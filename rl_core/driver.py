@@ -63,6 +63,10 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
     (ceil(num_iterations / chunk_size) chunks, so one compiled chunk serves the whole run); see the
     module docstring.
 
+    `eval_fn(carry) -> {name: value}`: every `eval_every_chunks` chunks and after the last one. A
+    value is a scalar or one value per run (a vmapped carry): the history row gets `eval/<name>`
+    as the mean, and, when the step's metrics are per run, the run history gets the per-run values.
+
     `on_chunk(history, run_history)`: called on the host after every chunk with the rows so far,
     e.g. to save partial curves that survive a killed process.
 
@@ -127,7 +131,11 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             is_last = c_idx == num_chunks - 1
             if eval_fn is not None and config.eval_every_chunks and ((c_idx + 1) % config.eval_every_chunks == 0
                                                                      or is_last):
-                row.update({f"eval/{k}": float(v) for k, v in eval_fn(carry).items()})
+                for k, v in eval_fn(carry).items():  # a scalar, or one value per run of a vmapped carry
+                    v = np.asarray(gather_runs(v))
+                    row[f"eval/{k}"] = float(v.mean())
+                    if v.ndim and run_history:
+                        run_history[-1][f"eval/{k}"] = v
             history.append(row)
             if logger:
                 logger.log(it_end, {k: v for k, v in row.items() if k != "iteration"})

@@ -23,6 +23,16 @@ def test_targets_pass_fail_and_inconclusive():
     assert gc.check_targets(rows, 1)[0].startswith("INCONCLUSIVE")
 
 
+def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
+    oracle, adv = _row([0.2, 0.4], [0, 0]), _row([0.1, 0.3], [-1, -1])  # training-time: 0.3 < 0.8 x 0.4
+    assert gc.check_targets({"oracle": oracle, "adversarial": adv}, 1)[0].startswith("FAIL")
+    oracle["curves"]["eval/success_rate"] = {"mean": [0.5, 0.9], "std": [0.0, 0.0]}
+    assert gc.success_key(oracle, adv) == "true_success_rate"  # an older row without it: no mixing
+    adv["curves"]["eval/success_rate"] = {"mean": [0.4, 0.8], "std": [0.0, 0.0]}
+    line = gc.check_targets({"oracle": oracle, "adversarial": adv}, 1)[0]
+    assert line.startswith("PASS adversarial success 0.800") and line.endswith("[eval/success_rate]")
+
+
 def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(tmp_path):
     base = GoalConfig(task="point_mass", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
                       warmup_steps=5, sac_batch_size=16, classifier_batch_size=16, pretrain_steps=5,
@@ -44,10 +54,15 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     assert all(r["partial"] for p_ in partial for r in p_.values())
     assert partial[-1]["raq[grad_penalty=0]"]["curves"] == row["curves"]
     assert row["queries_used"] == other["queries_used"] == 5  # the budget, over rounds at iterations 0, 4, 8
+    # the deterministic evaluation after every chunk, one value per seed averaged into each curve point
+    for k in ("eval/success_rate", "eval/final_success"):
+        assert len(row["curves"][k]["mean"]) == 2 and all(0.0 <= v <= 1.0 for v in row["curves"][k]["mean"])
     md = gc.write_report({"raq": row}, str(tmp_path), "point_mass", 1)
     assert "| raq |" in md and os.path.exists(tmp_path / "point_mass-goal-compare.png")
+    assert "| raq | 0." in md  # the eval column is filled
     swept = {"oracle": _row([0.5, 0.5], [0, 0]), "adversarial[grad_penalty=0]": _row([0.1, 0.4], [-1, -1])}
-    assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle" in gc.check_targets(swept, 1)
+    assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle [true_success_rate]" in \
+        gc.check_targets(swept, 1)
 
 
 def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):

@@ -29,6 +29,18 @@ def test_step_compiles_once_and_history_is_per_chunk(tmp_path):
     assert os.listdir(tmp_path / "tb")
 
 
+def test_per_run_evaluation_of_a_vmapped_carry_lands_in_the_run_history():
+    step = jax.vmap(_counter_step)  # 3 runs; metrics [runs] per step, [chunk, runs] per chunk
+    carry = {"key": jax.random.split(jax.random.PRNGKey(0), 3), "x": jnp.arange(3.0)}
+    res = driver.run(step, carry, driver.DriverConfig(num_iterations=20, chunk_size=10, eval_every_chunks=2,
+                                                      progress=False),
+                     eval_fn=lambda c: {"x_now": c["x"], "scalar": jnp.sum(c["x"])})
+    assert "eval/x_now" not in res.history[0] and "eval/x_now" not in res.run_history[0]  # every 2nd chunk
+    np.testing.assert_allclose(res.run_history[1]["eval/x_now"], np.asarray(res.carry["x"]), rtol=1e-6)
+    assert res.history[1]["eval/x_now"] == pytest.approx(float(np.mean(res.carry["x"])))
+    assert "eval/scalar" in res.history[1] and "eval/scalar" not in res.run_history[1]  # scalars: history only
+
+
 def test_nan_stops_the_run_naming_metric_and_iteration():
     def step(c):
         c = c + 1
