@@ -4,6 +4,9 @@ Each `GoalTask` names its environment, gives `success(obs) -> bool` (the true pr
 the goal-classifier work uses to score policies and to answer active queries) and
 `sample_success_examples(key, n) -> obs [n, obs_dim]`: observations of solved states drawn
 broadly over the state space, as a person would photograph "what success looks like".
+`state_at_distance(key, d) -> obs [obs_dim]` (point_mass and reacher; None for pusher) is a random
+state whose goal lies at distance d: the near misses with which `bench/classifier_shape` probes a
+classifier's reward.
 Tasks:
 - point_mass: the mass within 3 cm of its goal (easy, defined in this repo on MJX);
 - reacher: the fingertip within 2 cm of the target (Brax reacher);
@@ -27,6 +30,7 @@ class GoalTask(NamedTuple):
     success: Callable[[jax.Array], jax.Array]
     sample_success_examples: Callable[[jax.Array, int], jax.Array]
     threshold: float
+    state_at_distance: Callable[[jax.Array, jax.Array], jax.Array] | None = None
 
 
 POINT_MASS_RADIUS = 0.03
@@ -47,7 +51,15 @@ def _point_mass_task() -> GoalTask:
         vel = 0.05 * jax.random.normal(k_vel, (n, 2))
         return jnp.concatenate([pos, vel, goal, goal - pos], axis=-1)
 
-    return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS)
+    def at(key, d):
+        k_goal, k_dir, k_vel = jax.random.split(key, 3)
+        goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        ang = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
+        pos = goal + d * jnp.array([jnp.cos(ang), jnp.sin(ang)])
+        vel = 0.05 * jax.random.normal(k_vel, (2,))
+        return jnp.concatenate([pos, vel, goal, goal - pos])
+
+    return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS, at)
 
 
 def _brax_env(name: str, backend: str):
@@ -63,19 +75,30 @@ def _reacher_task(backend: str) -> GoalTask:
     def success(obs):
         return jnp.linalg.norm(obs[..., -3:-1], axis=-1) < REACHER_RADIUS
 
-    def one(key):
-        k_q, k_qd, k_off = jax.random.split(key, 3)
-        arm = jax.random.uniform(k_q, (2,), minval=jnp.array([-jnp.pi, -2.8]), maxval=jnp.array([jnp.pi, 2.8]))
+    def arm_and_tip(key):
+        """A uniformly random arm pose and its fingertip's (x, y)."""
+        arm = jax.random.uniform(key, (2,), minval=jnp.array([-jnp.pi, -2.8]), maxval=jnp.array([jnp.pi, 2.8]))
         q = env.sys.init_q.at[:2].set(arm)
         tip = env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))  # tip - target with target at q[2:]
-        tip_xy = tip[-3:-1] + q[2:]
+        return q, tip[-3:-1] + q[2:]
+
+    def one(key):
+        k_q, k_qd, k_off = jax.random.split(key, 3)
+        q, tip_xy = arm_and_tip(k_q)
         off = 0.5 * REACHER_RADIUS * jax.random.uniform(k_off, (2,), minval=-1.0, maxval=1.0)
         q = q.at[2:].set(tip_xy + off)
         qd = jnp.zeros(env.sys.qd_size()).at[:2].set(0.05 * jax.random.normal(k_qd, (2,)))
         return env._get_obs(env.pipeline_init(q, qd))
 
+    def at(key, d):
+        k_q, k_dir = jax.random.split(key)
+        q, tip_xy = arm_and_tip(k_q)
+        ang = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
+        q = q.at[2:].set(tip_xy + d * jnp.array([jnp.cos(ang), jnp.sin(ang)]))
+        return env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))
+
     return GoalTask("reacher", "reacher", success, lambda key, n: jax.vmap(one)(jax.random.split(key, n)),
-                    REACHER_RADIUS)
+                    REACHER_RADIUS, at)
 
 
 def _pusher_task(backend: str) -> GoalTask:

@@ -30,36 +30,7 @@ from rl_core import sweep
 from rl_core.hparams import replace
 from rl_core.logging import write_json
 
-SHAPE_TASKS = ("point_mass", "reacher")
-
-
-def state_at_distance(task_name: str, backend: str = "mjx"):
-    """`at(key, d) -> obs`: a random state of the task whose goal lies at distance d (metres)."""
-    if task_name == "point_mass":
-        from envs.point_mass import GOAL_RANGE
-
-        def at(key, d):
-            k_goal, k_dir, k_vel = jax.random.split(key, 3)
-            goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
-            ang = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
-            pos = goal + d * jnp.array([jnp.cos(ang), jnp.sin(ang)])
-            vel = 0.05 * jax.random.normal(k_vel, (2,))
-            return jnp.concatenate([pos, vel, goal, goal - pos])
-        return at
-    if task_name == "reacher":
-        from envs.goals import _brax_env
-        env = _brax_env("reacher", backend)
-
-        def at(key, d):
-            k_q, k_dir = jax.random.split(key)
-            arm = jax.random.uniform(k_q, (2,), minval=jnp.array([-jnp.pi, -2.8]), maxval=jnp.array([jnp.pi, 2.8]))
-            q = env.sys.init_q.at[:2].set(arm)
-            tip = env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))[-3:-1] + q[2:]
-            ang = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
-            q = q.at[2:].set(tip + d * jnp.array([jnp.cos(ang), jnp.sin(ang)]))
-            return env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))
-        return at
-    raise ValueError(f"classifier_shape supports tasks {SHAPE_TASKS}, got {task_name!r}")
+SHAPE_TASKS = ("point_mass", "reacher")  # the goal tasks with a `state_at_distance`
 
 
 def measure(task_name: str, settings: list[dict], steps: int = 3000, negatives: int = 4000,
@@ -68,7 +39,9 @@ def measure(task_name: str, settings: list[dict], steps: int = 3000, negatives: 
     if steps <= 0 or negatives <= 0 or bins <= 0 or per_bin <= 0 or not max_distance > 0:
         raise ValueError("steps, negatives, bins, per_bin and max_distance must be positive")
     task = make_goal_task(task_name, backend=backend)
-    at = jax.jit(jax.vmap(state_at_distance(task_name, backend)))
+    if task.state_at_distance is None:
+        raise ValueError(f"classifier_shape supports tasks {SHAPE_TASKS}, got {task_name!r}")
+    at = jax.jit(jax.vmap(task.state_at_distance))
     keys = jax.random.split(jax.random.PRNGKey(seed), 5)
     positives = task.sample_success_examples(keys[0], 200)
     d_neg = jax.random.uniform(keys[1], (negatives,), maxval=max_distance)

@@ -86,6 +86,10 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
     assert bool(task.success(ex).all())
     assert float(task.success(jax.jit(env.reset)(jax.random.PRNGKey(1)).obs).mean()) < 0.2
     assert float(jnp.std(ex, axis=0).max()) > 0.01  # examples are spread out, not one state
+    if task.state_at_distance is not None:  # near misses just inside and outside the success radius
+        d = jnp.array([0.5, 0.9, 1.1, 3.0]) * task.threshold
+        obs = jax.jit(jax.vmap(task.state_at_distance))(jax.random.split(jax.random.PRNGKey(2), 4), d)
+        np.testing.assert_array_equal(task.success(obs), [True, True, False, False])
 
 
 def test_flatten_time_major_is_env_major_and_closes_last_episodes():
