@@ -5,7 +5,9 @@
 Every entry is one run of the compiled loop of `experiments/preferences.py` with its seeds vmapped:
 - "true-reward": SAC on the environment's reward in the same loop and step budget (the baseline);
 - budgets: oracle teacher, disagreement selection, `--budgets` queries (default 100, 500, 1000);
-- teachers at the largest budget: stochastic, myopic, mistake, skip, equal (B-Pref presets);
+- teachers at the largest budget: stochastic, myopic, mistake, skip, equal (B-Pref presets), and
+  "ai" (RLAIF: a reward model first trained by the same loop on `--ai-labels` oracle labels labels
+  the queries; its agreement with the oracle on the queries it answered is in the row);
 - selection at the largest budget: uniform and entropy (disagreement is the budget run).
 Finished entries are appended to `--results` as they complete and skipped on a rerun. The table
 gives the final true return (mean ± std over seeds), its ratio to the true-reward baseline, the
@@ -17,11 +19,12 @@ from __future__ import annotations
 
 import argparse
 import time
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 
-from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher
+from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher, train_ai_labeller
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
 
@@ -37,10 +40,16 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                          budget=budget, feedback_every=max(1, (iterations // 2 - warmup) // rounds),
                          selection=value if kind == "selection" else "disagreement",
                          true_reward=kind == "true-reward")
-    teacher = make_teacher(value if kind == "teacher" else "oracle", float(args.segment_length))
-    init, step, _, _ = make_preference_rl(cfg, teacher)
-    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+    labeller, ai = None, None
     t0 = time.perf_counter()
+    if kind == "teacher" and value == "ai":  # the labeller's own training run is part of this entry's wall-clock
+        cfg = cfg._replace(teacher="ai")
+        labeller, ai = train_ai_labeller(cfg, SimpleNamespace(ai_labels=args.ai_labels, seed=0, no_progress=True))
+        teacher = None
+    else:
+        teacher = make_teacher(value if kind == "teacher" else "oracle", float(args.segment_length))
+    init, step, _, _ = make_preference_rl(cfg, teacher, labeller)
+    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
 
     def row(run_history, partial):
         wall, last = time.perf_counter() - t0, run_history[-1]
@@ -50,6 +59,7 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                 "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
                 "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
                 "queries_used": float(np.mean(last["queries_used_total"])), "wall_s": wall,
+                "labeller_agreement": float(np.mean(last["labeller_agreement"])), "ai_labeller": ai,
                 "env_steps_per_s": steps * args.seeds / wall, "device": jax.devices()[0].device_kind,
                 "partial": partial}
 
@@ -63,13 +73,14 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
 
 def table(rows: list, top_budget: int) -> str:
     base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
-    lines = ["| env | run | true return | vs true reward | held-out acc. | queries | env steps | wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| env | run | true return | vs true reward | held-out acc. | labels agree with oracle | queries | env steps "
+             "| wall (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"]) else float("nan")
         cut = " (partial: killed before the end)" if r.get("partial") else ""
         lines.append(f"| {r['env']} | {r['kind']}={r['value']}{cut} | {r['true_return_mean']:.1f} ± "
-                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {r['heldout_accuracy']:.3f} | {r['queries_used']:.0f} "
+                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {r['heldout_accuracy']:.3f} | "
+                     f"{r.get('labeller_agreement', float('nan')):.2f} | {r['queries_used']:.0f} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
     hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"])
             and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
@@ -90,7 +101,8 @@ def main(argv=None):
                    help="hopper/walker2d episodes under early policies are short: longer windows are often invalid")
     p.add_argument("--queries-per-round", type=int, default=50)
     p.add_argument("--budgets", type=int, nargs="+", default=[100, 500, 1000])
-    p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal"])
+    p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal", "ai"])
+    p.add_argument("--ai-labels", type=int, default=5000, help="oracle labels the 'ai' teacher's labeller learns from")
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
     p.add_argument("--results", default="runs/preference_bench/results.json")
     p.add_argument("--only", nargs="+", metavar="KIND=VALUE",

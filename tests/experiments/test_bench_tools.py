@@ -83,4 +83,4 @@ def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_pat
     assert np.ptp(flat) < 0.25 * np.ptp(free)  # a strong penalty flattens it
     assert res["rows"][1]["classifier_hparams"]["grad_penalty"] == 1.0 and out.exists()
     with pytest.raises(ValueError, match="supports tasks"):
-        classifier_shape.state_at_distance("pusher")
+        classifier_shape.measure("pusher", [{}])

@@ -93,3 +93,25 @@ def test_same_start_rollouts_share_the_start_differ_by_noise_and_freeze_after_te
         t = done_at[g]
         assert (rew[g, t + 1:] == 0).all() and (nxt[g, t:] == nxt[g, t]).all()
         assert (np.asarray(seg.action)[g, 0, t + 1:] == 0).all()
+
+
+def test_ai_labeller_learns_from_oracle_labels_then_answers_the_loop_queries():
+    # RLAIF: the labeller is the reward model of a first run on oracle labels; the second run's stored
+    # labels are that model's verdicts, and their agreement with the hidden oracle is logged
+    from types import SimpleNamespace
+
+    from experiments.preferences import train_ai_labeller
+    config = PrefLoopConfig(**{**SMALL, "teacher": "ai", "buffer_rows": 160})
+    labeller, summary = train_ai_labeller(config, SimpleNamespace(ai_labels=64, seed=0, no_progress=True))
+    assert 0 < summary["oracle_labels"] <= 64 and 0.0 <= summary["heldout_accuracy"] <= 1.0
+    init, step, _, _ = make_preference_rl(config, None, labeller)
+    res = driver.run(step, jax.jit(init)(jax.random.PRNGKey(0)),
+                     driver.DriverConfig(num_iterations=160, chunk_size=80, progress=False))
+    c, last = res.carry, res.history[-1]
+    assert res.trace_count == 1 and last["queries_used_total"] == 36
+    n = int(c.stored)
+    a, b = (jax.tree.map(lambda x: x[:n], s) for s in (c.store.a, c.store.b))
+    model_label, answered = labeller.label(jax.random.PRNGKey(9), a, b)  # deterministic (beta = inf)
+    assert bool(answered.all())
+    np.testing.assert_array_equal(np.asarray(c.store.label)[:n], np.asarray(model_label))
+    assert 0.0 <= last["labeller_agreement"] <= 1.0
