@@ -51,6 +51,9 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     assert json.loads((tmp_path / "all.json").read_text()) == rows
     # a partial (killed) budget run never counts towards the target
     assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith("[]")
+    # negative returns (point_mass): no ratio, and a worse run never passes for "more than 70%"
+    neg = pb.table([entry("true-reward", "sac", -6.0), entry("budget", 1000, -9.0)], 1000)
+    assert "| nan |" in neg and neg.endswith("[]")
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err
