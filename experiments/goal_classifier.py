@@ -176,9 +176,6 @@ def make_goal_rl(config: GoalConfig):
     return init, step, env, task
 
 
-EVAL_KEYS = ("success_rate", "final_success")
-
-
 def make_goal_eval(config: GoalConfig, num_envs: int = 16):
     """`evaluate(sac_state, key) -> {"success_rate", "final_success"}`: the deterministic policy for one
     full episode in `num_envs` fresh environments (new initial states and goals), scored with the
@@ -224,6 +221,8 @@ def main(argv=None) -> dict:
     p.add_argument("--log-dir", default=None)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.eval_envs < 0:
+        p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, hidden_sizes=tuple(args.hidden),
@@ -234,11 +233,13 @@ def main(argv=None) -> dict:
         if args.no_regularisation else ClassifierHparams()
     init, step, _, _ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed), SACHparams(), clf_hp)
-    evaluate = jax.jit(make_goal_eval(config, args.eval_envs))
-    eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
+    eval_fn = None
+    if args.eval_envs > 0:
+        evaluate = jax.jit(make_goal_eval(config, args.eval_envs))
+        eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=args.iterations, chunk_size=args.chunk,
                                                          log_dir=log_dir, progress=not args.no_progress,
-                                                         eval_every_chunks=1 if args.eval_envs else 0),
+                                                         eval_every_chunks=int(eval_fn is not None)),
                         eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}

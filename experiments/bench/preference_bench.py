@@ -6,8 +6,8 @@ Every entry is one run of the compiled loop of `experiments/preferences.py` with
 - "true-reward": SAC on the environment's reward in the same loop and step budget (the baseline);
 - budgets: oracle teacher, disagreement selection, `--budgets` queries (default 100, 500, 1000);
 - teachers at the largest budget: stochastic, myopic, mistake, skip, equal (B-Pref presets), and
-  "ai" (RLAIF: a reward model first trained by the same loop on `--ai-labels` oracle labels labels
-  the queries; its agreement with the oracle on the queries it answered is in the row);
+  "ai" (RLAIF: the queries are answered by a reward model that the same loop first trained on
+  `--ai-labels` oracle labels; the row gives how often its answers agree with the oracle);
 - selection at the largest budget: uniform and entropy (disagreement is the budget run).
 Finished entries are appended to `--results` as they complete and skipped on a rerun. The table
 gives the final true return (mean ± std over seeds), its ratio to the true-reward baseline, the
