@@ -200,6 +200,18 @@ def make_goal_eval(config: GoalConfig, num_envs: int = 16):
     return evaluate
 
 
+def make_goal_eval_fn(config: GoalConfig, num_envs: int, vmapped: bool = False):
+    """`driver.run`'s host-side `eval_fn(carry)` around `make_goal_eval` (None when num_envs is 0).
+    With `vmapped`, the carry holds many runs (iteration shared, `sweep.share`) and every run gets
+    its own values. The key depends on the iteration only: every run, and a resumed run, sees the
+    same episodes."""
+    if num_envs == 0:
+        return None
+    evaluate = make_goal_eval(config, num_envs)
+    evaluate = jax.jit(jax.vmap(evaluate, in_axes=(0, None)) if vmapped else evaluate)
+    return lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="point_mass")
@@ -233,10 +245,7 @@ def main(argv=None) -> dict:
         if args.no_regularisation else ClassifierHparams()
     init, step, _, _ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed), SACHparams(), clf_hp)
-    eval_fn = None
-    if args.eval_envs > 0:
-        evaluate = jax.jit(make_goal_eval(config, args.eval_envs))
-        eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
+    eval_fn = make_goal_eval_fn(config, args.eval_envs)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=args.iterations, chunk_size=args.chunk,
                                                          log_dir=log_dir, progress=not args.no_progress,
                                                          eval_every_chunks=int(eval_fn is not None)),

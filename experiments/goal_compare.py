@@ -21,7 +21,7 @@ Two success measures, both from the task's true predicate (which the learner nev
   training policy (exploration noise included);
 - `eval/success_rate` (and `eval/final_success`, the fraction of episodes that end inside it): the
   deterministic policy over one full episode in `--eval-envs` fresh environments after every chunk
-  (`goal_classifier.make_goal_eval`; the same episodes for every run). The targets use it when
+  (`goal_classifier.make_goal_eval_fn`; the same episodes for every run). The targets use it when
   both rows have it; rows from older result files fall back to the training-time measure.
 
 `--sweep NAME=V1,V2,...` (a classifier hyperparameter, repeatable: the grid of all) runs each listed
@@ -42,7 +42,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_eval, make_goal_rl
+from experiments.goal_classifier import GoalConfig, make_goal_eval_fn, make_goal_rl
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
 
@@ -128,14 +128,10 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
             out[row_name(name, s)] = row
         return out
 
-    eval_fn = None
-    if eval_envs:
-        evaluate = jax.jit(jax.vmap(make_goal_eval(config, eval_envs), in_axes=(0, None)))
-        # the same fresh episodes for every run (the key depends on the shared iteration counter only)
-        eval_fn = lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
+    eval_fn = make_goal_eval_fn(config, eval_envs, vmapped=True)
     hook = None if on_partial is None else (lambda h, rh: on_partial(rows_of(h, rh, -1, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
-                                                                progress=False, eval_every_chunks=int(bool(eval_envs))),
+                                                                progress=False, eval_every_chunks=int(eval_fn is not None)),
                      eval_fn=eval_fn, on_chunk=hook)
     return rows_of(res.history, res.run_history, res.trace_count, False)
 
