@@ -79,9 +79,11 @@ def table(rows: list, top_budget: int) -> str:
         # a ratio of returns means "fraction of the baseline" only when the baseline return is positive
         ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"], 0.0) > 0 else float("nan")
         cut = " (partial: killed before the end)" if r.get("partial") else ""
+        # the true-reward run has no reward model and asks no teacher: its accuracy columns are empty
+        acc, agree = ("", "") if r["kind"] == "true-reward" else \
+            (f"{r['heldout_accuracy']:.3f}", f"{r.get('labeller_agreement', float('nan')):.2f}")
         lines.append(f"| {r['env']} | {r['kind']}={r['value']}{cut} | {r['true_return_mean']:.1f} ± "
-                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {r['heldout_accuracy']:.3f} | "
-                     f"{r.get('labeller_agreement', float('nan')):.2f} | {r['queries_used']:.0f} "
+                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {r['queries_used']:.0f} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
     hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"], 0.0) > 0
             and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]

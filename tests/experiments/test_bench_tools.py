@@ -47,7 +47,9 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     b.write_text(json.dumps([entry("budget", 1000, 800.0)]))
     rows = pb.main(["--merge", str(a), str(b), "--results", str(tmp_path / "all.json")])
     assert sorted((r["kind"], r["true_return_mean"]) for r in rows) == [("budget", 800.0), ("true-reward", 1000.0)]
-    assert "| 0.80 |" in capsys.readouterr().out  # 800 / 1000 of the true-reward run
+    out = capsys.readouterr().out
+    assert "| 0.80 | 0.900 |" in out  # 800 / 1000 of the true-reward run, and its reward model's accuracy
+    assert "| true-reward=sac | 1000.0 ± 1.0 | 1.00 |  |  |" in out  # no reward model: no accuracy
     assert json.loads((tmp_path / "all.json").read_text()) == rows
     # a partial (killed) budget run never counts towards the target
     assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith("[]")
