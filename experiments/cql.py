@@ -52,6 +52,9 @@ def parse(argv=None):
     p.add_argument("--target-action-gap", type=float, default=5.0)
     p.add_argument("--num-sampled-actions", type=int, default=10)
     p.add_argument("--bc-steps", type=int, default=0)
+    p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
+                   help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
+                        "(cql and sac; the fast setting of bench/cql_speed)")
     p.add_argument("--actor-lr", type=float, default=1e-4)
     p.add_argument("--critic-lr", type=float, default=3e-4)
     p.add_argument("--discount", type=float, default=0.99)
@@ -72,6 +75,8 @@ def parse(argv=None):
         p.error(f"--seeds must be positive, got {args.seeds}")
     if args.eval_every <= 0 or args.steps <= 0:
         p.error("--steps and --eval-every must be positive")
+    if args.critic_dtype != "float32" and args.algo not in ("cql", "sac"):
+        p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
     args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
     return args
 
@@ -79,15 +84,16 @@ def parse(argv=None):
 def build_agent(args):
     """(agent, hparams, q_fn) for --algo; q_fn(state, obs, action) -> min-Q, or None for BC."""
     hidden = tuple(args.hidden)
+    dtype = None if args.critic_dtype == "float32" else args.critic_dtype
     if args.algo == "cql":
         config = CQLConfig(hidden_sizes=hidden, lagrange=args.lagrange, bc_steps=args.bc_steps,
-                           num_sampled_actions=args.num_sampled_actions)
+                           num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype)
         hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
                         critic_lr=args.critic_lr, discount=args.discount)
-        sconf = sac.SACConfig(hidden_sizes=hidden)
+        sconf = sac.SACConfig(hidden_sizes=hidden, critic_dtype=dtype)
         return make_cql(config), hp, _q_fn(sconf)
     if args.algo == "sac":
-        sconf = sac.SACConfig(hidden_sizes=hidden)
+        sconf = sac.SACConfig(hidden_sizes=hidden, critic_dtype=dtype)
         hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
                             discount=args.discount)
         return sac.make_sac(sconf), hp, _q_fn(sconf)

@@ -53,6 +53,27 @@ def test_bad_inputs_fail_clearly(dataset_path, tmp_path):
         cql_cmd.main(TINY + ["--dataset-path", wpath, "--log-dir", str(tmp_path)])
 
 
+def test_critic_dtype_reaches_the_critics_of_cql_and_sac_only(tmp_path):
+    from rl_core.types import EnvSpec
+    spec = EnvSpec("inverted_pendulum", observation_size=4, action_size=1)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (64, spec.observation_size))
+    act = jax.random.uniform(jax.random.PRNGKey(2), (64, 1), minval=-1.0, maxval=1.0)
+    for algo in ("cql", "sac"):
+        q = {}
+        for dtype in ("float32", "bfloat16"):
+            args = cql_cmd.parse(TINY + ["--algo", algo, "--critic-dtype", dtype, "--log-dir", str(tmp_path)])
+            agent, hp, q_fn = cql_cmd.build_agent(args)
+            state = agent.init(jax.random.PRNGKey(0), spec, hp)
+            # parameters stay float32 either way
+            assert {p.dtype for p in jax.tree_util.tree_leaves(state.critic_params)} == {np.dtype("float32")}
+            q[dtype] = np.asarray(jax.jit(q_fn)(state, obs, act), np.float32)
+        # same parameters, bf16 arithmetic in the critic (and in the logged Q diagnostic): close, not equal
+        assert not np.array_equal(q["float32"], q["bfloat16"])
+        np.testing.assert_allclose(q["bfloat16"], q["float32"], rtol=0.05, atol=0.02)
+    with pytest.raises(SystemExit):
+        cql_cmd.parse(TINY + ["--algo", "bc", "--critic-dtype", "bfloat16"])
+
+
 def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     from experiments import sweep as sweep_cmd
     summary = sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,5", "--log-dir",
