@@ -182,14 +182,15 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     import matplotlib.pyplot as plt
     keys = ("true_success_rate", EVAL, "classifier_reward")
     fig, axes = plt.subplots(1, 3, figsize=(16, 4))
-    for name, r in rows.items():
+    for i, (name, r) in enumerate(rows.items()):
         x = np.asarray(r["env_steps"])
         for ax, key in zip(axes, keys):
             if (name == "oracle" and key == "classifier_reward") or key not in r["curves"]:
                 continue  # the oracle's classifier is never trained: its reward means nothing
             m, s = np.asarray(r["curves"][key]["mean"]), np.asarray(r["curves"][key]["std"])
-            ax.plot(x, m, label=name)
-            ax.fill_between(x, m - s, m + s, alpha=0.2)
+            # one colour per variant in every panel (the oracle has no curve in the last one)
+            ax.plot(x, m, label=name, color=f"C{i % 10}")
+            ax.fill_between(x, m - s, m + s, alpha=0.2, color=f"C{i % 10}")
     axes[0].set_title(f"{task}: true success while training (stochastic)")
     axes[1].set_title(f"{task}: true success, deterministic evaluation")
     axes[2].set_title(f"{task}: mean classifier reward on policy states")
