@@ -193,6 +193,9 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
             ax.fill_between(x, m - s, m + s, alpha=0.2, color=f"C{i % 10}")
     axes[0].set_title(f"{task}: true success while training (stochastic)")
     axes[1].set_title(f"{task}: true success, deterministic evaluation")
+    if not any(EVAL in r["curves"] for r in rows.values()):
+        axes[1].text(0.5, 0.5, "no deterministic evaluation in these rows\n(run with --eval-envs 0, or older files)",
+                     ha="center", va="center", transform=axes[1].transAxes)
     axes[2].set_title(f"{task}: mean classifier reward on policy states")
     for ax in axes:
         ax.set_xlabel("environment steps per seed")
