@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 
 import jax
@@ -28,6 +27,7 @@ from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_m
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
 from rl_core import datasets, preference_data
+from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
 
 
@@ -155,11 +155,11 @@ def main(argv=None) -> dict:
                "teacher": args.teacher if not args.preferences else "file", "reward_model": rm_metrics,
                "reward_correlation": corr, "score_learned_reward": score(learned), "score_true_reward": score(true),
                "device": jax.devices()[0].device_kind}
-    with open(os.path.join(log_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(os.path.join(log_dir, "summary.json"), summary)
     (lm, ls), (tm, ts) = summary["score_learned_reward"], summary["score_true_reward"]
-    print(f"| {args.algo} | {args.env}-{args.dataset} | learned reward ({summary['pairs']} pairs) {lm:.1f} ± {ls:.1f} | "
-          f"true reward {tm:.1f} ± {ts:.1f} |")
+    print(f"{args.algo} on {args.env}-{args.dataset}: normalised score {lm:.1f} ± {ls:.1f} with the learned reward "
+          f"({summary['pairs']} pairs, {summary['teacher']}) against {tm:.1f} ± {ts:.1f} with the true reward. "
+          "(The learned-reward run's Q(s0, π) is in the learned reward's units: do not compare it with its MC return.)")
     return summary
 
 
