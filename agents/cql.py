@@ -130,7 +130,6 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         nets = sac.make_networks(sconf, state.spec.action_size)
         hp = state.hparams
         rand_a, pi_a, pi_logp, next_a, next_logp = samples
-        b = batch.obs.shape[0]
         at_s = [batch.action[:, None], rand_a, pi_a] + ([next_a] if config.next_action_scoring == "current" else [])
         actions = jnp.concatenate(at_s, axis=1)  # [B, 1+2N(+N), d]
         q_all = nets.critic.apply(critic_params, batch.obs[:, None], actions)  # [K, B, 1+...]

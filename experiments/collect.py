@@ -24,6 +24,7 @@ from agents.sac import SACConfig, SACHparams, make_sac
 from envs.collection import collect_dataset, flatten_time_major, uniform_policy, versions
 from rl_core import datasets, driver
 from rl_core.evaluation import evaluate
+from rl_core.logging import write_json
 from rl_core.online import OnlineConfig, make_online_step
 
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
@@ -126,8 +127,7 @@ def main(argv=None) -> dict:
                                   "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
     summary["seconds"] = time.time() - t_start
     summary["device"] = jax.devices()[0].device_kind
-    with open(os.path.join(args.out, f"{args.env}-summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(os.path.join(args.out, f"{args.env}-summary.json"), summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "snapshots"}, indent=2))
     return summary
 

@@ -14,7 +14,6 @@ At the end it writes `curves.png` and `results.md` / `results.json` in --log-dir
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
@@ -28,6 +27,7 @@ from agents.cql import CQLConfig, CQLHparams, make_cql
 from agents.iql import IQLConfig, IQLHparams, make_iql
 from rl_core import datasets, driver, sweep
 from rl_core.evaluation import evaluate
+from rl_core.logging import save_figure, write_json, write_text
 from rl_core.offline import make_offline_step
 
 ALGOS = ("cql", "bc", "sac", "iql")
@@ -238,11 +238,8 @@ def write_report(args, history: list[dict], summary: dict) -> None:
     axes[1].set(xlabel="gradient updates", title="conservatism diagnostic")
     axes[1].legend()
     fig.tight_layout()
-    os.makedirs(args.log_dir, exist_ok=True)
-    tmp = os.path.join(args.log_dir, ".curves.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    save_figure(fig, os.path.join(args.log_dir, "curves.png"))
     plt.close(fig)
-    os.replace(tmp, os.path.join(args.log_dir, "curves.png"))
 
     f = summary["final"]
     lines = ["| algo | env | dataset | seeds | updates | normalised score | return | Q(s0,π(s0)) | MC return |",
@@ -252,11 +249,8 @@ def write_report(args, history: list[dict], summary: dict) -> None:
                 else "n/a")
              + f" | {f['return_mean']:.1f} ± {f['return_std']:.1f} | "
              + (f"{f['q_s0']:.2f}" if "q_s0" in f else "n/a") + f" | {f['mc_discounted_return']:.2f} |"]
-    for name, text in (("results.md", "\n".join(lines) + "\n"), ("results.json", json.dumps(summary, indent=2))):
-        tmp = os.path.join(args.log_dir, f".{name}.tmp")
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, os.path.join(args.log_dir, name))
+    write_text(os.path.join(args.log_dir, "results.md"), "\n".join(lines) + "\n")
+    write_json(os.path.join(args.log_dir, "results.json"), summary)
     print("\n".join(lines))
 
 

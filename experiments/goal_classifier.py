@@ -19,7 +19,6 @@ The comparison over all modes and ablations (plot, table, target checks) is
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import NamedTuple
 
@@ -33,6 +32,7 @@ from agents.sac import SACConfig, SACHparams, make_sac
 from envs.goals import make_goal_task
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
+from rl_core.logging import write_json
 
 MODES = ("oracle", "naive", "adversarial", "raq")
 
@@ -252,8 +252,7 @@ def main(argv=None) -> dict:
                         eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}
-    with open(os.path.join(log_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(os.path.join(log_dir, "summary.json"), summary)
     f_ = summary["final"]
     ev = f" (deterministic evaluation {f_['eval/success_rate']:.2f})" if "eval/success_rate" in f_ else ""
     print(f"{args.task} {args.mode}: true success {f_['true_success_rate']:.2f}{ev}, classifier reward "

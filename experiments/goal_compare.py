@@ -44,7 +44,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.goal_classifier import GoalConfig, make_goal_eval_fn, make_goal_rl
 from rl_core import driver, sweep
-from rl_core.logging import merge_results, read_json, write_json
+from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
 VARIANTS = {
     "oracle": dict(mode="oracle"),
@@ -202,7 +202,7 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     axes[0].legend()
     fig.tight_layout()
     png = os.path.join(out, f"{task}-goal-compare.png")
-    fig.savefig(png, dpi=120)
+    save_figure(fig, png, dpi=120)
     plt.close(fig)
     lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
              "| classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
@@ -216,8 +216,7 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
                      f"{r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
-    with open(os.path.join(out, f"{task}-goal-compare.md"), "w") as f:
-        f.write(md + "\n")
+    write_text(os.path.join(out, f"{task}-goal-compare.md"), md + "\n")
     return md
 
 

@@ -14,7 +14,6 @@ Writes `results.md` / `results.json` to --log-dir.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
@@ -26,6 +25,7 @@ from agents.discrete_cql import DiscreteCQLConfig, DiscreteCQLHparams, make_disc
 from envs.collection import flatten_time_major, rollout
 from envs.notifications import EPISODE_DAYS, heuristic_policy
 from rl_core.datasets import from_transitions
+from rl_core.logging import write_json, write_text
 from rl_core.offline import make_offline_step
 
 
@@ -97,11 +97,8 @@ def main(argv=None) -> dict:
     os.makedirs(args.log_dir, exist_ok=True)
     summary = {"table": table, "logged_transitions": data.size, "args": vars(args),
                "device": jax.devices()[0].device_kind}
-    for fname, content in (("results.md", text + "\n"), ("results.json", json.dumps(summary, indent=2))):
-        tmp = os.path.join(args.log_dir, "." + fname)
-        with open(tmp, "w") as f:
-            f.write(content)
-        os.replace(tmp, os.path.join(args.log_dir, fname))
+    write_text(os.path.join(args.log_dir, "results.md"), text + "\n")
+    write_json(os.path.join(args.log_dir, "results.json"), summary)
     return summary
 
 

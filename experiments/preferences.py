@@ -36,7 +36,6 @@ exploration pre-training.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import NamedTuple
 
@@ -54,6 +53,7 @@ from agents.sac import SACConfig, SACHparams, make_sac
 from envs import teachers as teachers_lib
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
+from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, RankingBatch, Segment
 
 TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "human")
@@ -514,8 +514,7 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
     summary = {"status": "finished", "env": config.env, "teacher": "human", "rounds": len(boundaries),
                "env_steps": iterations * config.num_envs, "final": final,
                "device": jax.devices()[0].device_kind}
-    with open(os.path.join(log_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(os.path.join(log_dir, "summary.json"), summary)
     print(f"{config.env} preferences (human, {int(final.get('queries_used_total', 0))} queries): true return "
           f"{final.get('true_return', float('nan')):.1f}", flush=True)
     return summary
@@ -594,8 +593,7 @@ def main(argv=None) -> dict:
                "final": final, "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}
     os.makedirs(log_dir, exist_ok=True)
-    with open(os.path.join(log_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(os.path.join(log_dir, "summary.json"), summary)
     print(f"{args.env} preferences ({args.teacher}, {args.selection}, {int(final['queries_used_total'])} queries): "
           f"true return {final['true_return']:.1f}, held-out accuracy {final['heldout_accuracy']:.2f}, "
           f"reward correlation {final['reward_correlation']:.2f}")

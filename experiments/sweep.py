@@ -11,7 +11,6 @@ score per configuration, mean ± std over seeds) to --log-dir.
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -22,6 +21,7 @@ import envs
 from experiments import cql as cql_cmd
 from rl_core import driver, sweep
 from rl_core import hparams as hp_lib
+from rl_core.logging import save_figure, write_json, write_text
 from rl_core.offline import make_offline_step
 
 
@@ -121,16 +121,10 @@ def write(args, rows, metric, summary):
     ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right")
     ax.set(ylabel=metric, title=f"{args.algo} on {args.env} {args.dataset_path or args.dataset} ({args.seeds} seeds)")
     fig.tight_layout()
-    os.makedirs(args.log_dir, exist_ok=True)
-    for name, content in (("sweep.md", text + "\n"), ("sweep.json", json.dumps(summary, indent=2))):
-        tmp = os.path.join(args.log_dir, "." + name)
-        with open(tmp, "w") as f:
-            f.write(content)
-        os.replace(tmp, os.path.join(args.log_dir, name))
-    tmp = os.path.join(args.log_dir, ".sweep.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    write_text(os.path.join(args.log_dir, "sweep.md"), text + "\n")
+    write_json(os.path.join(args.log_dir, "sweep.json"), summary)
+    save_figure(fig, os.path.join(args.log_dir, "sweep.png"))
     plt.close(fig)
-    os.replace(tmp, os.path.join(args.log_dir, "sweep.png"))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ checkpoints, and `final_eval.json` under --log-dir). The defaults finish in a fe
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
@@ -18,6 +17,7 @@ import envs
 from agents.sac import SACConfig, SACHparams, make_sac
 from rl_core import driver
 from rl_core.evaluation import evaluate
+from rl_core.logging import write_json
 from rl_core.online import DATA_AXIS, OnlineConfig, make_data_parallel_online_step, make_online_step
 from rl_core.sweep import initialize_distributed, select_devices
 
@@ -91,8 +91,7 @@ def train(args):
     final.update(env=args.env, backend=args.backend, env_steps=-(-iterations // chunk) * chunk * args.num_envs,
                  device=str(jax.devices()[0].device_kind), compiled_step_traces=result.trace_count)
     os.makedirs(args.log_dir, exist_ok=True)
-    with open(os.path.join(args.log_dir, "final_eval.json"), "w") as f:
-        json.dump(final, f, indent=2)
+    write_json(os.path.join(args.log_dir, "final_eval.json"), final)
     return final, result.carry, agent
 
 

@@ -73,15 +73,39 @@ class MetricLogger:
             self._tb.close()
 
 
-def write_json(path: str, obj) -> None:
-    """Write `obj` as JSON atomically (temporary file, then rename), creating the folder."""
-    import json
+def write_text(path: str, text: str) -> None:
+    """Write `text` atomically (a temporary file beside it, then a rename), creating the folder: a
+    reader, or a run killed mid-write, sees the old file or the new one, never half of one."""
     import os
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp")
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):  # the write failed: drop the partial temporary file
+            os.remove(tmp)
+
+
+def write_json(path: str, obj) -> None:
+    """Write `obj` as JSON atomically (`write_text`), creating the folder."""
+    import json
+    write_text(path, json.dumps(obj, indent=2))
+
+
+def save_figure(fig, path: str, dpi: int = 110) -> None:
+    """`fig.savefig` atomically, as `write_text` does; the format comes from `path`'s extension."""
+    import os
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    root, ext = os.path.splitext(os.path.basename(path))
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{root}.tmp{ext}")
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 _REQUIRED = object()

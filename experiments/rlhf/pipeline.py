@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import time
 import zlib
@@ -38,6 +37,7 @@ from envs import number_lists as task
 from envs.teachers import TeacherParams, teacher_rank
 from rl_core import driver
 from rl_core.losses import ranking_to_pairs
+from rl_core.logging import save_figure, write_json, write_text
 
 SIZES = {
     # model, and stage lengths: (pretrain, sft, reward, ppo) updates, prompts for preferences
@@ -246,7 +246,7 @@ def write_report(out, results, curves):
         ax.set_xlabel("PPO iteration")
     axes[0].legend()
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "ppo_curves.png"), dpi=110)
+    save_figure(fig, os.path.join(out, "ppo_curves.png"))
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(7, 4))
     names = [n for n in ("pretrained", "sft", "rlhf", "rlhf_kl0", "rlaif") if n in results["models"]]
@@ -254,7 +254,7 @@ def write_report(out, results, curves):
            yerr=[results["models"][n]["true_score_std_err"] for n in names])
     ax.set_ylabel("hidden true score of samples (held-out prompts)")
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "true_scores.png"), dpi=110)
+    save_figure(fig, os.path.join(out, "true_scores.png"))
     plt.close(fig)
     m = results["models"]
     lines = [f"# RLHF report ({results['size']} model, {results['device']})", "",
@@ -273,8 +273,7 @@ def write_report(out, results, curves):
             lines.append(f"- {name}: RM score {first['rm_score']:.2f} -> {last['rm_score']:.2f}, true score "
                          f"{first['true_score']:.3f} -> {last['true_score']:.3f}, KL {last['kl']:.2f} nats")
     lines += ["", "Targets:"] + results["checks"] + ["", "Plots: `ppo_curves.png`, `true_scores.png`."]
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     return "\n".join(lines)
 
 
@@ -362,8 +361,7 @@ def main(argv=None) -> dict:
         results["models"]["rlaif"] = pl.evaluate(pol_ai)
     results["checks"] = checks(results, curves)
     results["seconds"] = time.time() - t0
-    with open(os.path.join(args.out, "results.json"), "w") as f:
-        json.dump({**results, "curves": curves}, f, indent=2)
+    write_json(os.path.join(args.out, "results.json"), {**results, "curves": curves})
     print(write_report(args.out, results, curves))
     print(f"done in {results['seconds']:.0f}s")
     return results
