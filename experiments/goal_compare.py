@@ -65,8 +65,11 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
          traces: int, partial: bool, runs_in_program: int | None = None) -> dict:
     """One variant's (or swept setting's) row; `env_steps_per_s` is the whole program's throughput."""
     runs_in_program = runs_in_program or seeds
+    # per_run: each seed's value at every chunk, so the final number can be a mean ± std over seeds
     curves = {k: {"mean": [float(np.mean(r[k])) for r in run_history],
-                  "std": [float(np.std(r[k])) for r in run_history]} for k in CURVES if k in run_history[-1]}
+                  "std": [float(np.std(r[k])) for r in run_history],
+                  "per_run": [np.ravel(r[k]).astype(float).tolist() for r in run_history]}
+              for k in CURVES if k in run_history[-1]}
     steps = [int(r["iteration"]) * config.num_envs for r in run_history]
     chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in history])
     elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
@@ -137,8 +140,14 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
 
 
 def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
-    m, s = row["curves"][key]["mean"][-chunks:], row["curves"][key]["std"][-chunks:]
-    return float(np.mean(m)), float(np.mean(s))
+    """Mean and spread over seeds of the last `chunks` chunks: each seed's mean over those chunks,
+    then mean ± std across seeds. Rows written before `per_run` existed give the mean of the
+    per-chunk stds instead (which is larger when a seed's value moves between chunks)."""
+    c = row["curves"][key]
+    if "per_run" in c:
+        per_seed = np.mean(np.asarray(c["per_run"][-chunks:], float), axis=0)
+        return float(per_seed.mean()), float(per_seed.std())
+    return float(np.mean(c["mean"][-chunks:])), float(np.mean(c["std"][-chunks:]))
 
 
 EVAL = "eval/success_rate"

@@ -1,5 +1,7 @@
 import os
 
+import numpy as np
+
 from experiments import goal_compare as gc
 from experiments.goal_classifier import GoalConfig
 
@@ -57,6 +59,10 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     # the deterministic evaluation after every chunk, one value per seed averaged into each curve point
     for k in ("eval/success_rate", "eval/final_success"):
         assert len(row["curves"][k]["mean"]) == 2 and all(0.0 <= v <= 1.0 for v in row["curves"][k]["mean"])
+    # each seed's own value is kept, and the final number is the mean ± std of the seeds' final means
+    per_run = np.asarray(row["curves"]["true_success_rate"]["per_run"])
+    assert per_run.shape == (2, 2) and np.allclose(per_run.mean(1), row["curves"]["true_success_rate"]["mean"])
+    assert np.allclose(gc.final(row, "true_success_rate", 2), (per_run.mean(0).mean(), per_run.mean(0).std()))
     md = gc.write_report({"raq": row}, str(tmp_path), "point_mass", 1)
     assert "| raq |" in md and os.path.exists(tmp_path / "point_mass-goal-compare.png")
     assert "| raq | 0." in md  # the eval column is filled
