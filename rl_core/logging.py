@@ -5,9 +5,27 @@ on resume, rows past the resumed iteration are dropped so the file matches an un
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
-from typing import Mapping
+from typing import Iterator, Mapping
+
+
+@contextlib.contextmanager
+def atomic_path(path: str) -> Iterator[str]:
+    """`with atomic_path(p) as tmp:` write the whole file to `tmp` (beside `p`, same extension);
+    it replaces `p` only when the block finishes. A failed or killed write leaves the old `p` as it
+    was, and no temporary file behind."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    root, ext = os.path.splitext(os.path.basename(path))
+    tmp = os.path.join(folder, f".{root}.tmp{ext}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 class MetricLogger:
@@ -36,12 +54,10 @@ class MetricLogger:
 
     def _replace_rows(self, rows: list[dict]) -> None:
         """Atomically rewrite the CSV with the current header and `rows`."""
-        tmp = self.path + ".tmp"
-        with open(tmp, "w", newline="") as f:
+        with atomic_path(self.path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self._fields)
             w.writeheader()
             w.writerows(rows)
-        os.replace(tmp, self.path)
 
     def log(self, step: int, metrics: Mapping[str, float]) -> None:
         row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
@@ -76,16 +92,8 @@ class MetricLogger:
 def write_text(path: str, text: str) -> None:
     """Write `text` atomically (a temporary file beside it, then a rename), creating the folder: a
     reader, or a run killed mid-write, sees the old file or the new one, never half of one."""
-    import os
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):  # the write failed: drop the partial temporary file
-            os.remove(tmp)
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        f.write(text)
 
 
 def write_json(path: str, obj) -> None:
@@ -96,16 +104,8 @@ def write_json(path: str, obj) -> None:
 
 def save_figure(fig, path: str, dpi: int = 110) -> None:
     """`fig.savefig` atomically, as `write_text` does; the format comes from `path`'s extension."""
-    import os
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    root, ext = os.path.splitext(os.path.basename(path))
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{root}.tmp{ext}")
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 _REQUIRED = object()

@@ -20,7 +20,6 @@ on one device, so ratios are meaningful; the device is printed.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from agents.cql import CQLConfig, CQLHparams, make_cql
 from rl_core.buffer import sample_from_arrays
+from rl_core.logging import write_json
 from rl_core.types import EnvSpec, Transition
 
 OBS, ACT = 17, 6
@@ -74,10 +74,7 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
           f"{r['flops_per_update'] / 1e9:.2f} GFLOP/update  {r['tflops']:.1f} TFLOP/s{frac}", flush=True)
     rows.append(r)
     if out:
-        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        with open(out + ".tmp", "w") as f:
-            json.dump(rows, f, indent=2)
-        os.replace(out + ".tmp", out)
+        write_json(out, rows)
 
 
 def _agent(precision: str, variant: str):

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
-import json
 import os
 import time
 import warnings
@@ -45,6 +44,7 @@ import jax.numpy as jnp
 import envs
 import envs.registry
 from agents.sac import SACConfig, make_sac
+from rl_core.logging import write_json
 
 VARIANTS = ("raw_zero", "raw", "brax_wrapped", "ours_actions", "ours_policy", "ours_policy_full")
 
@@ -135,10 +135,7 @@ def _time_all(args, device, settings, built, rows, by):
         print(f"[{device}] {name:10s} N={n:5d} {v:17s} {sps:12.0f} steps/s"
               + (f"   x{row['vs_raw']:.3f} of raw" if "vs_raw" in row else ""), flush=True)
         if args.out:  # after every row, so a run cut short keeps what it measured
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out + ".tmp", "w") as f:
-                json.dump(rows, f, indent=2)
-            os.replace(args.out + ".tmp", args.out)
+            write_json(args.out, rows)
 
 
 @contextlib.contextmanager

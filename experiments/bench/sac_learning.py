@@ -25,7 +25,7 @@ from flax import serialization
 from agents.sac import SACConfig, make_sac
 from envs.gym_adapter import GYMNASIUM_IDS, evaluate_in_gymnasium
 from experiments import train_sac
-from rl_core.logging import write_json
+from rl_core.logging import atomic_path, write_json
 from rl_core.types import EnvSpec
 
 HIDDEN = (256, 256)
@@ -40,10 +40,8 @@ def _spec(name: str) -> EnvSpec:
 
 def save_policy(path: str, actor_params) -> None:
     """Write the actor's parameters atomically (flax msgpack)."""
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(serialization.to_bytes(jax.device_get(actor_params)))
-    os.replace(tmp, path)
 
 
 def gym_check(name: str, actor_params, episodes: int = 5) -> dict:

@@ -37,7 +37,7 @@ from envs import number_lists as task
 from envs.teachers import TeacherParams, teacher_rank
 from rl_core import driver
 from rl_core.losses import ranking_to_pairs
-from rl_core.logging import save_figure, write_json, write_text
+from rl_core.logging import atomic_path, save_figure, write_json, write_text
 
 SIZES = {
     # model, and stage lengths: (pretrain, sft, reward, ppo) updates, prompts for preferences
@@ -51,9 +51,8 @@ SIZES = {
 
 
 def _atomic_npz(path: str, **arrays) -> None:
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
 
 
 def _load_npz(path: str) -> dict:
