@@ -10,8 +10,15 @@ al. 2021) in this order:
 3. equal: a tie (0.5) when |R_a - R_b| < `equal_threshold` (every teacher ties exactly equal returns);
 4. Boltzmann-rational: P(a ≻ b) = σ(β (R_a - R_b)), sampled; β = inf is the oracle (a ≻ b iff R_a > R_b);
 5. mistake: a decided label is flipped with probability ε.
-The presets in `TEACHERS` are B-Pref's six. Thresholds are absolute returns; `scaled_thresholds`
-derives them from a typical segment return as B-Pref does.
+The presets in `TEACHERS` are B-Pref's six. The skip and equal presets set their thresholds from the
+returns of the batch being labelled (`skip_fraction`, `equal_fraction` > 0). With lo the batch's
+lowest segment return and scale = mean - lo its typical return above the worst, the teacher skips
+when both returns are below lo + skip_fraction * scale and ties within equal_fraction * scale.
+B-Pref uses the agent's mean reward times the segment length as the scale, measured from 0, which
+assumes positive rewards (on a task whose returns are all negative its skip teacher skips every
+query). Where the worst segments return about 0, as early in locomotion, the two agree.
+Absolute thresholds are still available: `make_teacher(name, skip_threshold=...)` or
+`scaled_thresholds` (from a typical segment return), which turn the fraction off.
 
 Rankings: `teacher_rank` orders k segments by Boltzmann-perturbed returns (Gumbel noise with scale
 1/β, which samples the Plackett-Luce model), best first; β = inf is the exact sort.
@@ -22,6 +29,7 @@ the segment. Neither reads the hidden reward; `agreement` measures how often the
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, NamedTuple
 
 import jax
@@ -34,8 +42,10 @@ class TeacherParams:
     beta: float = float("inf")  # rationality; inf = deterministic oracle
     gamma: float = 1.0  # myopic discount over the segment
     eps: float = 0.0  # mistake probability
-    skip_threshold: float = -float("inf")  # skip when max(R_a, R_b) < this
-    equal_threshold: float = 0.0  # tie when |R_a - R_b| < this
+    skip_threshold: float = -float("inf")  # skip when max(R_a, R_b) < this (when skip_fraction == 0)
+    equal_threshold: float = 0.0  # tie when |R_a - R_b| < this (when equal_fraction == 0)
+    skip_fraction: float = 0.0  # > 0: skip_threshold = lo + skip_fraction * (mean - lo) of the batch's returns
+    equal_fraction: float = 0.0  # > 0: equal_threshold = equal_fraction * (mean - lo) of the batch's returns
 
 
 TEACHERS = {
@@ -43,15 +53,26 @@ TEACHERS = {
     "stochastic": TeacherParams(beta=1.0),
     "myopic": TeacherParams(gamma=0.9),
     "mistake": TeacherParams(eps=0.1),
-    "skip": TeacherParams(skip_threshold=0.0),  # set from the return scale with scaled_thresholds
-    "equal": TeacherParams(equal_threshold=0.0),  # likewise
+    "skip": TeacherParams(skip_fraction=0.1),  # B-Pref's 0.1, relative to the batch's returns
+    "equal": TeacherParams(equal_fraction=0.1),  # likewise
 }
 
 
 def make_teacher(name: str, **overrides) -> TeacherParams:
-    """A B-Pref preset by name, with fields overridden."""
+    """A B-Pref preset by name, with fields overridden. An absolute `skip_threshold` or
+    `equal_threshold` override turns the preset's batch-relative fraction off."""
     if name not in TEACHERS:
         raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(TeacherParams)}
+    if unknown:
+        raise ValueError(f"unknown teacher field(s) {sorted(unknown)}; TeacherParams has "
+                         f"{[f.name for f in dataclasses.fields(TeacherParams)]}")
+    for kind in ("skip", "equal"):
+        if f"{kind}_threshold" in overrides:
+            overrides.setdefault(f"{kind}_fraction", 0.0)
+    for field in ("skip_fraction", "equal_fraction"):
+        if field in overrides and not 0.0 <= float(overrides[field]) <= 1.0:
+            raise ValueError(f"{field} must be in [0, 1], got {overrides[field]}")
     return TEACHERS[name].replace(**overrides)
 
 
@@ -61,9 +82,9 @@ def scaled_thresholds(params: TeacherParams, name: str, typical_return: float, s
     typical (for example the mean absolute) segment return."""
     scale = abs(float(typical_return))
     if name == "skip":
-        return params.replace(skip_threshold=skip_fraction * scale)
+        return params.replace(skip_threshold=skip_fraction * scale, skip_fraction=0.0)
     if name == "equal":
-        return params.replace(equal_threshold=equal_fraction * scale)
+        return params.replace(equal_threshold=equal_fraction * scale, equal_fraction=0.0)
     return params
 
 
@@ -77,7 +98,13 @@ def discounted_returns(rewards: jax.Array, gamma) -> jax.Array:
 def label_from_returns(key: jax.Array, params: TeacherParams, ret_a: jax.Array, ret_b: jax.Array):
     """(label, answered) for segment returns, steps 2-5 of the module docstring."""
     k_pref, k_flip = jax.random.split(key)
-    answered = jnp.maximum(ret_a, ret_b) >= params.skip_threshold
+    both = jnp.concatenate([jnp.ravel(ret_a), jnp.ravel(ret_b)])
+    lo = jnp.min(both)
+    span = jnp.mean(both) - lo
+    skip_fraction, equal_fraction = jnp.asarray(params.skip_fraction), jnp.asarray(params.equal_fraction)
+    skip_threshold = jnp.where(skip_fraction > 0, lo + skip_fraction * span, params.skip_threshold)
+    equal_threshold = jnp.where(equal_fraction > 0, equal_fraction * span, params.equal_threshold)
+    answered = jnp.maximum(ret_a, ret_b) >= skip_threshold
     diff = ret_a - ret_b
     beta = jnp.asarray(params.beta, jnp.float32)
     rational = jnp.isinf(beta)
@@ -86,7 +113,7 @@ def label_from_returns(key: jax.Array, params: TeacherParams, ret_a: jax.Array, 
     decided = jnp.where(rational, (diff > 0).astype(jnp.float32), sampled)
     flip = jax.random.uniform(k_flip, diff.shape) < params.eps
     decided = jnp.where(flip, 1.0 - decided, decided)
-    tie = jnp.logical_or(jnp.abs(diff) < params.equal_threshold, diff == 0)  # exactly equal returns tie
+    tie = jnp.logical_or(jnp.abs(diff) < equal_threshold, diff == 0)  # exactly equal returns tie
     label = jnp.where(tie, 0.5, decided)
     return label, answered
 

@@ -11,6 +11,12 @@
 4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
 5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
    true-reward dataset, same seeds and settings; the report gives both normalised scores.
+
+The learned reward is standardised (zero mean, unit std over the dataset). CQL's penalty weight α is
+in reward units, so the same α is a much weaker penalty on a unit-std reward than on, say, point_mass's
+true reward (std 0.13). `--standardise-true-reward` trains the baseline on the true reward
+standardised the same way, so that the two runs differ only in which reward they see; the scores
+are always the environment's true normalised return.
 """
 from __future__ import annotations
 
@@ -91,6 +97,17 @@ def relabel(ds: datasets.OfflineDataset, rm, state, chunk: int = 65536) -> datas
     return dataclasses.replace(ds, rewards=rewards, metadata=meta)
 
 
+def standardise_rewards(ds: datasets.OfflineDataset) -> datasets.OfflineDataset:
+    """The dataset with its rewards replaced by (r - mean) / std, the scale `relabel` gives the learned reward."""
+    r = np.asarray(ds.rewards, np.float64)
+    std = r.std()
+    if not np.isfinite(std) or std < 1e-8:
+        raise ValueError(f"the dataset's rewards have std {std}; they cannot be standardised "
+                         "(--standardise-true-reward)")
+    meta = {**ds.metadata, "rewards": f"true reward standardised: (r - {r.mean():.6g}) / {std:.6g}"}
+    return dataclasses.replace(ds, rewards=((r - r.mean()) / std).astype(np.float32), metadata=meta)
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="hopper", choices=envs.available())
@@ -112,6 +129,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--standardise-true-reward", action="store_true",
+                   help="train the true-reward baseline on (r - mean) / std of the dataset's rewards, the scale "
+                        "the learned reward has")
     args, extra = p.parse_known_args(argv)
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
     os.makedirs(log_dir, exist_ok=True)
@@ -131,8 +151,7 @@ def main(argv=None) -> dict:
             prefs = rankings_to_pairs(prefs)
         source = args.preferences
     else:
-        teacher = teachers_lib.scaled_thresholds(teachers_lib.make_teacher(args.teacher), args.teacher,
-                                                 float(np.abs(ds.rewards).mean()) * args.segment_length)
+        teacher = teachers_lib.make_teacher(args.teacher)  # skip/equal: relative to the batch's returns
         prefs = synthesise_preferences(ds, args.queries, args.segment_length, teacher, key)
         source = os.path.join(log_dir, "preferences.h5")
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
@@ -147,18 +166,26 @@ def main(argv=None) -> dict:
     print(f"reward model: {prefs.label.shape[0]} labelled pairs from {source}, train accuracy "
           f"{rm_metrics['preference_accuracy']:.3f}; correlation with the true reward {corr:.3f}", flush=True)
     learned = cql_cmd.main(["--dataset-path", rel_path, "--log-dir", os.path.join(log_dir, "learned-reward")] + common)
-    true = cql_cmd.main(["--dataset", args.dataset, "--log-dir", os.path.join(log_dir, "true-reward")]
-                        + (["--dataset-path", args.dataset_path] if args.dataset_path else []) + common)
+    if args.standardise_true_reward:
+        std_path = os.path.join(log_dir, "true-standardised.h5")
+        datasets.save(std_path, standardise_rewards(ds))
+        true_source = ["--dataset-path", std_path]
+    else:
+        true_source = ["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path else [])
+    true = cql_cmd.main(true_source + ["--log-dir", os.path.join(log_dir, "true-reward")] + common)
     score = lambda s: (s["final"].get("normalized_score_mean", float("nan")),  # noqa: E731
                        s["final"].get("normalized_score_std", float("nan")))
     summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": int(prefs.label.shape[0]),
                "teacher": args.teacher if not args.preferences else "file", "reward_model": rm_metrics,
-               "reward_correlation": corr, "score_learned_reward": score(learned), "score_true_reward": score(true),
+               "reward_correlation": corr,
+               "true_reward_baseline": "standardised" if args.standardise_true_reward else "raw",
+               "score_learned_reward": score(learned), "score_true_reward": score(true),
                "device": jax.devices()[0].device_kind}
     write_json(os.path.join(log_dir, "summary.json"), summary)
     (lm, ls), (tm, ts) = summary["score_learned_reward"], summary["score_true_reward"]
     print(f"{args.algo} on {args.env}-{args.dataset}: normalised score {lm:.1f} ± {ls:.1f} with the learned reward "
-          f"({summary['pairs']} pairs, {summary['teacher']}) against {tm:.1f} ± {ts:.1f} with the true reward. "
+          f"({summary['pairs']} pairs, {summary['teacher']}) against {tm:.1f} ± {ts:.1f} with the "
+          f"{'standardised ' if args.standardise_true_reward else ''}true reward. "
           "(The learned-reward run's Q(s0, π) is in the learned reward's units: do not compare it with its MC return.)")
     return summary
 

@@ -358,9 +358,12 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
     return PrefLoop(init, step, env, rm, propose, ingest, q)
 
 
-def make_teacher(name: str, typical_segment_return: float = 1.0) -> teachers_lib.TeacherParams:
-    """A B-Pref preset; skip/equal thresholds are set relative to a typical segment return."""
+def make_teacher(name: str, typical_segment_return: float | None = None) -> teachers_lib.TeacherParams:
+    """A B-Pref preset. The skip/equal thresholds follow each labelled batch's returns
+    (`envs.teachers`), or are fixed fractions of `typical_segment_return` when it is given."""
     params = teachers_lib.make_teacher(name)
+    if typical_segment_return is None:
+        return params
     return teachers_lib.scaled_thresholds(params, name, typical_segment_return)
 
 
@@ -546,7 +549,8 @@ def main(argv=None) -> dict:
     p.add_argument("--clip-size", type=int, nargs=2, default=[240, 180], metavar=("W", "H"))
     p.add_argument("--true-reward", action="store_true", help="baseline: SAC on the environment's reward, no queries")
     p.add_argument("--typical-segment-return", type=float, default=None,
-                   help="scale of the skip/equal teachers' thresholds (default: segment_length)")
+                   help="fix the skip/equal teachers' thresholds at a tenth of this return (default: a tenth "
+                        "of each labelled batch's return range)")
     p.add_argument("--updates-per-step", type=int, default=4)
     p.add_argument("--reward-updates", type=int, default=100)
     p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 5k env steps)")
@@ -578,7 +582,7 @@ def main(argv=None) -> dict:
         labeller, ai_summary = train_ai_labeller(config, args)
         teacher = None
     else:
-        teacher = make_teacher(args.teacher, args.typical_segment_return or float(args.segment_length))
+        teacher = make_teacher(args.teacher, args.typical_segment_return)
     init, step, _, _ = make_preference_rl(config, teacher, labeller)
     log_dir = default_log_dir(args)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed))

@@ -47,7 +47,7 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
         labeller, ai = train_ai_labeller(cfg, SimpleNamespace(ai_labels=args.ai_labels, seed=0, no_progress=True))
         teacher = None
     else:
-        teacher = make_teacher(value if kind == "teacher" else "oracle", float(args.segment_length))
+        teacher = make_teacher(value if kind == "teacher" else "oracle")
     init, step, _, _ = make_preference_rl(cfg, teacher, labeller)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
 

@@ -52,6 +52,37 @@ def test_skip_and_equal_thresholds_behave_as_documented():
     assert bool(answered.all())
     scaled = T.scaled_thresholds(T.make_teacher("equal"), "equal", typical_return=-20.0, equal_fraction=0.1)
     assert float(scaled.equal_threshold) == pytest.approx(2.0)
+    assert float(scaled.equal_fraction) == 0.0  # an absolute threshold turns the batch-relative one off
+
+
+def test_skip_and_equal_presets_follow_the_batch_returns_even_when_all_are_negative():
+    ra, rb = _rewards(jax.random.PRNGKey(7))
+    # one feedback round's batch, every return negative (point_mass-like): -10 per step for a failing
+    # segment, about -1 otherwise; a[:32] and b[16:48] fail, so both fail in rows 16..31
+    rows = np.arange(64)[:, None]
+    ra = jnp.where(rows < 32, -10.0 + 0.1 * ra[:64], -1.0 + ra[:64])
+    rb = jnp.where((rows >= 16) & (rows < 48), -10.0 + 0.1 * rb[:64], -1.0 + rb[:64])
+    ret_a, ret_b = np.asarray(ra.sum(-1)), np.asarray(rb.sum(-1))
+    both = np.concatenate([ret_a, ret_b])
+    lo, span = both.min(), both.mean() - both.min()
+    _, answered = T.teacher_label(jax.random.PRNGKey(8), T.make_teacher("skip"), ra, rb)
+    want = np.maximum(ret_a, ret_b) >= lo + 0.1 * span
+    np.testing.assert_array_equal(answered, want)
+    np.testing.assert_array_equal(~want, (rows[:, 0] >= 16) & (rows[:, 0] < 32))  # (a 0 threshold skips all)
+    label, answered = T.teacher_label(jax.random.PRNGKey(8), T.make_teacher("equal"), ra, rb)
+    tie = np.abs(ret_a - ret_b) < 0.1 * span
+    assert tie.any() and bool(answered.all())
+    np.testing.assert_array_equal(np.asarray(label) == 0.5, tie)
+    # the thresholds are traced: a vmapped sweep over skip fractions is one program
+    frac = jnp.array([0.0, 0.5, 0.99])
+    ans = jax.vmap(lambda f: T.teacher_label(jax.random.PRNGKey(8), T.TeacherParams(skip_fraction=f), ra, rb)[1])(frac)
+    counts = np.asarray(ans.sum(-1))
+    want = [64] + [int((np.maximum(ret_a, ret_b) >= lo + f * span).sum()) for f in (0.5, 0.99)]
+    np.testing.assert_array_equal(counts, want)
+    with pytest.raises(ValueError, match="skip_fraction"):
+        T.make_teacher("skip", skip_fraction=1.5)
+    with pytest.raises(ValueError, match="unknown teacher field"):
+        T.make_teacher("skip", skip_treshold=0.2)
 
 
 def test_myopic_teacher_weighs_late_steps_more():

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 
@@ -46,3 +47,16 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     relabelled = datasets.load(os.path.join(log, "relabelled.h5"))
     assert relabelled.size == ds.size and not np.allclose(relabelled.rewards, ds.rewards)
     assert json.load(open(os.path.join(log, "summary.json")))["algo"] == "iql"
+
+
+def test_standardised_true_reward_has_the_learned_reward_scale_and_keeps_the_rest(dataset):
+    _, ds = dataset
+    out = op.standardise_rewards(ds)
+    assert abs(float(out.rewards.mean())) < 1e-4 and abs(float(out.rewards.std()) - 1.0) < 1e-4
+    # an affine map with positive slope: the ordering of transitions by reward is unchanged
+    np.testing.assert_array_equal(np.argsort(out.rewards, kind="stable"), np.argsort(ds.rewards, kind="stable"))
+    np.testing.assert_array_equal(out.observations, ds.observations)
+    np.testing.assert_array_equal(out.terminals, ds.terminals)
+    assert "standardised" in out.metadata["rewards"]
+    with pytest.raises(ValueError, match="standardise-true-reward"):
+        op.standardise_rewards(dataclasses.replace(ds, rewards=np.ones_like(ds.rewards)))
