@@ -58,7 +58,8 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                 "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
                 "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
                 "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
-                "queries_used": float(np.mean(last["queries_used_total"])), "wall_s": wall,
+                "queries_used": float(np.mean(last["queries_used_total"])),
+                "labels_stored": float(np.mean(last["labels_stored_total"])), "wall_s": wall,
                 "labeller_agreement": float(np.mean(last["labeller_agreement"])), "ai_labeller": ai,
                 "env_steps_per_s": steps * args.seeds / wall, "device": jax.devices()[0].device_kind,
                 "partial": partial}
@@ -69,6 +70,12 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                                                                 chunk_size=max(1, iterations // 10), progress=False),
                      on_chunk=hook)
     return row(res.run_history, False)
+
+
+def queries(r: dict) -> str:
+    """Queries shown, and in brackets those answered where a teacher skipped some (older rows lack it)."""
+    shown, kept = r["queries_used"], r.get("labels_stored")
+    return f"{shown:.0f}" if kept is None or kept >= shown else f"{shown:.0f} ({kept:.0f} answered)"
 
 
 def table(rows: list, top_budget: int) -> str:
@@ -83,7 +90,7 @@ def table(rows: list, top_budget: int) -> str:
         acc, agree = ("", "") if r["kind"] == "true-reward" else \
             (f"{r['heldout_accuracy']:.3f}", f"{r.get('labeller_agreement', float('nan')):.2f}")
         lines.append(f"| {r['env']} | {r['kind']}={r['value']}{cut} | {r['true_return_mean']:.1f} ± "
-                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {r['queries_used']:.0f} "
+                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
     hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"], 0.0) > 0
             and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]

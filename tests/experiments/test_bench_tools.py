@@ -56,6 +56,9 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     # negative returns (point_mass): no ratio, and a worse run never passes for "more than 70%"
     neg = pb.table([entry("true-reward", "sac", -6.0), entry("budget", 1000, -9.0)], 1000)
     assert "| nan |" in neg and neg.endswith("[]")
+    # a teacher that skipped: shown and answered queries both appear
+    skip = {**entry("teacher", "skip", 500.0), "labels_stored": 850.0}
+    assert "| 1000 (850 answered) |" in pb.table([entry("true-reward", "sac", 1000.0), skip], 1000)
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err
