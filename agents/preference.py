@@ -16,7 +16,9 @@ invalid segment). Optional label smoothing is a traced hyperparameter.
 
 Per-step rewards are bounded by `tanh` by default (PEBBLE's choice), and `reward` returns the
 ensemble mean standardised with statistics set by `fit_normalizer` on states the learner visits,
-so the RL learner sees a well-scaled reward whatever the model's scale.
+so the RL learner sees a well-scaled reward whatever the model's scale. The standardised reward has
+mean 0 on visited states; `PreferenceHparams.reward_shift` (traced) sets that constant instead,
+which preferences cannot (see the field).
 
 Query selection (`select_queries`): "uniform", "disagreement" (the standard deviation of P across
 members, as PEBBLE's ensemble sampling) or "entropy" (of the ensemble-mean P). Each scores a
@@ -47,6 +49,11 @@ class PreferenceHparams:
     lr: float = 3e-4
     weight_decay: float = 0.0
     label_smoothing: float = 0.0
+    # added to the standardised reward. Bradley-Terry sees only differences of returns of equal-length
+    # segments, so the reward's constant is not identified; it matters where episodes end early. A
+    # positive shift makes every visited state worth staying in (hopper, walker2d: ending is failing),
+    # a negative one makes ending sooner better (tasks that end on success)
+    reward_shift: float = 0.0
 
 
 class PreferenceConfig(NamedTuple):
@@ -113,6 +120,7 @@ def validate_hparams(hp: PreferenceHparams) -> None:
     hp_lib.check_positive(hp, "lr")
     hp_lib.check_range(hp, "weight_decay", 0.0, float("inf"))
     hp_lib.check_range(hp, "label_smoothing", 0.0, 1.0)
+    hp_lib.check_range(hp, "reward_shift", -1e6, 1e6)  # finite
 
 
 def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardModel:
@@ -151,9 +159,10 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
         return member_rewards_p(state.params, obs, action, next_obs)
 
     def reward(state: PreferenceState, obs, action, next_obs):
-        """The RL reward: ensemble-mean per-step reward, standardised by the fitted statistics."""
+        """The RL reward: ensemble-mean per-step reward, standardised by the fitted statistics, plus
+        `hparams.reward_shift`."""
         r = member_rewards(state, obs, action, next_obs).mean(0)
-        return (r - state.reward_mean) / state.reward_std
+        return (r - state.reward_mean) / state.reward_std + state.hparams.reward_shift
 
     def returns_p(params, seg: Segment):
         return member_rewards_p(params, seg.obs, seg.action, seg.next_obs).sum(-1)  # [M, ...]

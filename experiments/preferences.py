@@ -467,7 +467,8 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
     log_dir = default_log_dir(args)
     propose = jax.jit(loop.propose)
     ingest = jax.jit(loop.ingest)
-    carry = jax.jit(loop.init)(jax.random.PRNGKey(args.seed))
+    carry = jax.jit(lambda k: loop.init(k, SACHparams(), PreferenceHparams(reward_shift=args.reward_shift)))(
+        jax.random.PRNGKey(args.seed))
 
     def run_to(carry, n, start=None):
         """Advance to iteration n: from the newest checkpoint (start=None), or from `carry` at `start`."""
@@ -552,6 +553,10 @@ def main(argv=None) -> dict:
                    help="fix the skip/equal teachers' thresholds at a tenth of this return (default: a tenth "
                         "of each labelled batch's return range)")
     p.add_argument("--updates-per-step", type=int, default=4)
+    p.add_argument("--reward-shift", type=float, default=0.0,
+                   help="constant added to the standardised learned reward (PreferenceHparams.reward_shift): "
+                        "preferences cannot set it, and it decides whether ending an episode early pays; "
+                        "1 suits hopper/walker2d, where ending is falling over")
     p.add_argument("--reward-updates", type=int, default=100)
     p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 5k env steps)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
@@ -585,14 +590,15 @@ def main(argv=None) -> dict:
         teacher = make_teacher(args.teacher, args.typical_segment_return)
     init, step, _, _ = make_preference_rl(config, teacher, labeller)
     log_dir = default_log_dir(args)
-    carry = jax.jit(init)(jax.random.PRNGKey(args.seed))
+    rm_hp = PreferenceHparams(reward_shift=args.reward_shift)
+    carry = jax.jit(lambda k: init(k, SACHparams(), rm_hp))(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,
                                                          resume=args.resume, progress=not args.no_progress),
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
     summary = {"env": args.env, "teacher": args.teacher, "selection": args.selection, "budget": args.budget,
-               "ai_labeller": ai_summary,
+               "reward_shift": args.reward_shift, "ai_labeller": ai_summary,
                "env_steps": int(final["iteration"]) * args.num_envs,  # whole chunks: may pass `iterations`
                "final": final, "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}

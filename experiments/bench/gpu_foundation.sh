@@ -80,12 +80,16 @@ case $part in
   pref)
     # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
     # the total is about the sum of the runs' GPU time; compilation overlaps)
+    # PREF_RUNS="hopper:budget=1000:--reward-shift=1 walker2d:true-reward" names each run (env:entry[:flags],
+    # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair
     common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
-    for env in ${PREF_ENVS:-hopper halfcheetah}; do
-      for e in ${PREF_ENTRIES:-true-reward budget=1000}; do
-        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${PREF_LIMIT:-520} python -m experiments.bench.preference_bench \
-          --envs $env $common --only $e --results "$OUT/pref/${env}_$e.json" > "$OUT/pref_${env}_$e.raw.log" 2>&1 &
-      done
+    runs=${PREF_RUNS:-$(for env in ${PREF_ENVS:-hopper halfcheetah}; do
+      for e in ${PREF_ENTRIES:-true-reward budget=1000}; do echo "$env:$e"; done; done)}
+    for run in $runs; do
+      IFS=: read -r env e flags <<< "$run"
+      tag=$(echo "${env}_${e}_${flags}" | tr -c 'A-Za-z0-9_.=\n-' '_' | sed 's/_*$//')
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${PREF_LIMIT:-520} python -m experiments.bench.preference_bench \
+        --envs $env $common ${flags//,/ } --only $e --results "$OUT/pref/$tag.json" > "$OUT/pref_$tag.raw.log" 2>&1 &
     done
     wait
     for f in "$OUT"/pref_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/pref.log"

@@ -24,6 +24,8 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 
+from agents.preference import PreferenceHparams
+from agents.sac import SACHparams
 from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher, train_ai_labeller
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
@@ -34,10 +36,13 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     warmup = max(1, 5000 // args.num_envs)
     budget = value if kind == "budget" else max(args.budgets)
     rounds = -(-budget // args.queries_per_round)
+    learned = kind != "true-reward"
+    span = args.feedback_span if learned else None
+    shift = args.reward_shift if learned else None
     cfg = PrefLoopConfig(env=env, backend=args.backend, num_envs=args.num_envs, buffer_rows=iterations,
                          warmup_steps=warmup, updates_per_step=args.updates_per_step,
                          segment_length=args.segment_length, queries_per_round=min(args.queries_per_round, budget),
-                         budget=budget, feedback_every=max(1, (iterations // 2 - warmup) // rounds),
+                         budget=budget, feedback_every=max(1, (int(iterations * (span or 0.5)) - warmup) // rounds),
                          selection=value if kind == "selection" else "disagreement",
                          true_reward=kind == "true-reward")
     labeller, ai = None, None
@@ -50,11 +55,13 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
         teacher = make_teacher(value if kind == "teacher" else "oracle")
     init, step, _, _ = make_preference_rl(cfg, teacher, labeller)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+    rm_hp = PreferenceHparams(reward_shift=shift or 0.0)
 
     def row(run_history, partial):
         wall, last = time.perf_counter() - t0, run_history[-1]
         ret, steps = np.asarray(last["true_return"]), int(last["iteration"]) * args.num_envs
-        return {"env": env, "kind": kind, "value": value, "seeds": args.seeds, "env_steps": steps,
+        return {"env": env, "kind": kind, "value": value, "reward_shift": shift,
+                "feedback_span": span, "seeds": args.seeds, "env_steps": steps,
                 "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
                 "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
                 "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
@@ -64,12 +71,25 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                 "env_steps_per_s": steps * args.seeds / wall, "device": jax.devices()[0].device_kind,
                 "partial": partial}
 
-    carry = sweep.share(jax.jit(jax.vmap(init))(keys))
+    carry = sweep.share(jax.jit(jax.vmap(lambda k: init(k, SACHparams(), rm_hp)))(keys))
     hook = None if on_partial is None else (lambda h, rh: on_partial(row(rh, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations,
                                                                 chunk_size=max(1, iterations // 10), progress=False),
                      on_chunk=hook)
     return row(res.run_history, False)
+
+
+def entry_key(r: dict) -> tuple:
+    """What makes two rows the same run (rows written before the shift and span existed had 0 and 0.5)."""
+    learned = r["kind"] != "true-reward"
+    return (r["env"], r["kind"], r["value"], r.get("reward_shift", 0.0 if learned else None),
+            r.get("feedback_span", 0.5 if learned else None))
+
+
+def label(r: dict) -> str:
+    _, kind, value, shift, span = entry_key(r)
+    return f"{kind}={value}" + (f" shift={shift:g}" if shift else "") + \
+        (f" span={span:g}" if span is not None and span != 0.5 else "")
 
 
 def queries(r: dict) -> str:
@@ -89,13 +109,14 @@ def table(rows: list, top_budget: int) -> str:
         # the true-reward run has no reward model and asks no teacher: its accuracy columns are empty
         acc, agree = ("", "") if r["kind"] == "true-reward" else \
             (f"{r['heldout_accuracy']:.3f}", f"{r.get('labeller_agreement', float('nan')):.2f}")
-        lines.append(f"| {r['env']} | {r['kind']}={r['value']}{cut} | {r['true_return_mean']:.1f} ± "
+        lines.append(f"| {r['env']} | {label(r)}{cut} | {r['true_return_mean']:.1f} ± "
                      f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
-    hits = [r["env"] for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"], 0.0) > 0
+    hits = [f"{r['env']} ({label(r)})" for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"], 0.0) > 0
             and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
-    lines += ["", f"{'PASS' if len(hits) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} oracle "
-                  f"queries on {len(hits)} environment(s): {hits}"]
+    envs_hit = {h.split(" ")[0] for h in hits}
+    lines += ["", f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} oracle "
+                  f"queries on {len(envs_hit)} environment(s): {hits}"]
     return "\n".join(lines)
 
 
@@ -114,6 +135,10 @@ def main(argv=None):
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal", "ai"])
     p.add_argument("--ai-labels", type=int, default=5000, help="oracle labels the 'ai' teacher's labeller learns from")
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
+    p.add_argument("--reward-shift", type=float, default=0.0,
+                   help="PreferenceHparams.reward_shift for every learned-reward entry (1 suits hopper/walker2d)")
+    p.add_argument("--feedback-span", type=float, default=0.5,
+                   help="the budget's feedback rounds are spread over this fraction of the run")
     p.add_argument("--results", default="runs/preference_bench/results.json")
     p.add_argument("--only", nargs="+", metavar="KIND=VALUE",
                    help="run only these entries, e.g. true-reward budget=1000 teacher=mistake (one process each "
@@ -121,8 +146,10 @@ def main(argv=None):
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
                    help="train nothing: merge these results files into --results and print the table")
     args = p.parse_args(argv)
+    if not 0.0 < args.feedback_span <= 1.0:
+        p.error(f"--feedback-span must lie in (0, 1], got {args.feedback_span}")
     if args.merge:
-        rows = list(merge_results(((r["env"], r["kind"], r["value"]), r)
+        rows = list(merge_results((entry_key(r), r)
                                   for f in args.merge for r in read_json(f)).values())
         write_json(args.results, rows)
         print(table(rows, max(args.budgets)))
@@ -139,11 +166,13 @@ def main(argv=None):
                     f"(true-reward, budget=<--budgets>, teacher=<--teachers>, selection=<--selections>)")
         plan = [e for e in plan if (e[1], str(e[2])) in wanted]
     for env, kind, value in plan:
-        if any((r["env"], r["kind"], r["value"]) == (env, kind, value) and not r.get("partial") for r in rows):
+        learned = kind != "true-reward"
+        key = (env, kind, value, args.reward_shift if learned else None, args.feedback_span if learned else None)
+        if any(entry_key(r) == key and not r.get("partial") for r in rows):
             continue
 
         def save(row):
-            rows[:] = [r for r in rows if (r["env"], r["kind"], r["value"]) != (env, kind, value)] + [row]
+            rows[:] = [r for r in rows if entry_key(r) != key] + [row]
             write_json(args.results, rows)
 
         def save_partial(row):

@@ -138,3 +138,20 @@ def test_bad_config_and_hparams_fail_clearly():
         make_reward_model().init(jax.random.PRNGKey(0), 3, 2, PreferenceHparams(label_smoothing=1.5))
     with pytest.raises(ValueError, match="lr"):
         make_reward_model().init(jax.random.PRNGKey(0), 3, 2, PreferenceHparams(lr=-1.0))
+
+
+def test_reward_shift_moves_the_standardised_reward_by_a_traced_constant():
+    rm = make_reward_model(PreferenceConfig(hidden_sizes=(16,)))
+    obs, act = jax.random.normal(jax.random.PRNGKey(1), (64, 3)), jax.random.normal(jax.random.PRNGKey(2), (64, 2))
+
+    def rewards(shift):
+        s = rm.init(jax.random.PRNGKey(0), 3, 2, PreferenceHparams(reward_shift=shift))
+        s = rm.fit_normalizer(s, obs, act, obs)
+        return rm.reward(s, obs, act, obs)
+    r = jax.jit(jax.vmap(rewards))(jnp.array([0.0, 1.0, -0.5]))  # one compiled program over three shifts
+    np.testing.assert_allclose(float(r[0].mean()), 0.0, atol=1e-5)  # standardised: mean 0, std 1 on visited
+    np.testing.assert_allclose(float(r[0].std()), 1.0, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(r[1] - r[0]), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r[2] - r[0]), -0.5, atol=1e-5)
+    with pytest.raises(ValueError, match="reward_shift"):
+        rm.init(jax.random.PRNGKey(0), 3, 2, PreferenceHparams(reward_shift=float("nan")))

@@ -59,6 +59,14 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     # a teacher that skipped: shown and answered queries both appear
     skip = {**entry("teacher", "skip", 500.0), "labels_stored": 850.0}
     assert "| 1000 (850 answered) |" in pb.table([entry("true-reward", "sac", 1000.0), skip], 1000)
+    # a run with a reward shift is its own entry: merging keeps both, and the env counts once
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps([{**entry("budget", 1000, 900.0), "reward_shift": 1.0, "feedback_span": 0.5}]))
+    rows = pb.main(["--merge", str(a), str(b), str(c), "--results", str(tmp_path / "all2.json")])
+    assert sorted(r["true_return_mean"] for r in rows if r["kind"] == "budget") == [800.0, 900.0]
+    out = capsys.readouterr().out
+    assert "| budget=1000 shift=1 | 900.0 ± 1.0 | 0.90 |" in out
+    assert "PASS" not in out and "on 1 environment(s)" in out
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err
