@@ -5,11 +5,23 @@ from envs.brax_env import BACKENDS, BRAX_ENVS, brax_env_fns
 from envs.core import EnvFns, VecEnv
 
 LOCAL_ENVS = ("point_mass", "notifications")
+# environments whose episodes end early only on failure (falling over, the pole dropping); every
+# other one here ends only at its time limit. A learned reward whose constant preferences cannot
+# fix should then make staying in the episode pay (experiments.preferences.default_reward_shift)
+ENDS_ON_FAILURE = frozenset({"inverted_pendulum", "inverted_double_pendulum", "hopper", "walker2d", "ant",
+                             "humanoid"})
 
 
 def available() -> tuple[str, ...]:
     """Names `make` accepts."""
     return BRAX_ENVS + LOCAL_ENVS
+
+
+def ends_on_failure(name: str) -> bool:
+    """Whether `name`'s episodes terminate early, and then only on failure (else: time limit only)."""
+    if name not in available():
+        raise ValueError(f"unknown environment {name!r}; available: {', '.join(available())}")
+    return name in ENDS_ON_FAILURE
 
 
 def make_fns(name: str, backend: str = "mjx") -> EnvFns:

@@ -14,6 +14,8 @@ Every iteration (one `lax.scan` step) does, in order:
 4. SAC updates on batches whose reward is recomputed by the current reward model. This is the
    relabelling step: the model only changes at feedback rounds, so recomputing on every sampled
    batch gives exactly the rewards a full relabel of the buffer would, without a pass over it.
+   That reward is standardised on visited states plus `--reward-shift` (see
+   `PreferenceHparams.reward_shift`: on tasks that end early the constant changes the optimum).
 
 Metrics: true return and learned-reward return of finished episodes, reward-model accuracy on
 fresh oracle-labelled pairs (never trained on), the Pearson correlation of learned and true
@@ -358,6 +360,13 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
     return PrefLoop(init, step, env, rm, propose, ingest, q)
 
 
+def default_reward_shift(env: str) -> float:
+    """+1 (one standard deviation of the learned reward per step) where episodes end only on failure,
+    0 elsewhere. On hopper the loop's 1,000-query run went from 0.30 to 1.25 of the true-reward
+    return with it (H100, 2026-12-15, experiments/bench/NOTES.md)."""
+    return 1.0 if envs.registry.ends_on_failure(env) else 0.0
+
+
 def make_teacher(name: str, typical_segment_return: float | None = None) -> teachers_lib.TeacherParams:
     """A B-Pref preset. The skip/equal thresholds follow each labelled batch's returns
     (`envs.teachers`), or are fixed fractions of `typical_segment_return` when it is given."""
@@ -553,10 +562,10 @@ def main(argv=None) -> dict:
                    help="fix the skip/equal teachers' thresholds at a tenth of this return (default: a tenth "
                         "of each labelled batch's return range)")
     p.add_argument("--updates-per-step", type=int, default=4)
-    p.add_argument("--reward-shift", type=float, default=0.0,
+    p.add_argument("--reward-shift", type=float, default=None,
                    help="constant added to the standardised learned reward (PreferenceHparams.reward_shift): "
-                        "preferences cannot set it, and it decides whether ending an episode early pays; "
-                        "1 suits hopper/walker2d, where ending is falling over")
+                        "preferences cannot set it, and it decides whether ending an episode early pays. "
+                        "Default: 1 where episodes end only on failure (hopper, walker2d, ...), else 0")
     p.add_argument("--reward-updates", type=int, default=100)
     p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 5k env steps)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
@@ -566,6 +575,8 @@ def main(argv=None) -> dict:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.reward_shift is None:
+        args.reward_shift = default_reward_shift(args.env)
     iterations = max(1, args.steps // args.num_envs)
     warmup = args.warmup if args.warmup is not None else max(1, 5000 // args.num_envs)
     per_round = args.queries_per_round

@@ -80,7 +80,7 @@ case $part in
   pref)
     # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
     # the total is about the sum of the runs' GPU time; compilation overlaps)
-    # PREF_RUNS="hopper:budget=1000:--reward-shift=1 walker2d:true-reward" names each run (env:entry[:flags],
+    # PREF_RUNS="halfcheetah:budget=1000:--feedback-span=0.9 walker2d:true-reward" names each run (env:entry[:flags],
     # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair
     common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
     runs=${PREF_RUNS:-$(for env in ${PREF_ENVS:-hopper halfcheetah}; do

@@ -26,7 +26,8 @@ import numpy as np
 
 from agents.preference import PreferenceHparams
 from agents.sac import SACHparams
-from experiments.preferences import PrefLoopConfig, make_preference_rl, make_teacher, train_ai_labeller
+from experiments.preferences import (PrefLoopConfig, default_reward_shift, make_preference_rl, make_teacher,
+                                     train_ai_labeller)
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
 
@@ -38,7 +39,7 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     rounds = -(-budget // args.queries_per_round)
     learned = kind != "true-reward"
     span = args.feedback_span if learned else None
-    shift = args.reward_shift if learned else None
+    shift = shift_for(env, args) if learned else None
     cfg = PrefLoopConfig(env=env, backend=args.backend, num_envs=args.num_envs, buffer_rows=iterations,
                          warmup_steps=warmup, updates_per_step=args.updates_per_step,
                          segment_length=args.segment_length, queries_per_round=min(args.queries_per_round, budget),
@@ -77,6 +78,10 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
                                                                 chunk_size=max(1, iterations // 10), progress=False),
                      on_chunk=hook)
     return row(res.run_history, False)
+
+
+def shift_for(env: str, args) -> float:
+    return default_reward_shift(env) if args.reward_shift is None else args.reward_shift
 
 
 def entry_key(r: dict) -> tuple:
@@ -135,8 +140,9 @@ def main(argv=None):
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal", "ai"])
     p.add_argument("--ai-labels", type=int, default=5000, help="oracle labels the 'ai' teacher's labeller learns from")
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
-    p.add_argument("--reward-shift", type=float, default=0.0,
-                   help="PreferenceHparams.reward_shift for every learned-reward entry (1 suits hopper/walker2d)")
+    p.add_argument("--reward-shift", type=float, default=None,
+                   help="PreferenceHparams.reward_shift of every learned-reward entry; default: "
+                        "experiments.preferences.default_reward_shift (1 on hopper and walker2d, 0 on halfcheetah)")
     p.add_argument("--feedback-span", type=float, default=0.5,
                    help="the budget's feedback rounds are spread over this fraction of the run")
     p.add_argument("--results", default="runs/preference_bench/results.json")
@@ -167,7 +173,7 @@ def main(argv=None):
         plan = [e for e in plan if (e[1], str(e[2])) in wanted]
     for env, kind, value in plan:
         learned = kind != "true-reward"
-        key = (env, kind, value, args.reward_shift if learned else None, args.feedback_span if learned else None)
+        key = (env, kind, value, shift_for(env, args) if learned else None, args.feedback_span if learned else None)
         if any(entry_key(r) == key and not r.get("partial") for r in rows):
             continue
 

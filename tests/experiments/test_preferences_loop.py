@@ -115,3 +115,21 @@ def test_ai_labeller_learns_from_oracle_labels_then_answers_the_loop_queries():
     assert bool(answered.all())
     np.testing.assert_array_equal(np.asarray(c.store.label)[:n], np.asarray(model_label))
     assert 0.0 <= last["labeller_agreement"] <= 1.0
+
+
+def test_the_default_reward_shift_follows_how_episodes_end():
+    import inspect
+
+    from brax import envs as brax_envs
+
+    from envs import registry
+    from envs.brax_env import BRAX_ENVS
+    from experiments.preferences import default_reward_shift
+    assert default_reward_shift("hopper") == default_reward_shift("walker2d") == 1.0  # ending is falling over
+    assert default_reward_shift("halfcheetah") == default_reward_shift("point_mass") == 0.0  # time limit only
+    # every Brax task that can stop on being unhealthy is listed as ending on failure
+    for name in BRAX_ENVS:
+        if "terminate_when_unhealthy" in inspect.signature(brax_envs._envs[name].__init__).parameters:
+            assert registry.ends_on_failure(name), name
+    with pytest.raises(ValueError, match="unknown environment 'cartpole'"):
+        registry.ends_on_failure("cartpole")
