@@ -82,6 +82,7 @@ class PrefLoopConfig(NamedTuple):
     reward_hidden: tuple = (256, 256, 256)
     ensemble_size: int = 3
     reward_inputs: str = "sa"
+    reward_output: str = "tanh"  # per-step output of the reward model: "tanh" (bounded, PEBBLE) or "linear"
     heldout_pairs: int = 256
     teacher: str = "oracle"
     ranking_k: int = 0  # 0: pairs of buffer segments; k >= 2: rankings of k rollouts from one start state
@@ -150,8 +151,11 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
     env = envs.make(config.env, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length)
     spec = env.spec
     sac = make_sac(SACConfig(hidden_sizes=config.sac_hidden))
+    if config.reward_output not in ("tanh", "linear"):
+        raise ValueError(f"reward_output must be 'tanh' or 'linear', got {config.reward_output!r}")
     rm = make_reward_model(PreferenceConfig(hidden_sizes=config.reward_hidden, ensemble_size=config.ensemble_size,
-                                            inputs=config.reward_inputs))
+                                            inputs=config.reward_inputs,
+                                            output_activation=None if config.reward_output == "linear" else "tanh"))
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     h = config.segment_length
     ranking = config.ranking_k > 0
@@ -567,6 +571,8 @@ def main(argv=None) -> dict:
                         "preferences cannot set it, and it decides whether ending an episode early pays. "
                         "Default: 1 where episodes end only on failure (hopper, walker2d, ...), else 0")
     p.add_argument("--reward-updates", type=int, default=100)
+    p.add_argument("--reward-output", default="tanh", choices=("tanh", "linear"),
+                   help="the reward model's per-step output: tanh-bounded (PEBBLE's choice) or unbounded")
     p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 5k env steps)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--chunk", type=int, default=None)
@@ -589,7 +595,7 @@ def main(argv=None) -> dict:
                             warmup_steps=warmup, updates_per_step=args.updates_per_step, sac_hidden=tuple(args.hidden),
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
-                            reward_updates=args.reward_updates, teacher=args.teacher, true_reward=args.true_reward,
+                            reward_updates=args.reward_updates, reward_output=args.reward_output, teacher=args.teacher, true_reward=args.true_reward,
                             ranking_k=args.ranking_k, ranking_noise=args.ranking_noise)
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)

@@ -38,14 +38,15 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     budget = value if kind == "budget" else max(args.budgets)
     rounds = -(-budget // args.queries_per_round)
     learned = kind != "true-reward"
-    span = args.feedback_span if learned else None
-    shift = shift_for(env, args) if learned else None
+    knobs = settings(env, args) if learned else {}
+    span = knobs.get("feedback_span", 0.5)
     cfg = PrefLoopConfig(env=env, backend=args.backend, num_envs=args.num_envs, buffer_rows=iterations,
                          warmup_steps=warmup, updates_per_step=args.updates_per_step,
                          segment_length=args.segment_length, queries_per_round=min(args.queries_per_round, budget),
-                         budget=budget, feedback_every=max(1, (int(iterations * (span or 0.5)) - warmup) // rounds),
+                         budget=budget, feedback_every=max(1, (int(iterations * span) - warmup) // rounds),
                          selection=value if kind == "selection" else "disagreement",
-                         true_reward=kind == "true-reward")
+                         true_reward=kind == "true-reward", reward_updates=knobs.get("reward_updates", 50),
+                         reward_output=knobs.get("reward_output", "tanh"))
     labeller, ai = None, None
     t0 = time.perf_counter()
     if kind == "teacher" and value == "ai":  # the labeller's own training run is part of this entry's wall-clock
@@ -56,13 +57,13 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
         teacher = make_teacher(value if kind == "teacher" else "oracle")
     init, step, _, _ = make_preference_rl(cfg, teacher, labeller)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
-    rm_hp = PreferenceHparams(reward_shift=shift or 0.0)
+    rm_hp = PreferenceHparams(reward_shift=knobs.get("reward_shift", 0.0))
 
     def row(run_history, partial):
         wall, last = time.perf_counter() - t0, run_history[-1]
         ret, steps = np.asarray(last["true_return"]), int(last["iteration"]) * args.num_envs
-        return {"env": env, "kind": kind, "value": value, "reward_shift": shift,
-                "feedback_span": span, "seeds": args.seeds, "env_steps": steps,
+        return {"env": env, "kind": kind, "value": value, **{k: knobs.get(k) for k in KNOBS},
+                "seeds": args.seeds, "env_steps": steps,
                 "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
                 "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
                 "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
@@ -80,21 +81,30 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     return row(res.run_history, False)
 
 
-def shift_for(env: str, args) -> float:
-    return default_reward_shift(env) if args.reward_shift is None else args.reward_shift
+# settings of the learned-reward entries, with the values rows written before they existed had; the
+# true-reward baseline has none of them (None), so it is one entry whatever they are
+KNOBS = {"reward_shift": 0.0, "feedback_span": 0.5, "reward_output": "tanh", "reward_updates": 50}
+SHORT = {"reward_shift": "shift", "feedback_span": "span", "reward_output": "output", "reward_updates": "rm-updates"}
+
+
+def settings(env: str, args) -> dict:
+    shift = default_reward_shift(env) if args.reward_shift is None else args.reward_shift
+    return {"reward_shift": shift, "feedback_span": args.feedback_span, "reward_output": args.reward_output,
+            "reward_updates": args.reward_updates}
 
 
 def entry_key(r: dict) -> tuple:
-    """What makes two rows the same run (rows written before the shift and span existed had 0 and 0.5)."""
+    """What makes two rows the same run."""
     learned = r["kind"] != "true-reward"
-    return (r["env"], r["kind"], r["value"], r.get("reward_shift", 0.0 if learned else None),
-            r.get("feedback_span", 0.5 if learned else None))
+    return (r["env"], r["kind"], r["value"]) + tuple(r.get(k, d) if learned else None for k, d in KNOBS.items())
 
 
 def label(r: dict) -> str:
-    _, kind, value, shift, span = entry_key(r)
-    return f"{kind}={value}" + (f" shift={shift:g}" if shift else "") + \
-        (f" span={span:g}" if span is not None and span != 0.5 else "")
+    """KIND=VALUE and the settings that differ from the defaults (a shift other than 0 is always shown)."""
+    values = dict(zip(KNOBS, entry_key(r)[3:]))
+    shown = [f"{SHORT[k]}={v:g}" if isinstance(v, float) else f"{SHORT[k]}={v}" for k, v in values.items()
+             if v is not None and v != KNOBS[k]]
+    return " ".join([f"{r['kind']}={r['value']}"] + shown)
 
 
 def queries(r: dict) -> str:
@@ -143,6 +153,9 @@ def main(argv=None):
     p.add_argument("--reward-shift", type=float, default=None,
                    help="PreferenceHparams.reward_shift of every learned-reward entry; default: "
                         "experiments.preferences.default_reward_shift (1 on hopper and walker2d, 0 on halfcheetah)")
+    p.add_argument("--reward-output", default="tanh", choices=("tanh", "linear"),
+                   help="the reward model's per-step output: tanh-bounded (PEBBLE) or unbounded")
+    p.add_argument("--reward-updates", type=int, default=50, help="reward-model minibatch updates per round")
     p.add_argument("--feedback-span", type=float, default=0.5,
                    help="the budget's feedback rounds are spread over this fraction of the run")
     p.add_argument("--results", default="runs/preference_bench/results.json")
@@ -173,7 +186,7 @@ def main(argv=None):
         plan = [e for e in plan if (e[1], str(e[2])) in wanted]
     for env, kind, value in plan:
         learned = kind != "true-reward"
-        key = (env, kind, value, shift_for(env, args) if learned else None, args.feedback_span if learned else None)
+        key = entry_key({"env": env, "kind": kind, "value": value, **(settings(env, args) if learned else {})})
         if any(entry_key(r) == key and not r.get("partial") for r in rows):
             continue
 

@@ -67,6 +67,12 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     out = capsys.readouterr().out
     assert "| budget=1000 shift=1 | 900.0 ± 1.0 | 0.90 |" in out
     assert "PASS" not in out and "on 1 environment(s)" in out
+    other = {**entry("budget", 1000, 1.0), "reward_shift": 0.0, "reward_output": "linear", "reward_updates": 200}
+    assert pb.label(other) == "budget=1000 output=linear rm-updates=200"
+    assert pb.entry_key(other) != pb.entry_key(entry("budget", 1000, 1.0))
+    # the baseline is one entry whatever the learned-reward settings were
+    assert pb.entry_key({**entry("true-reward", "sac", 1.0), "reward_shift": None}) == \
+        pb.entry_key(entry("true-reward", "sac", 2.0))
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err

@@ -36,6 +36,8 @@ def test_bad_loop_settings_fail_clearly():
         make_preference_rl(PrefLoopConfig(**{**SMALL, "queries_per_round": 50}))
     with pytest.raises(ValueError, match="segment_length"):
         make_preference_rl(PrefLoopConfig(**{**SMALL, "segment_length": 0}))
+    with pytest.raises(ValueError, match="reward_output"):
+        make_preference_rl(PrefLoopConfig(**{**SMALL, "reward_output": "relu"}))
 
 
 def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
