@@ -595,8 +595,8 @@ def main(argv=None) -> dict:
                             warmup_steps=warmup, updates_per_step=args.updates_per_step, sac_hidden=tuple(args.hidden),
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
-                            reward_updates=args.reward_updates, reward_output=args.reward_output, teacher=args.teacher, true_reward=args.true_reward,
-                            ranking_k=args.ranking_k, ranking_noise=args.ranking_noise)
+                            reward_updates=args.reward_updates, reward_output=args.reward_output, teacher=args.teacher,
+                            true_reward=args.true_reward, ranking_k=args.ranking_k, ranking_noise=args.ranking_noise)
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)
     labeller, ai_summary = None, None

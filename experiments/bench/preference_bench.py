@@ -9,10 +9,14 @@ Every entry is one run of the compiled loop of `experiments/preferences.py` with
   "ai" (RLAIF: the queries are answered by a reward model that the same loop first trained on
   `--ai-labels` oracle labels; the row gives how often its answers agree with the oracle);
 - selection at the largest budget: uniform and entropy (disagreement is the budget run).
-Finished entries are appended to `--results` as they complete and skipped on a rerun. The table
-gives the final true return (mean ± std over seeds), its ratio to the true-reward baseline, the
-reward model's held-out accuracy, queries used and wall-clock; the target line checks ≥ 70% of
-the baseline with 1000 oracle queries on at least two environments. Each entry records the wall
+Learned-reward entries also take `--reward-shift` (default: +1 on tasks that end only on failure,
+`experiments.preferences.default_reward_shift`), `--reward-output`, `--reward-updates` and
+`--feedback-span`; each combination is its own entry (the labels in the table name the settings
+that differ from the old defaults). Finished entries are appended to `--results` as they complete
+and skipped on a rerun. The table gives the final true return (mean ± std over seeds), its ratio
+to the true-reward baseline, the reward model's held-out accuracy, queries used and wall-clock;
+the target line checks ≥ 70% of the baseline with 1000 oracle queries on at least two
+environments. Each entry records the wall
 clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 queries < 10 min).
 """
 from __future__ import annotations
@@ -127,11 +131,11 @@ def table(rows: list, top_budget: int) -> str:
         lines.append(f"| {r['env']} | {label(r)}{cut} | {r['true_return_mean']:.1f} ± "
                      f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
-    hits = [f"{r['env']} ({label(r)})" for r in rows if r["kind"] == "budget" and r["value"] == top_budget and base.get(r["env"], 0.0) > 0
-            and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
-    envs_hit = {h.split(" ")[0] for h in hits}
-    lines += ["", f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} oracle "
-                  f"queries on {len(envs_hit)} environment(s): {hits}"]
+    passing = [r for r in rows if r["kind"] == "budget" and r["value"] == top_budget
+               and base.get(r["env"], 0.0) > 0 and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
+    hits, envs_hit = [f"{r['env']} ({label(r)})" for r in passing], {r["env"] for r in passing}
+    lines += ["", f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} "
+                  f"oracle queries on {len(envs_hit)} environment(s): {hits}"]
     return "\n".join(lines)
 
 
