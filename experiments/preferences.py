@@ -190,7 +190,10 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                            reward=jnp.zeros((config.budget, h)))
         return PreferenceBatch(a=seg(), b=seg(), label=jnp.zeros(config.budget), weight=jnp.zeros(config.budget))
 
-    def init(key, sac_hp=SACHparams(), rm_hp=PreferenceHparams()) -> PrefCarry:
+    def init(key, sac_hp=SACHparams(), rm_hp=None) -> PrefCarry:
+        """rm_hp=None: PreferenceHparams with the environment's default shift (`default_reward_shift`)."""
+        if rm_hp is None:
+            rm_hp = PreferenceHparams(reward_shift=default_reward_shift(config.env))
         k_sac, k_rm, k_env, key = jax.random.split(key, 4)
         env_state = env.reset(k_env)
         example = jax.tree.map(lambda x: x[0], env.step(env_state, jnp.zeros((config.num_envs, spec.action_size)))[1])

@@ -135,3 +135,7 @@ def test_the_default_reward_shift_follows_how_episodes_end():
             assert registry.ends_on_failure(name), name
     with pytest.raises(ValueError, match="unknown environment 'cartpole'"):
         registry.ends_on_failure("cartpole")
+    # the loop's own init takes the same default when no reward-model hyperparameters are given
+    cfg = PrefLoopConfig(**{**SMALL, "env": "inverted_pendulum", "segment_length": 5})
+    init, _, _, _ = make_preference_rl(cfg._replace(backend="positional"))
+    assert float(jax.jit(init)(jax.random.PRNGKey(0)).rm.hparams.reward_shift) == 1.0
