@@ -17,6 +17,12 @@ in reward units, so the same α is a much weaker penalty on a unit-std reward th
 true reward (std 0.13). `--standardise-true-reward` trains the baseline on the true reward
 standardised the same way, so that the two runs differ only in which reward they see; the scores
 are always the environment's true normalised return.
+
+`--reward-shift` adds a constant per step to the standardised learned reward (and to the
+standardised true reward of `--standardise-true-reward`). Bradley-Terry cannot learn the reward's
+constant, and with a mean-0 reward a terminal transition (a fall, on hopper) costs nothing. The
+default is the online loop's: +1 on tasks whose episodes end only on failure
+(`envs.registry.ENDS_ON_FAILURE`), 0 elsewhere. It is prior knowledge about the task class.
 """
 from __future__ import annotations
 
@@ -68,9 +74,9 @@ def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length
 
 
 def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
-                       hidden=(256, 256, 256)):
+                       hidden=(256, 256, 256), reward_shift: float = 0.0):
     rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden)))
-    state = rm.init(key, obs_dim, action_dim, PreferenceHparams())
+    state = rm.init(key, obs_dim, action_dim, PreferenceHparams(reward_shift=reward_shift))
     n = prefs.label.shape[0]
     if n == 0:
         raise ValueError("the preference set is empty (every query was skipped?)")
@@ -97,15 +103,16 @@ def relabel(ds: datasets.OfflineDataset, rm, state, chunk: int = 65536) -> datas
     return dataclasses.replace(ds, rewards=rewards, metadata=meta)
 
 
-def standardise_rewards(ds: datasets.OfflineDataset) -> datasets.OfflineDataset:
-    """The dataset with its rewards replaced by (r - mean) / std, the scale `relabel` gives the learned reward."""
+def standardise_rewards(ds: datasets.OfflineDataset, shift: float = 0.0) -> datasets.OfflineDataset:
+    """The dataset with its rewards replaced by (r - mean) / std + shift, the scale `relabel` gives the
+    learned reward."""
     r = np.asarray(ds.rewards, np.float64)
     std = r.std()
     if not np.isfinite(std) or std < 1e-8:
         raise ValueError(f"the dataset's rewards have std {std}; they cannot be standardised "
                          "(--standardise-true-reward)")
-    meta = {**ds.metadata, "rewards": f"true reward standardised: (r - {r.mean():.6g}) / {std:.6g}"}
-    return dataclasses.replace(ds, rewards=((r - r.mean()) / std).astype(np.float32), metadata=meta)
+    meta = {**ds.metadata, "rewards": f"true reward standardised: (r - {r.mean():.6g}) / {std:.6g} + {shift:g}"}
+    return dataclasses.replace(ds, rewards=((r - r.mean()) / std + shift).astype(np.float32), metadata=meta)
 
 
 def main(argv=None) -> dict:
@@ -131,8 +138,15 @@ def main(argv=None) -> dict:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--standardise-true-reward", action="store_true",
                    help="train the true-reward baseline on (r - mean) / std of the dataset's rewards, the scale "
-                        "the learned reward has")
+                        "the learned reward has (plus the same --reward-shift)")
+    p.add_argument("--reward-shift", type=float, default=None,
+                   help="constant added per step to the standardised learned reward; default +1 on tasks that "
+                        "end only on failure (envs.registry.ENDS_ON_FAILURE), 0 elsewhere")
     args, extra = p.parse_known_args(argv)
+    shift = (args.reward_shift if args.reward_shift is not None
+             else 1.0 if envs.registry.ends_on_failure(args.env) else 0.0)
+    if not np.isfinite(shift):
+        raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
     os.makedirs(log_dir, exist_ok=True)
     env1 = envs.make(args.env, 1, backend=args.backend)
@@ -158,7 +172,8 @@ def main(argv=None) -> dict:
                                                    "segment_length": args.segment_length})
         prefs, _ = preference_data.load(source)  # train on exactly what was written (answered pairs only)
     rm, rm_state, rm_metrics = train_reward_model(prefs, env1.spec.observation_size, env1.spec.action_size,
-                                                  args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7))
+                                                  args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7),
+                                                  reward_shift=shift)
     relabelled = relabel(ds, rm, rm_state)
     corr = float(np.corrcoef(relabelled.rewards, ds.rewards)[0, 1])
     rel_path = os.path.join(log_dir, "relabelled.h5")
@@ -168,7 +183,7 @@ def main(argv=None) -> dict:
     learned = cql_cmd.main(["--dataset-path", rel_path, "--log-dir", os.path.join(log_dir, "learned-reward")] + common)
     if args.standardise_true_reward:
         std_path = os.path.join(log_dir, "true-standardised.h5")
-        datasets.save(std_path, standardise_rewards(ds))
+        datasets.save(std_path, standardise_rewards(ds, shift))
         true_source = ["--dataset-path", std_path]
     else:
         true_source = ["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path else [])
@@ -177,7 +192,7 @@ def main(argv=None) -> dict:
                        s["final"].get("normalized_score_std", float("nan")))
     summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": int(prefs.label.shape[0]),
                "teacher": args.teacher if not args.preferences else "file", "reward_model": rm_metrics,
-               "reward_correlation": corr,
+               "reward_correlation": corr, "reward_shift": shift,
                "true_reward_baseline": "standardised" if args.standardise_true_reward else "raw",
                "score_learned_reward": score(learned), "score_true_reward": score(true),
                "device": jax.devices()[0].device_kind}

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import envs
+from envs import teachers as teachers_lib
 from envs.collection import collect_dataset, uniform_policy
 from experiments import offline_preferences as op
 from rl_core import datasets, preference_data
@@ -42,6 +43,7 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     assert summary["pairs"] == 200  # the oracle answers every query
     assert np.isfinite(summary["score_learned_reward"][0]) and np.isfinite(summary["score_true_reward"][0])
     assert summary["reward_correlation"] > 0.3  # a reward model from 200 oracle pairs tracks the true reward
+    assert summary["reward_shift"] == 0.0  # point_mass does not end on failure: no shift by default
     prefs, meta = preference_data.load(os.path.join(log, "preferences.h5"))
     assert meta["teacher"] == "oracle" and prefs.a.obs.shape[1] == 4
     relabelled = datasets.load(os.path.join(log, "relabelled.h5"))
@@ -60,3 +62,22 @@ def test_standardised_true_reward_has_the_learned_reward_scale_and_keeps_the_res
     assert "standardised" in out.metadata["rewards"]
     with pytest.raises(ValueError, match="standardise-true-reward"):
         op.standardise_rewards(dataclasses.replace(ds, rewards=np.ones_like(ds.rewards)))
+
+
+def test_reward_shift_adds_a_constant_to_both_standardised_rewards(dataset):
+    _, ds = dataset
+    np.testing.assert_allclose(op.standardise_rewards(ds, 1.5).rewards, op.standardise_rewards(ds).rewards + 1.5,
+                               atol=1e-5)
+    prefs = op.synthesise_preferences(ds, 64, 4, teachers_lib.make_teacher("oracle"), jax.random.PRNGKey(1))
+    rm, state, _ = op.train_reward_model(prefs, ds.observations.shape[1], ds.actions.shape[1], 20, 16,
+                                         jax.random.PRNGKey(2), hidden=(8,), reward_shift=1.0)
+    shifted = op.relabel(ds, rm, state).rewards
+    plain = op.relabel(ds, rm, state.replace(hparams=state.hparams.replace(reward_shift=0.0))).rewards
+    np.testing.assert_allclose(shifted, plain + 1.0, atol=1e-5)
+    assert abs(float(plain.mean())) < 0.1  # fitted on the dataset itself: mean about 0 before the shift
+
+
+def test_offline_preferences_rejects_a_non_finite_shift(dataset):
+    path, _ = dataset
+    with pytest.raises(ValueError, match="--reward-shift"):
+        op.main(["--env", "point_mass", "--dataset-path", path, "--reward-shift", "nan", "--no-progress"])
