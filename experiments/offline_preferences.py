@@ -38,6 +38,7 @@ import envs
 from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
+from experiments import preferences as preferences_cmd
 from rl_core import datasets, preference_data
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
@@ -99,7 +100,8 @@ def relabel(ds: datasets.OfflineDataset, rm, state, chunk: int = 65536) -> datas
     r_fn = jax.jit(lambda o, a, no: rm.reward(state, o, a, no))
     rewards = np.concatenate([np.asarray(r_fn(obs[i:i + chunk], act[i:i + chunk], nobs[i:i + chunk]))
                               for i in range(0, ds.size, chunk)]).astype(np.float32)
-    meta = {**ds.metadata, "rewards": "learned from preferences (experiments.offline_preferences)"}
+    meta = {**ds.metadata, "rewards": "learned from preferences (experiments.offline_preferences), standardised, "
+                                      f"+ {float(state.hparams.reward_shift):g} per step"}
     return dataclasses.replace(ds, rewards=rewards, metadata=meta)
 
 
@@ -144,7 +146,7 @@ def main(argv=None) -> dict:
                         "end only on failure (envs.registry.ENDS_ON_FAILURE), 0 elsewhere")
     args, extra = p.parse_known_args(argv)
     shift = (args.reward_shift if args.reward_shift is not None
-             else 1.0 if envs.registry.ends_on_failure(args.env) else 0.0)
+             else preferences_cmd.default_reward_shift(args.env))
     if not np.isfinite(shift):
         raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")

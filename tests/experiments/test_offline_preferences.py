@@ -75,6 +75,7 @@ def test_reward_shift_adds_a_constant_to_both_standardised_rewards(dataset):
     plain = op.relabel(ds, rm, state.replace(hparams=state.hparams.replace(reward_shift=0.0))).rewards
     np.testing.assert_allclose(shifted, plain + 1.0, atol=1e-5)
     assert abs(float(plain.mean())) < 0.1  # fitted on the dataset itself: mean about 0 before the shift
+    assert "+ 1 per step" in op.relabel(ds, rm, state).metadata["rewards"]
 
 
 def test_offline_preferences_rejects_a_non_finite_shift(dataset):
