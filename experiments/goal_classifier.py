@@ -55,6 +55,7 @@ class GoalConfig(NamedTuple):
     classifier_steps: int = 10
     pretrain_steps: int = 200
     balanced: bool = True
+    classifier_reward: str = "log_d"  # SAC's reward: "log_d", log D(s) (VICE), or "logit" (AIRL's log D - log(1-D))
     query_every: int = 50
     queries_per_round: int = 4
     query_budget: int = 100
@@ -88,7 +89,8 @@ def make_goal_rl(config: GoalConfig):
     obs_dim = env.spec.observation_size
     sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
-                                                batch_size=config.classifier_batch_size, balanced=config.balanced))
+                                                batch_size=config.classifier_batch_size, balanced=config.balanced,
+                                                reward=config.classifier_reward))
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
 
@@ -221,6 +223,8 @@ def main(argv=None) -> dict:
     p.add_argument("--num-envs", type=int, default=16)
     p.add_argument("--no-balance", action="store_true")
     p.add_argument("--no-regularisation", action="store_true")
+    p.add_argument("--classifier-reward", default="log_d", choices=("log_d", "logit"),
+                   help="SAC's reward: log D(s), VICE's choice and always <= 0, or the logit log D - log(1 - D)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
     p.add_argument("--classifier-every", type=int, default=10)
@@ -237,7 +241,7 @@ def main(argv=None) -> dict:
         p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
-                        balanced=not args.no_balance, hidden_sizes=tuple(args.hidden),
+                        balanced=not args.no_balance, classifier_reward=args.classifier_reward, hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                         classifier_steps=args.classifier_steps, episode_length=args.episode_length)

@@ -8,7 +8,9 @@ Runs, on one task and with the same environment-step budget, seeds vmapped in on
 3. adversarial: policy states join the negatives, retrained every K iterations;
 4. adversarial without 50/50 balancing;
 5. adversarial without regularisation (no weight decay, mixup, label smoothing, gradient penalty);
-6. adversarial + active queries (VICE-RAQ).
+6. adversarial + active queries (VICE-RAQ);
+and, on request, `adversarial-logit`: the adversarial classifier with the logit as SAC's reward
+instead of log D (not run by default).
 Writes <out>/<task>-results.json (per-chunk mean and std over seeds of the true success rate and
 the classifier reward, plus wall-clock), a PNG plot of both curves, and a markdown table, and
 checks the issue's targets: adversarial >= 80% of the oracle's final success rate, and the naive
@@ -28,7 +30,7 @@ Two success measures, both from the task's true predicate (which the learner nev
 variant once per setting, every (setting, seed) pair vmapped in one program, and names the rows
 `variant[NAME=V]`. One value overrides the default for every variant. The oracle, which never uses
 its classifier, runs once. The targets are checked on the plain `adversarial` row only; swept
-adversarial rows get an informational ratio to the oracle.
+adversarial rows (and adversarial-logit) get an informational ratio to the oracle.
 """
 from __future__ import annotations
 
@@ -53,6 +55,7 @@ VARIANTS = {
     "no-balance": dict(mode="adversarial", balanced=False),
     "no-regularisation": dict(mode="adversarial", regularise=False),
     "raq": dict(mode="raq"),
+    "adversarial-logit": dict(mode="adversarial", classifier_reward="logit"),  # not among the issue's six
 }
 NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
 
@@ -179,7 +182,7 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         for name, row in rows.items():
             k = success_key(rows["oracle"], row)
             o = final(rows["oracle"], k, chunks)[0]
-            if name.startswith("adversarial[") and o > 0:
+            if (name.startswith("adversarial[") or name.startswith("adversarial-logit")) and o > 0:
                 a = final(row, k, chunks)[0]
                 lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]")
     return lines
@@ -233,7 +236,8 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="point_mass")
     p.add_argument("--backend", default="mjx")
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=[v for v in VARIANTS if v != "adversarial-logit"],
+                   choices=list(VARIANTS))
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--steps", type=int, default=32_000, help="environment steps per seed")
     p.add_argument("--num-envs", type=int, default=16)

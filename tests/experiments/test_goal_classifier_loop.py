@@ -44,3 +44,16 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(TINY._replace(num_success_examples=0))
     with pytest.raises(ValueError, match="unknown goal task"):
         make_goal_rl(TINY._replace(task="maze"))
+
+
+def test_the_logit_reward_option_reaches_the_loop():
+    # random actions throughout (warmup), so both runs see the same states and train the same
+    # classifier; only the reward differs: logit z against log sigmoid(z) = z - log(1 + e^z) < z
+    config = TINY._replace(mode="adversarial", warmup_steps=100)
+    log_d = _run(config, iterations=40).history
+    logit = _run(config._replace(classifier_reward="logit"), iterations=40).history
+    for a, b in zip(log_d, logit):
+        assert a["policy_state_accuracy"] == pytest.approx(b["policy_state_accuracy"])
+        assert a["classifier_reward"] < 0 and b["classifier_reward"] > a["classifier_reward"]
+    with pytest.raises(ValueError, match="reward"):
+        make_goal_rl(TINY._replace(classifier_reward="prob"))
