@@ -78,6 +78,7 @@ class CQLConfig(NamedTuple):
     autotune_alpha: bool = True
     critic_dtype: str | None = None  # "bfloat16" runs the critics' matmuls in bf16 (speed; measure learning)
     fused_update: bool = True  # one backward pass for critic, actor and temperature (see the module doc)
+    flat_optimizer: bool = False  # sac.SACConfig.flat_optimizer: Adam over one vector per parameter tree
 
 
 @struct.dataclass
@@ -99,7 +100,7 @@ def _sac_config(config: CQLConfig) -> sac.SACConfig:
     return sac.SACConfig(hidden_sizes=tuple(config.hidden_sizes), num_critics=config.num_critics,
                          layer_norm=config.layer_norm, orthogonal=config.orthogonal,
                          backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha,
-                         critic_dtype=config.critic_dtype)
+                         critic_dtype=config.critic_dtype, flat_optimizer=config.flat_optimizer)
 
 
 def _sample_n(key, mean, log_std, n, spec):

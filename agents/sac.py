@@ -48,6 +48,9 @@ class SACConfig(NamedTuple):
     backup_entropy: bool = True  # subtract α log π(a'|s') in the backup
     autotune_alpha: bool = True
     critic_dtype: str | None = None  # e.g. "bfloat16": critic matmuls in bf16, parameters and losses in f32
+    # Adam on one concatenated vector per parameter tree (optax.flatten): the same arithmetic in a
+    # few large kernels instead of one small one per leaf. A speed option for the GPU (cql_speed).
+    flat_optimizer: bool = False
 
 
 @struct.dataclass
@@ -76,7 +79,7 @@ def make_networks(config: SACConfig, action_size: int) -> Networks:
         actor=TanhGaussianPolicy(tuple(config.hidden_sizes), action_size, config.layer_norm, config.orthogonal),
         critic=CriticEnsemble(tuple(config.hidden_sizes), config.num_critics, config.layer_norm, config.orthogonal,
                               dtype=jnp.dtype(config.critic_dtype) if config.critic_dtype else None),
-        tx=optim.adam())
+        tx=optax.flatten(optim.adam()) if config.flat_optimizer else optim.adam())
 
 
 def init_state(nets: Networks, key: jax.Array, spec: EnvSpec, hparams: SACHparams) -> SACState:

@@ -9,7 +9,10 @@ networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset residen
 - "host loop": a per-update `jax.jit(update)` call with batches sampled by NumPy on the host and
   copied in, which is how most JAX CQL code runs.
 - `--variant fused` is the default agent (one backward pass per update, one packed gather per
-  batch); `sequential` is the older order (actor after the critic step, a gather per field).
+  batch); `sequential` is the older order (actor after the critic step, a gather per field);
+  `fused-flat` is `fused` with Adam over one concatenated vector per parameter tree
+  (`CQLConfig.flat_optimizer`, optax.flatten), which trades the per-leaf optimiser kernels for a
+  concatenation and a split.
 - `--profile DIR` traces one more call of each loop and prints kernels per update, kernel time and
   how busy the GPU was (`experiments/bench/gpu_profile.py`).
 - `--barrier DIR --barrier-count K` lets K processes (e.g. one per precision or per `XLA_FLAGS`)
@@ -79,7 +82,8 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
 
 def _agent(precision: str, variant: str):
     critic_dtype = "bfloat16" if precision == "bf16-critic" else None
-    return make_cql(CQLConfig(critic_dtype=critic_dtype, fused_update=variant == "fused"))
+    return make_cql(CQLConfig(critic_dtype=critic_dtype, fused_update=variant.startswith("fused"),
+                              flat_optimizer=variant == "fused-flat"))
 
 
 def update_flops(precision: str, variant: str, batch: int, data: Transition) -> float:
@@ -120,11 +124,11 @@ def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates:
                  sample_packed):
     """AOT-compile `updates` scanned updates for `seeds` vmapped seeds; returns (compiled, carry, compile_s).
 
-    "fused" samples its batches with one packed gather; "sequential" with one gather per field, as
+    "fused" (and "fused-flat") samples its batches with one packed gather; "sequential" with one gather per field, as
     the implementation measured on 2026-12-12/13 did."""
     spec = EnvSpec("synthetic", OBS, ACT)
     agent = _agent(precision, variant)
-    sample = sample_packed if variant == "fused" else (lambda k, b: sample_from_arrays(data, k, b))
+    sample = sample_packed if variant.startswith("fused") else (lambda k, b: sample_from_arrays(data, k, b))
 
     def run(carry):
         def body(c, _):
@@ -172,9 +176,10 @@ def main(argv=None):
     p.add_argument("--precision", nargs="+", default=["default", "bf16-critic"],
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
                         "bf16-critic: default precision with the critics computed in bfloat16")
-    p.add_argument("--variant", nargs="+", default=["fused", "sequential"], choices=["fused", "sequential"],
+    p.add_argument("--variant", nargs="+", default=["fused", "sequential"], choices=["fused", "sequential", "fused-flat"],
                    help="fused: one backward pass per update and one packed batch gather (the default agent); "
-                        "sequential: actor after the critic step and a gather per field")
+                        "sequential: actor after the critic step and a gather per field; fused-flat: fused with "
+                        "Adam over one vector per parameter tree")
     p.add_argument("--unroll", type=int, nargs="+", default=[1],
                    help="lax.scan unroll factor(s) of the compiled loop (fewer loop iterations per update on the GPU)")
     p.add_argument("--host-loop", action=argparse.BooleanOptionalAction, default=True,

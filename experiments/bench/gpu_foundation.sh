@@ -40,7 +40,7 @@ case $part in
     L=${CQL_LIMIT:-540}
     for prec in default bf16-critic; do
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
-        --variant fused sequential --profile /tmp/cql_prof_$prec --out "$OUT/cql_speed_$prec.json" \
+        --variant fused fused-flat --profile /tmp/cql_prof_$prec --out "$OUT/cql_speed_$prec.json" \
         > "$OUT/cql_$prec.raw.log" 2>&1 &
     done
     wait

@@ -138,3 +138,26 @@ def test_fused_update_differs_from_sequential_only_in_which_critic_the_actor_see
     losses = [float(jax.jit(make_cql(SMALL._replace(fused_update=f)).update)(init, batch)[1]["actor_loss"])
               for f in (True, False)]
     assert abs(losses[0] - losses[1]) > 1e-4, losses
+
+
+def test_flat_optimizer_takes_the_same_steps_and_vmaps():
+    # Adam is elementwise, so one concatenated vector per tree must give the per-leaf result
+    batch = _batch(jax.random.PRNGKey(7))
+    states = []
+    for flat in (False, True):
+        agent = make_cql(SMALL._replace(flat_optimizer=flat, lagrange=True))
+        state = agent.init(jax.random.PRNGKey(0), SPEC)
+        for _ in range(3):
+            state, _ = jax.jit(agent.update)(state, batch)
+        states.append(state)
+    for a, b in zip(jax.tree.leaves((states[0].actor_params, states[0].critic_params, states[0].log_alpha_prime)),
+                    jax.tree.leaves((states[1].actor_params, states[1].critic_params, states[1].log_alpha_prime))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    agent = make_cql(SMALL._replace(flat_optimizer=True))
+    hp, keys, _ = sweep.batch(CQLHparams(), sweep.grid(critic_lr=[1e-4, 1e-3]), seeds=1)
+
+    def train(key, h):
+        s = agent.init(key, SPEC, h)
+        return agent.update(s, batch)
+
+    assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-5)
