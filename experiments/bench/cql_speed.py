@@ -185,6 +185,10 @@ def main(argv=None):
     p.add_argument("--host-loop", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the host-loop baseline for each precision and variant")
     p.add_argument("--profile", default=None, help="directory: trace one more call of each loop and print its kernels")
+    p.add_argument("--prng", default="threefry2x32", choices=["threefry2x32", "rbg", "unsafe_rbg"],
+                   help="jax's default PRNG implementation for the whole run (jax_default_prng_impl): the update "
+                        "draws 3N+1 action samples per state, and rbg/unsafe_rbg generate them with XLA's "
+                        "RngBitGenerator instead of threefry arithmetic")
     p.add_argument("--label", default="", help="free text stored with every row (e.g. which XLA_FLAGS were set)")
     p.add_argument("--barrier", default=None, help="directory shared by processes that compile side by side")
     p.add_argument("--barrier-count", type=int, default=1, help="processes to wait for before timing")
@@ -195,11 +199,12 @@ def main(argv=None):
     from experiments.bench.gpu_profile import print_summary
     from rl_core.buffer import make_packed_sampler
 
+    jax.config.update("jax_default_prng_impl", args.prng)
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     data = synthetic_dataset(args.dataset_size, jax.random.PRNGKey(0))
     sample_packed = make_packed_sampler(data)
     rows: list[dict] = []
-    extra = {"label": args.label, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    extra = {"label": args.label, "xla_flags": os.environ.get("XLA_FLAGS", ""), "prng": args.prng}
     programs = []
     for prec in args.precision:
         for variant in args.variant:

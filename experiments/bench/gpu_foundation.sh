@@ -33,15 +33,17 @@ case $part in
     timeout 150 python -m experiments.bench.goal_speed --task reacher --num-envs 1024 4096 \
       --out "$OUT/goal_speed.json" 2>&1 | filter | tee "$OUT/goal_speed.log" ;;
   cql)
-    # one process per precision, compiling side by side, timing one at a time. (A third process with
-    # the whole while loop in CUDA graphs was tried on 2026-12-14 and gained nothing: NOTES.md.)
+    # one process per setting, compiling side by side, timing one at a time. (A process with the
+    # whole while loop in CUDA graphs was tried on 2026-12-14 and gained nothing: NOTES.md.) The
+    # third process is the fastest precision with jax's RngBitGenerator PRNG instead of threefry.
     rm -rf /tmp/cql_barrier
-    common="--updates 1000 --seeds 1 8 32 --unroll 1 4 --barrier /tmp/cql_barrier --barrier-count 2 --barrier-timeout 240"
+    common="--updates 1000 --seeds 1 32 --unroll 1 4 --barrier /tmp/cql_barrier --barrier-count 3 --barrier-timeout 240"
     L=${CQL_LIMIT:-540}
-    for prec in default bf16-critic; do
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
-        --variant fused fused-flat --profile /tmp/cql_prof_$prec --out "$OUT/cql_speed_$prec.json" \
-        > "$OUT/cql_$prec.raw.log" 2>&1 &
+    for setting in default:threefry2x32 bf16-critic:threefry2x32 bf16-critic:unsafe_rbg; do
+      IFS=: read -r prec prng <<< "$setting"
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
+        --prng $prng --label prng=$prng --variant fused fused-flat --profile /tmp/cql_prof_${prec}_$prng \
+        --out "$OUT/cql_speed_${prec}_$prng.json" > "$OUT/cql_${prec}_$prng.raw.log" 2>&1 &
     done
     wait
     for f in "$OUT"/cql_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
