@@ -241,7 +241,8 @@ def main(argv=None) -> dict:
         p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
-                        balanced=not args.no_balance, classifier_reward=args.classifier_reward, hidden_sizes=tuple(args.hidden),
+                        balanced=not args.no_balance, classifier_reward=args.classifier_reward,
+                        hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                         classifier_steps=args.classifier_steps, episode_length=args.episode_length)

@@ -124,8 +124,8 @@ def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates:
                  sample_packed):
     """AOT-compile `updates` scanned updates for `seeds` vmapped seeds; returns (compiled, carry, compile_s).
 
-    "fused" (and "fused-flat") samples its batches with one packed gather; "sequential" with one gather per field, as
-    the implementation measured on 2026-12-12/13 did."""
+    "fused" (and "fused-flat") samples its batches with one packed gather; "sequential" with one
+    gather per field, as the implementation measured on 2026-12-12/13 did."""
     spec = EnvSpec("synthetic", OBS, ACT)
     agent = _agent(precision, variant)
     sample = sample_packed if variant.startswith("fused") else (lambda k, b: sample_from_arrays(data, k, b))
@@ -176,7 +176,8 @@ def main(argv=None):
     p.add_argument("--precision", nargs="+", default=["default", "bf16-critic"],
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
                         "bf16-critic: default precision with the critics computed in bfloat16")
-    p.add_argument("--variant", nargs="+", default=["fused", "sequential"], choices=["fused", "sequential", "fused-flat"],
+    p.add_argument("--variant", nargs="+", default=["fused", "sequential"],
+                   choices=["fused", "sequential", "fused-flat"],
                    help="fused: one backward pass per update and one packed batch gather (the default agent); "
                         "sequential: actor after the critic step and a gather per field; fused-flat: fused with "
                         "Adam over one vector per parameter tree")
