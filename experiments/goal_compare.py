@@ -80,7 +80,8 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(),
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
-            "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial}
+            "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
+            "classifier_reward": config.classifier_reward}
 
 
 def row_name(name: str, setting: dict) -> str:
@@ -208,7 +209,7 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     if not any(EVAL in r["curves"] for r in rows.values()):
         axes[1].text(0.5, 0.5, "no deterministic evaluation in these rows\n(run with --eval-envs 0, or older files)",
                      ha="center", va="center", transform=axes[1].transAxes)
-    axes[2].set_title(f"{task}: mean classifier reward on policy states")
+    axes[2].set_title(f"{task}: mean classifier reward on policy states (log D, or the logit where named)")
     for ax in axes:
         ax.set_xlabel("environment steps per seed")
     axes[0].legend()
@@ -224,8 +225,9 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
                    for k in (EVAL, "eval/final_success"))
         label = f"{name} (partial: killed before the end)" if r.get("partial") else name
-        lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f} | {acc[0]:.2f} | "
-                     f"{r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
+        unit = " (logit)" if r.get("classifier_reward") == "logit" else ""  # not comparable with log D rows
+        lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f}{unit} | "
+                     f"{acc[0]:.2f} | {r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
     write_text(os.path.join(out, f"{task}-goal-compare.md"), md + "\n")

@@ -97,3 +97,11 @@ def test_sweep_specs_are_checked():
                      ("grad_penalty=a", "must be numbers")):
         with pytest.raises(ValueError, match=msg):
             gc.parse_sweep([bad])
+
+
+def test_report_names_the_logit_rows_and_rates_them_against_the_oracle(tmp_path):
+    rows = {"oracle": _row([0.2, 0.5], [0, 0]), "adversarial": _row([0.1, 0.3], [-1.0, -2.0]),
+            "adversarial-logit": {**_row([0.1, 0.4], [1.5, 2.5]), "classifier_reward": "logit"}}
+    md = gc.write_report(rows, str(tmp_path), "point_mass", 1)
+    assert "| adversarial-logit |" in md and "2.50 ± 0.00 (logit)" in md and "-2.00 ± 0.00 |" in md
+    assert "SWEEP adversarial-logit: success 0.400 = 0.80 x oracle [true_success_rate]" in md
