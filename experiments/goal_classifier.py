@@ -55,6 +55,9 @@ class GoalConfig(NamedTuple):
     classifier_steps: int = 10
     pretrain_steps: int = 200
     balanced: bool = True
+    # negatives for the classifier: 0 draws from every visited state in the buffer (VICE's replay);
+    # W > 0 from the last W vector steps only (W * num_envs states), the current policy's states
+    negative_window: int = 0
     classifier_reward: str = "log_d"  # SAC's reward: "log_d", log D(s) (VICE), or "logit" (AIRL's log D - log(1-D))
     query_every: int = 50
     queries_per_round: int = 4
@@ -83,6 +86,8 @@ def make_goal_rl(config: GoalConfig):
     for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "buffer_rows"):
         if getattr(config, f) <= 0:
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
+    if config.negative_window < 0:
+        raise ValueError(f"negative_window must be 0 (every visited state) or positive, got {config.negative_window}")
     task = make_goal_task(config.task, backend=config.backend)
     env = envs.make(task.env_name, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length,
                     autoreset=config.autoreset)
@@ -126,7 +131,11 @@ def make_goal_rl(config: GoalConfig):
         if config.mode in ("adversarial", "raq"):
             def train_clf(state):
                 def one(s, k):
-                    negatives = buffer.sample(buf, k, config.classifier_batch_size).next_obs  # visited policy states
+                    if config.negative_window:  # the last negative_window vector steps only
+                        negatives = buffer.sample_recent(buf, k, config.classifier_batch_size,
+                                                         config.negative_window).next_obs
+                    else:  # every visited policy state
+                        negatives = buffer.sample(buf, k, config.classifier_batch_size).next_obs
                     s, m = clf.update(s, positives, negatives, num_pos, None)
                     return s, m
                 s, m = jax.lax.scan(one, state, jax.random.split(k_clf, config.classifier_steps))
@@ -225,6 +234,8 @@ def main(argv=None) -> dict:
     p.add_argument("--no-regularisation", action="store_true")
     p.add_argument("--classifier-reward", default="log_d", choices=("log_d", "logit"),
                    help="SAC's reward: log D(s), VICE's choice and always <= 0, or the logit log D - log(1 - D)")
+    p.add_argument("--negative-window", type=int, default=0,
+                   help="classifier negatives from the last W vector steps only (0: every visited state)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
     p.add_argument("--classifier-every", type=int, default=10)
@@ -242,6 +253,7 @@ def main(argv=None) -> dict:
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
+                        negative_window=args.negative_window,
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,

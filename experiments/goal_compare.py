@@ -55,8 +55,9 @@ VARIANTS = {
     "no-balance": dict(mode="adversarial", balanced=False),
     "no-regularisation": dict(mode="adversarial", regularise=False),
     "raq": dict(mode="raq"),
-    "adversarial-logit": dict(mode="adversarial", classifier_reward="logit"),  # not among the six
+    "adversarial-logit": dict(mode="adversarial", classifier_reward="logit"),
 }
+DEFAULT_VARIANTS = ("oracle", "naive", "adversarial", "no-balance", "no-regularisation", "raq")  # the six
 NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
 
 
@@ -81,7 +82,7 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
-            "classifier_reward": config.classifier_reward}
+            "classifier_reward": config.classifier_reward, "negative_window": config.negative_window}
 
 
 def row_name(name: str, setting: dict) -> str:
@@ -238,7 +239,7 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="point_mass")
     p.add_argument("--backend", default="mjx")
-    p.add_argument("--variants", nargs="+", default=[v for v in VARIANTS if v != "adversarial-logit"],
+    p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS),
                    choices=list(VARIANTS))
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--steps", type=int, default=32_000, help="environment steps per seed")
@@ -247,6 +248,8 @@ def main(argv=None) -> dict:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--classifier-every", type=int, default=10)
     p.add_argument("--classifier-steps", type=int, default=10)
+    p.add_argument("--negative-window", type=int, default=0,
+                   help="classifier negatives from the last W vector steps only (0: every visited state)")
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
@@ -282,7 +285,7 @@ def main(argv=None) -> dict:
     base = GoalConfig(task=args.task, backend=args.backend, num_envs=args.num_envs, hidden_sizes=tuple(args.hidden),
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
-                      classifier_steps=args.classifier_steps)
+                      classifier_steps=args.classifier_steps, negative_window=args.negative_window)
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

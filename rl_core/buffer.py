@@ -51,6 +51,7 @@ class TrajectoryBuffer(NamedTuple):
     sample_episode_segments: Callable[..., Segments]
     can_sample: Callable[[BufferState, int], jax.Array]
     size: Callable[[BufferState], jax.Array]
+    sample_recent: Callable[[BufferState, jax.Array, int, int], Any]
 
 
 def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
@@ -85,6 +86,18 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
         flat = jax.random.randint(key, (batch_size,), 0, jnp.maximum(size(state), 1))
         rows, envs = flat // num_envs, flat % num_envs
         return jax.tree.map(lambda x: x[rows, envs], state.data)
+
+    def sample_recent(state: BufferState, key: jax.Array, batch_size: int, rows: int) -> Any:
+        """Uniform sample with replacement over the items of the last `rows` rows written (all envs);
+        over every filled item while fewer rows are filled."""
+        if rows <= 0:
+            raise ValueError(f"rows must be positive, got {rows}")
+        k_row, k_env = jax.random.split(key)
+        window = jnp.maximum(jnp.minimum(rows, state.rows_filled), 1)
+        back = jax.random.randint(k_row, (batch_size,), 0, window)  # 0 = the newest row
+        r = (state.insert_row - 1 - back) % capacity
+        e = jax.random.randint(k_env, (batch_size,), 0, num_envs)
+        return jax.tree.map(lambda x: x[r, e], state.data)
 
     def sample_segments(state: BufferState, key: jax.Array, batch_size: int, length: int) -> Segments:
         """Sample `batch_size` windows of `length` consecutive steps of one environment each.
@@ -129,7 +142,8 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
         return jax.tree.map(lambda x: x[idx], cand)
 
     return TrajectoryBuffer(init=init, add=add, sample=sample, sample_segments=sample_segments,
-                            sample_episode_segments=sample_episode_segments, can_sample=can_sample, size=size)
+                            sample_episode_segments=sample_episode_segments, can_sample=can_sample, size=size,
+                            sample_recent=sample_recent)
 
 
 def sample_from_arrays(data: Any, key: jax.Array, batch_size: int) -> Any:

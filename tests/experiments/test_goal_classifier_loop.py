@@ -44,6 +44,8 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(TINY._replace(num_success_examples=0))
     with pytest.raises(ValueError, match="unknown goal task"):
         make_goal_rl(TINY._replace(task="maze"))
+    with pytest.raises(ValueError, match="negative_window"):
+        make_goal_rl(TINY._replace(negative_window=-1))
 
 
 def test_the_logit_reward_option_reaches_the_loop():
@@ -57,3 +59,13 @@ def test_the_logit_reward_option_reaches_the_loop():
         assert a["classifier_reward"] < 0 and b["classifier_reward"] > a["classifier_reward"]
     with pytest.raises(ValueError, match="reward"):
         make_goal_rl(TINY._replace(classifier_reward="prob"))
+
+
+def test_a_negative_window_reaches_the_loop():
+    # same seed and states until the classifier's first round; negatives from the last 2 vector
+    # steps train a different classifier than negatives from the whole buffer
+    config = TINY._replace(mode="adversarial", warmup_steps=100)
+    full = _run(config, iterations=20)
+    recent = _run(config._replace(negative_window=2), iterations=20)
+    assert recent.trace_count == 1 and recent.history[-1]["positive_fraction"] == pytest.approx(0.5)
+    assert recent.history[-1]["classifier_reward"] != pytest.approx(full.history[-1]["classifier_reward"])

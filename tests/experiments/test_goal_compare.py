@@ -105,3 +105,8 @@ def test_report_names_the_logit_rows_and_rates_them_against_the_oracle(tmp_path)
     md = gc.write_report(rows, str(tmp_path), "point_mass", 1)
     assert "| adversarial-logit |" in md and "2.50 ± 0.00 (logit)" in md and "-2.00 ± 0.00 |" in md
     assert "SWEEP adversarial-logit: success 0.400 = 0.80 x oracle [true_success_rate]" in md
+
+
+def test_default_variants_are_the_issues_six_and_extra_variants_run_on_request():
+    assert gc.DEFAULT_VARIANTS == ("oracle", "naive", "adversarial", "no-balance", "no-regularisation", "raq")
+    assert set(gc.DEFAULT_VARIANTS) < set(gc.VARIANTS) and "adversarial-logit" not in gc.DEFAULT_VARIANTS

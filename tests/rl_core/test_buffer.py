@@ -40,6 +40,23 @@ def test_sample_draws_only_filled_items():
     assert bool(buf.can_sample(state, 6)) and not bool(buf.can_sample(state, 7))
 
 
+def test_sample_recent_draws_only_the_newest_rows_across_the_ring_wrap():
+    buf = make_trajectory_buffer(capacity=5, num_envs=2)
+    state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, 2)))
+    recent = jax.jit(lambda s, k, rows: buf.sample_recent(s, k, 600, rows), static_argnums=2)
+    state = buf.add(buf.add(state, _tr(1, 2)), _tr(2, 2))
+    # fewer rows filled than the window: every filled item, from both envs
+    batch = recent(state, jax.random.PRNGKey(0), 4)
+    assert set(np.asarray(batch.obs[:, 0]).tolist()) == {1.0, 2.0}
+    assert set(np.asarray(batch.obs[:, 1]).tolist()) == {0.0, 1.0}
+    for t in range(3, 8):  # steps 6 and 7 overwrite rows 0 and 1: the newest rows straddle the wrap
+        state = buf.add(state, _tr(t, 2))
+    batch = recent(state, jax.random.PRNGKey(1), 3)
+    assert set(np.asarray(batch.obs[:, 0]).tolist()) == {5.0, 6.0, 7.0}
+    with pytest.raises(ValueError, match="rows must be positive"):
+        buf.sample_recent(state, jax.random.PRNGKey(0), 4, 0)
+
+
 def test_segments_are_contiguous_single_env_and_masked_after_done():
     buf = make_trajectory_buffer(capacity=8, num_envs=2)
     state = buf.init(jax.tree.map(lambda x: x[0], _tr(0, 2)))
