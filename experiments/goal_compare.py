@@ -82,7 +82,9 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
-            "classifier_reward": config.classifier_reward, "negative_window": config.negative_window}
+            "classifier_reward": config.classifier_reward, "negative_window": config.negative_window,
+            "classifier_every": config.classifier_every, "classifier_steps": config.classifier_steps,
+            "updates_per_step": config.updates_per_step}
 
 
 def row_name(name: str, setting: dict) -> str:

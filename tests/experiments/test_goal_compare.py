@@ -47,6 +47,8 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     row, other = rows.values()
     assert row["traces"] == 1 and len(row["env_steps"]) == 2 and not row["partial"]
     assert row["runs_in_program"] == 4  # 2 settings x 2 seeds, vmapped together
+    # the loop settings that are not classifier hyperparameters are recorded with the row
+    assert (row["classifier_every"], row["classifier_steps"], row["negative_window"]) == (3, 2, 0)
     assert row["classifier_hparams"]["grad_penalty"] == 0.0 and other["classifier_hparams"]["grad_penalty"] == 1e3
     assert row["classifier_hparams"]["mixup_alpha"] == other["classifier_hparams"]["mixup_alpha"] > 0  # defaults
     # both settings use the same seeds, so differing curves mean the setting reached its runs
