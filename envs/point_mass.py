@@ -5,6 +5,13 @@ It uses no Brax env class and is the template for adding your own task: write th
 `reset`/`step` functions over `mjx.Data`. The mass slides in a 0.6 m square towards a goal drawn
 uniformly at reset. Observation (8): position (2), velocity (2), goal (2), goal - position (2).
 Reward: -|goal - position| - 0.01 |a|^2. Episodes never terminate; the time limit truncates them.
+
+`point_mass_jax_fns` is the same task in closed form (`envs.make("point_mass", backend="jax")`):
+MuJoCo's Euler step of this model, with its implicit joint damping, written out in jax.numpy. Away
+from the walls it gives MJX's trajectory to float precision (tests/envs check this); at a wall it
+stops the mass dead where MuJoCo's joint limit is a soft constraint that lets it sink in slightly and
+push back. It compiles in a fraction of MJX's time, which is what CPU tests and quick
+experiments need; results that are reported should come from the MJX model.
 """
 from __future__ import annotations
 
@@ -40,6 +47,11 @@ POINT_MASS_XML = """
 
 GOAL_RANGE = 0.25
 FRAME_SKIP = 2
+# the MJCF's physics, for the closed-form version
+TIMESTEP = 0.02
+MASS = 0.3
+DAMPING = 1.0
+WALL = 0.3
 
 
 @struct.dataclass
@@ -48,8 +60,8 @@ class PointMassState:
     goal: jax.Array  # [2]
 
 
-def observation(data: mjx.Data, goal: jax.Array) -> jax.Array:
-    """[pos(2), vel(2), goal(2), goal - pos(2)]."""
+def observation(data, goal: jax.Array) -> jax.Array:
+    """[pos(2), vel(2), goal(2), goal - pos(2)] of an `mjx.Data` or a `PointMassJaxState`."""
     pos, vel = data.qpos[:2], data.qvel[:2]
     return jnp.concatenate([pos, vel, goal, goal - pos])
 
@@ -73,6 +85,46 @@ def point_mass_fns() -> EnvFns:
         obs = observation(data, state.goal)
         reward = -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
         return state.replace(data=data), obs, reward, jnp.zeros((), bool)
+
+    spec = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
+    return EnvFns(reset=reset, step=step, spec=spec)
+
+
+@struct.dataclass
+class PointMassJaxState:
+    qpos: jax.Array  # [2]
+    qvel: jax.Array  # [2]
+    goal: jax.Array  # [2]
+
+
+def point_mass_jax_fns() -> EnvFns:
+    """The point-mass task in closed form: no MuJoCo model, the same observation, reward and spec.
+
+    One physics step is MuJoCo's semi-implicit Euler with implicit damping:
+    `v' = v + h (u - D v) / (m + h D)`, `x' = x + h v'`. A wall clips x' to ±0.3 and zeroes the
+    velocity into it (a hard stop; see the module docstring for how that differs from MJX).
+    """
+    def reset(key):
+        k_pos, k_goal = jax.random.split(key)
+        qpos = jax.random.uniform(k_pos, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        state = PointMassJaxState(qpos, jnp.zeros(2), goal)
+        return state, observation(state, goal)
+
+    def physics(_, qv):
+        q, v, u = qv
+        v = v + TIMESTEP * (u - DAMPING * v) / (MASS + TIMESTEP * DAMPING)
+        q = q + TIMESTEP * v
+        v = jnp.where(q > WALL, jnp.minimum(v, 0.0), jnp.where(q < -WALL, jnp.maximum(v, 0.0), v))
+        return jnp.clip(q, -WALL, WALL), v, u
+
+    def step(state, action):
+        u = jnp.clip(action, -1.0, 1.0)
+        q, v, _ = jax.lax.fori_loop(0, FRAME_SKIP, physics, (state.qpos, state.qvel, u))
+        state = state.replace(qpos=q, qvel=v)
+        obs = observation(state, state.goal)
+        reward = -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
+        return state, obs, reward, jnp.zeros((), bool)
 
     spec = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
     return EnvFns(reset=reset, step=step, spec=spec)

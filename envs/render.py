@@ -62,7 +62,8 @@ def render_state_fn(name: str) -> Callable:
     """`f(inner_state) -> float32 [D]`, jittable: the vector one frame is drawn from."""
     _check(name)
     if name == "point_mass":
-        return lambda inner: jnp.concatenate([inner.data.qpos, inner.goal]).astype(jnp.float32)
+        # an MJX state carries qpos in `data`; the closed-form one (backend "jax") carries it itself
+        return lambda inner: jnp.concatenate([getattr(inner, "data", inner).qpos, inner.goal]).astype(jnp.float32)
 
     def brax_qpos(inner):
         ps = inner.pipeline_state

@@ -19,6 +19,34 @@ def test_unknown_environment_and_backend_fail_clearly():
         envs.make("hopper", backend="warp")
     with pytest.raises(ValueError, match="num_envs"):
         envs.make("point_mass", 0)
+    with pytest.raises(ValueError, match="backend 'jax' exists only for point_mass"):
+        envs.make("hopper", backend="jax")
+
+
+def test_closed_form_point_mass_follows_mjx_and_stops_at_the_walls():
+    mjx_fns, jax_fns = envs.registry.make_fns("point_mass", "mjx"), envs.registry.make_fns("point_mass", "jax")
+    assert jax_fns.spec == mjx_fns.spec
+
+    def roll(fns, key, actions):
+        state, obs0 = fns.reset(key)
+        step = lambda s, a: (lambda out: (out[0], out[1:3]))(fns.step(s, a))
+        return obs0, jax.lax.scan(step, state, actions)[1]
+
+    # small pushes keep the mass inside the square, where the two must agree to float precision
+    actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (100, 2), minval=-1.0, maxval=1.0)
+    (o0_m, (obs_m, r_m)), (o0_j, (obs_j, r_j)) = (jax.jit(lambda a, f=f: roll(f, jax.random.PRNGKey(5), a))(actions)
+                                                   for f in (mjx_fns, jax_fns))
+    np.testing.assert_array_equal(o0_j, o0_m)
+    from envs.render import render_state_fn  # frames are drawn from either state alike
+    draw = render_state_fn("point_mass")
+    np.testing.assert_array_equal(draw(jax_fns.reset(jax.random.PRNGKey(5))[0]),
+                                  draw(mjx_fns.reset(jax.random.PRNGKey(5))[0]))
+    assert float(jnp.abs(obs_m[:, :2]).max()) < 0.29 and float(jnp.abs(obs_m[:, 2:4]).max()) > 0.05  # it moved
+    np.testing.assert_allclose(obs_j, obs_m, atol=1e-6)
+    np.testing.assert_allclose(r_j, r_m, atol=1e-6)
+    # full force into a corner: the closed form stops dead at ±0.3 (MuJoCo's soft limit lets it sink in)
+    _, (obs, _) = jax.jit(lambda a: roll(jax_fns, jax.random.PRNGKey(5), a))(jnp.tile(jnp.array([1.0, -1.0]), (100, 1)))
+    np.testing.assert_allclose(obs[-1, :4], [0.3, -0.3, 0.0, 0.0], atol=1e-6)
 
 
 @pytest.mark.parametrize("name", REQUIRED)
@@ -68,7 +96,7 @@ def test_termination_is_not_truncation():
 
 
 def test_observation_normalisation_tracks_running_statistics():
-    env = envs.make("point_mass", 64, normalize_obs=True, max_episode_steps=20)
+    env = envs.make("point_mass", 64, normalize_obs=True, backend="jax", max_episode_steps=20)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     for _ in range(10):
@@ -93,7 +121,7 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
 
 
 def test_flatten_time_major_is_env_major_and_closes_last_episodes():
-    env = envs.make("point_mass", 2, max_episode_steps=4)
+    env = envs.make("point_mass", 2, backend="jax", max_episode_steps=4)
     traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.zeros((2, 2)), k, 6))(jax.random.PRNGKey(0))
     flat = flatten_time_major(traj)
     assert flat.obs.shape == (12, 8)
@@ -103,9 +131,9 @@ def test_flatten_time_major_is_env_major_and_closes_last_episodes():
 
 def test_gymnasium_adapters_follow_the_api():
     from gymnasium.utils.env_checker import check_env
-    single = GymnasiumEnv(envs.make("point_mass", 1, max_episode_steps=10))
+    single = GymnasiumEnv(envs.make("point_mass", 1, backend="jax", max_episode_steps=10))
     check_env(single, skip_render_check=True)
-    vec = GymnasiumVectorEnv(envs.make("point_mass", 4, max_episode_steps=3))
+    vec = GymnasiumVectorEnv(envs.make("point_mass", 4, backend="jax", max_episode_steps=3))
     obs, _ = vec.reset(seed=0)
     assert obs.shape == (4, 8) and vec.action_space.shape == (4, 2)
     for _ in range(3):

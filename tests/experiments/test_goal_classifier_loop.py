@@ -9,6 +9,9 @@ from rl_core import driver
 TINY = GoalConfig(task="point_mass", num_envs=4, buffer_rows=200, warmup_steps=5, sac_batch_size=32,
                   hidden_sizes=(16, 16), classifier_hidden=(16, 16), classifier_batch_size=32, classifier_every=2,
                   classifier_steps=4, pretrain_steps=50, query_every=3, queries_per_round=4, query_budget=5)
+# the first test runs the loop on MJX; the ones that vary one option use the closed-form point mass,
+# which compiles in a fraction of MJX's time and behaves the same away from the walls
+FAST = TINY._replace(backend="jax")
 
 
 def _run(config, iterations=60):
@@ -30,7 +33,7 @@ def test_adversarial_loop_compiles_once_and_trains_the_classifier_on_policy_stat
 
 
 def test_active_queries_respect_the_budget():
-    res = _run(TINY._replace(mode="raq"))
+    res = _run(FAST._replace(mode="raq"))
     used = [r["queries_used_total"] for r in res.history]
     assert used[-1] == 5 and all(u <= 5 for u in used)
     added = res.history[-1]["positives_total"] - TINY.num_success_examples
@@ -51,7 +54,7 @@ def test_bad_configuration_fails_clearly():
 def test_the_logit_reward_option_reaches_the_loop():
     # random actions throughout (warmup), so both runs see the same states and train the same
     # classifier; only the reward differs: logit z against log sigmoid(z) = z - log(1 + e^z) < z
-    config = TINY._replace(mode="adversarial", warmup_steps=100)
+    config = FAST._replace(mode="adversarial", warmup_steps=100)
     log_d = _run(config, iterations=40).history
     logit = _run(config._replace(classifier_reward="logit"), iterations=40).history
     for a, b in zip(log_d, logit):
@@ -64,7 +67,7 @@ def test_the_logit_reward_option_reaches_the_loop():
 def test_a_negative_window_reaches_the_loop():
     # same seed and states until the classifier's first round; negatives from the last 2 vector
     # steps train a different classifier than negatives from the whole buffer
-    config = TINY._replace(mode="adversarial", warmup_steps=100)
+    config = FAST._replace(mode="adversarial", warmup_steps=100)
     full = _run(config, iterations=20)
     recent = _run(config._replace(negative_window=2), iterations=20)
     assert recent.trace_count == 1 and recent.history[-1]["positive_fraction"] == pytest.approx(0.5)

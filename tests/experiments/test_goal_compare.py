@@ -36,7 +36,7 @@ def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
 
 
 def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(tmp_path):
-    base = GoalConfig(task="point_mass", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
+    base = GoalConfig(task="point_mass", backend="jax", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
                       warmup_steps=5, sac_batch_size=16, classifier_batch_size=16, pretrain_steps=5,
                       classifier_every=3, classifier_steps=2, query_every=4, queries_per_round=2, query_budget=5)
     partial = []

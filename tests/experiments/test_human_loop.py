@@ -5,7 +5,9 @@ import numpy as np
 from experiments import preferences
 from rl_core import preference_queries as pq
 
-ARGS = ["--env", "point_mass", "--teacher", "human", "--steps", "1200", "--num-envs", "4", "--budget", "6",
+# the closed-form point mass (backend "jax"): it compiles in a fraction of MJX's time, and the loop
+# on MJX is tested in test_preferences_loop
+ARGS = ["--env", "point_mass", "--backend", "jax", "--teacher", "human", "--steps", "1200", "--num-envs", "4", "--budget", "6",
         "--queries-per-round", "6", "--segment-length", "8", "--feedback-every", "100", "--warmup", "100",
         "--updates-per-step", "1", "--reward-updates", "20", "--hidden", "32", "32", "--chunk", "50",
         "--clip-size", "48", "36", "--no-progress"]

@@ -15,7 +15,8 @@ from rl_core import datasets, preference_data
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    env = envs.make("point_mass", 4, max_episode_steps=50)  # a dense, informative reward: -distance to goal
+    # a dense, informative reward: -distance to goal; the closed-form point mass compiles quickly
+    env = envs.make("point_mass", 4, backend="jax", max_episode_steps=50)
     ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
                          {"env": "point_mass", "ref_min_score": -20.0, "ref_max_score": 0.0})
     path = str(tmp_path_factory.mktemp("data") / "ip.h5")
@@ -35,7 +36,7 @@ def test_segment_starts_stay_inside_episodes(dataset):
 def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_path):
     path, ds = dataset
     log = str(tmp_path / "run")
-    summary = op.main(["--env", "point_mass", "--dataset-path", path,
+    summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path,
                        "--queries", "200", "--segment-length", "4", "--reward-updates", "200", "--reward-batch", "32",
                        "--algo", "iql", "--steps", "40", "--seeds", "2", "--eval-every", "20", "--hidden", "16", "16",
                        "--eval-episodes", "2", "--episode-length", "50", "--batch-size", "32", "--no-progress",

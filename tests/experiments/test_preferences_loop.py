@@ -8,6 +8,8 @@ from rl_core import driver
 SMALL = dict(env="point_mass", num_envs=8, buffer_rows=300, warmup_steps=30, segment_length=10, feedback_every=20,
              queries_per_round=8, budget=36, reward_updates=5, reward_batch=16, heldout_pairs=32, sac_hidden=(32, 32),
              reward_hidden=(32, 32), sac_batch_size=32)
+# the end-to-end test runs on MJX; the ranking and AI-labeller tests use the closed-form point mass
+# (backend "jax"), which compiles in a fraction of MJX's time
 
 
 def test_preference_loop_runs_end_to_end_compiles_once_and_respects_the_budget():
@@ -42,7 +44,7 @@ def test_bad_loop_settings_fail_clearly():
 
 def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
     # k = 3 rollouts per ranking (3 pairs each); 8 pairs per round -> 2 rankings = 6 pairs a round
-    config = PrefLoopConfig(**{**SMALL, "ranking_k": 3, "budget": 18})
+    config = PrefLoopConfig(**{**SMALL, "ranking_k": 3, "budget": 18, "backend": "jax"})
     init, step, _, _ = make_preference_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(1))
     res = driver.run(step, carry, driver.DriverConfig(num_iterations=120, chunk_size=60, progress=False))
@@ -103,7 +105,7 @@ def test_ai_labeller_learns_from_oracle_labels_then_answers_the_loop_queries():
     from types import SimpleNamespace
 
     from experiments.preferences import train_ai_labeller
-    config = PrefLoopConfig(**{**SMALL, "teacher": "ai", "buffer_rows": 160})
+    config = PrefLoopConfig(**{**SMALL, "teacher": "ai", "buffer_rows": 160, "backend": "jax"})
     labeller, summary = train_ai_labeller(config, SimpleNamespace(ai_labels=64, seed=0, no_progress=True))
     assert 0 < summary["oracle_labels"] <= 64 and 0.0 <= summary["heldout_accuracy"] <= 1.0
     init, step, _, _ = make_preference_rl(config, None, labeller)

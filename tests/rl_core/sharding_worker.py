@@ -99,8 +99,9 @@ def check_data_parallel_online():
     config = OnlineConfig(batch_size=16, buffer_rows=64, warmup_steps=4, updates_per_step=2)
     hp = SACHparams()
 
-    # on a 1-device mesh the data-parallel step is exactly the plain one
-    env2 = envs.make("point_mass", 2)
+    # on a 1-device mesh the data-parallel step is exactly the plain one (the closed-form point
+    # mass: what is checked is the sharding, and MJX would only add compilation time)
+    env2 = envs.make("point_mass", 2, backend="jax")
     init, step = make_online_step(env2, agent, config)
     mesh1 = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("data",))
     dinit, dstep, _ = make_data_parallel_online_step(env2, agent, config, mesh1)
@@ -112,7 +113,7 @@ def check_data_parallel_online():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
 
     # 16 environments over 8 devices: 2 each, own buffers, one replicated agent
-    env16 = envs.make("point_mass", 16)
+    env16 = envs.make("point_mass", 16, backend="jax")
     dinit, dstep, mesh = make_data_parallel_online_step(env16, agent, config)
     res = run_chunks(dstep, jax.jit(dinit)(jax.random.PRNGKey(0), hp), n=20)
     assert res.trace_count == 1
