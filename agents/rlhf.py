@@ -16,7 +16,7 @@ positions 1..P, so "response positions" are the tokens after it, up to and inclu
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -119,6 +119,7 @@ class PPOState:
     hparams: PPOHparams
     key: jax.Array
     step: jax.Array
+    reward_params: Any = ()  # what `reward_fn` scores with (a frozen reward model); () when it needs nothing
 
 
 def kl_penalty_rewards(logp, ref_logp, mask, score, kl_coef):
@@ -168,22 +169,24 @@ def adapt_kl(kl_coef, kl, target, horizon):
 
 
 def make_ppo(model: Transformer, reward_fn: Callable, prompt_fn: Callable, prefix_len: int, config: PPOConfig):
-    """PPO against `reward_fn(seqs) -> [B]` on prompts from `prompt_fn(key, B) -> prefix [B, prefix_len]`.
+    """PPO against `reward_fn(reward_params, seqs) -> [B]` on prompts from `prompt_fn(key, B) -> prefix [B, prefix_len]`.
 
-    Returns (init(key, sft_params, hparams) -> PPOState, iteration(state) -> (state, metrics, seqs)). The
-    reward function is closed over (a frozen reward model), so one iteration is one pure function.
+    Returns (init(key, sft_params, hparams, reward_params=()) -> PPOState, iteration(state) -> (state,
+    metrics, seqs)); one iteration is one pure function. The frozen reward model's parameters
+    travel in the state (`PPOState.reward_params`), not in a closure, so runs against different
+    reward models of one shape share one compiled iteration.
     """
     if config.batch_size % config.minibatches:
         raise ValueError(f"batch_size ({config.batch_size}) must be divisible by minibatches ({config.minibatches})")
     resp_start = prefix_len  # the first generated token's position in the sequence
     tx = ppo_optimizer()
 
-    def init(key, sft_params, hparams: PPOHparams = PPOHparams()) -> PPOState:
+    def init(key, sft_params, hparams: PPOHparams = PPOHparams(), reward_params: Any = ()) -> PPOState:
         validate_ppo_hparams(hparams)
         hparams = hp_lib.as_traced(hparams)
         return PPOState(params=sft_params, opt=tx.init(sft_params), ref_params=sft_params,
                         kl_coef=jnp.asarray(hparams.kl_coef, jnp.float32), hparams=hparams, key=key,
-                        step=jnp.zeros((), jnp.int32))
+                        step=jnp.zeros((), jnp.int32), reward_params=reward_params)
 
     def response_view(x):  # [B, T-1] indexed by target position t+1 -> the response targets
         return x[:, resp_start - 1:resp_start - 1 + config.max_new]
@@ -197,7 +200,7 @@ def make_ppo(model: Transformer, reward_fn: Callable, prompt_fn: Callable, prefi
         # a response token counts up to and including the first EOS
         ended_before = jnp.cumsum(resp == EOS, axis=1) - (resp == EOS)
         mask = ((resp != PAD) & (ended_before == 0)).astype(jnp.float32)
-        score = reward_fn(seqs)
+        score = reward_fn(state.reward_params, seqs)
         logp_all, values_all, _ = token_logprobs(model, state.params, seqs)
         ref_all, _, _ = token_logprobs(model, state.ref_params, seqs)
         old_logp, ref_logp = response_view(logp_all), response_view(ref_all)

@@ -21,6 +21,7 @@ Corpora, generated here (no downloads):
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -51,6 +52,7 @@ def decode(tokens) -> str:
     return "".join(VOCAB[int(t)] if int(t) > EOS else ("|" if int(t) == EOS else "") for t in tokens)
 
 
+@functools.partial(jax.jit, static_argnums=1)  # jitted: one compile per n, not one per op per call
 def sample_prompts(key, n: int) -> jax.Array:
     """[n, PROMPT_LEN] prompt tokens."""
     k_dir, k_dig, k_len = jax.random.split(key, 3)
@@ -84,6 +86,7 @@ def true_score(prompt: jax.Array, response: jax.Array) -> jax.Array:
     return jnp.where(length > 0, score, 0.0)
 
 
+@jax.jit  # one compiled program per batch shape; op by op it takes seconds on a CPU
 def batch_true_score(prompts: jax.Array, responses: jax.Array) -> jax.Array:
     return jax.vmap(true_score)(prompts, responses)
 

@@ -52,11 +52,11 @@ def main(argv=None):
     t_scan = best_time(lambda: gen(jax.random.PRNGKey(2)))
     t_naive = best_time(lambda: generate_uncached(m, params, jax.random.PRNGKey(2), prefix, new), repeats=2)
 
-    def reward(seqs):
-        return rlhf.reward_scores(m, params, seqs)
+    def reward(rm_params, seqs):
+        return rlhf.reward_scores(m, rm_params, seqs)
     init, iteration = rlhf.make_ppo(m, reward, lambda k, n: prefix, prefix.shape[1],
                                     rlhf.PPOConfig(batch_size=b, max_new=new))
-    state = init(jax.random.PRNGKey(3), params)
+    state = init(jax.random.PRNGKey(3), params, rlhf.PPOHparams(), params)
     it = jax.jit(iteration)
     holder = [state]
 

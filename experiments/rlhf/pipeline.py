@@ -40,13 +40,16 @@ from rl_core.losses import ranking_to_pairs
 from rl_core.logging import atomic_path, save_figure, write_json, write_text
 
 SIZES = {
-    # model, and stage lengths: (pretrain, sft, reward, ppo) updates, prompts for preferences
-    "tiny": dict(layers=1, width=32, heads=2, pretrain=60, sft=40, reward=40, ppo=4, prompts=64, batch=32),
-    "small": dict(layers=2, width=128, heads=4, pretrain=1500, sft=400, reward=1000, ppo=150, prompts=1024, batch=64),
+    # model, and stage lengths: (pretrain, sft, reward, ppo) updates, prompts for preferences; sampling
+    # runs in batches of `sample_batch` rows (one compiled sampler for every stage)
+    "tiny": dict(layers=1, width=32, heads=2, pretrain=60, sft=40, reward=40, ppo=4, prompts=64, batch=32,
+                 sample_batch=512),
+    "small": dict(layers=2, width=128, heads=4, pretrain=1500, sft=400, reward=1000, ppo=150, prompts=1024, batch=64,
+                  sample_batch=1024),
     "medium": dict(layers=4, width=256, heads=8, pretrain=4000, sft=1000, reward=1500, ppo=300, prompts=4096,
-                   batch=128),
+                   batch=128, sample_batch=2048),
     "large": dict(layers=6, width=512, heads=8, pretrain=10000, sft=2000, reward=3000, ppo=600, prompts=16384,
-                  batch=256),
+                  batch=256, sample_batch=4096),
 }
 
 
@@ -78,7 +81,14 @@ class Pipeline:
         return jnp.concatenate([jnp.full((n, 1), task.BOS, jnp.int32), prompts], axis=1)
 
     def sample(self, params, key, prefix, temperature=1.0):
-        return _sampler(self.model, self.task.max_response)(params, key, prefix, temperature)
+        """Responses to every prefix row, generated `sample_batch` rows at a time (the last batch padded),
+        so every stage's sampling runs one compiled program whatever its number of rows."""
+        n, b = prefix.shape[0], self.size["sample_batch"]
+        rows = -(-n // b) * b
+        padded = jnp.concatenate([prefix, jnp.repeat(prefix[-1:], rows - n, axis=0)]) if rows > n else prefix
+        gen = _sampler(self.model, self.task.max_response)
+        out = [gen(params, jax.random.fold_in(key, i), padded[i * b:(i + 1) * b], temperature) for i in range(rows // b)]
+        return jnp.concatenate(out)[:n]
 
     def true_scores(self, seqs):
         prompts, responses = task.split(seqs)
@@ -87,8 +97,8 @@ class Pipeline:
     def stage_dir(self, name):
         return os.path.join(self.args.out, name)
 
-    def run_stage(self, name, step, carry, iterations, params_of):
-        chunk = max(1, iterations // 10)
+    def run_stage(self, name, step, carry, iterations, params_of, chunk=None):
+        chunk = chunk or max(1, iterations // 10)
         iterations = chunk * (-(-iterations // chunk))
         res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                           log_dir=self.stage_dir(name), resume=True,
@@ -172,39 +182,45 @@ class Pipeline:
         steps = steps or self.size["reward"]
         tx = rlhf.make_lm_optimizer(3e-4, warmup=max(1, steps // 20), total=steps)
         n = pairs["winners"].shape[0]
-        carry = (rlhf.LMState(init, tx.init(init), jnp.zeros((), jnp.int32)), jax.random.PRNGKey(7))
+        # the pairs ride in the carry rather than in the step's closure, so stages with the same
+        # number of pairs (reward and reward-rlaif) share one compiled program
+        data = (pairs["winners"], pairs["losers"])
+        carry = (rlhf.LMState(init, tx.init(init), jnp.zeros((), jnp.int32)), jax.random.PRNGKey(7), data)
 
         def step(c):
-            state, key = c
+            state, key, (winners, losers) = c
             key, k = jax.random.split(key)
             i = jax.random.randint(k, (self.size["batch"],), 0, n)
-            state, m = rlhf.rm_update(model, tx, state, pairs["winners"][i], pairs["losers"][i])
-            return (state, key), m
+            state, m = rlhf.rm_update(model, tx, state, winners[i], losers[i])
+            return (state, key, (winners, losers)), m
         res = self.run_stage(name, step, carry, steps, lambda c: c[0].params)
         return res.carry[0].params, res.history
 
     def rm_accuracy(self, params, heldout, model=None):
-        model = model or self.model
-        f = jax.jit(lambda p, s: rlhf.reward_scores(model, p, s))
+        f = _scorer(model or self.model)
         return float((f(params, heldout[0]) > f(params, heldout[1])).mean())
 
     # ------------------------------------------------------------ stages 5-7: PPO
     def ppo(self, name, sft_params, rm_params, kl_coef, adaptive, iterations=None):
-        rm_fn = jax.jit(lambda s: rlhf.reward_scores(self.model, rm_params, s))
-        ref = rm_fn(self.sample(sft_params, jax.random.PRNGKey(5), self.prefixes(jax.random.PRNGKey(6), 512)))
-        mu, sd = ref.mean(), ref.std() + 1e-6  # standardise the RM score on SFT samples
+        ref = _scorer(self.model)(rm_params, self.sample(sft_params, jax.random.PRNGKey(5),
+                                                         self.prefixes(jax.random.PRNGKey(6), 512)))
+        # standardise the RM score on SFT samples; the reward model and its scale travel in the PPO
+        # state, so the PPO stages of one shape share a compiled program
+        scale = {"params": rm_params, "mu": ref.mean(), "sd": ref.std() + 1e-6}
 
-        def reward_fn(seqs):
-            return (rlhf.reward_scores(self.model, rm_params, seqs) - mu) / sd
+        def reward_fn(rm, seqs):
+            return (rlhf.reward_scores(self.model, rm["params"], seqs) - rm["mu"]) / rm["sd"]
         config = rlhf.PPOConfig(batch_size=self.size["batch"], adaptive_kl=adaptive, max_new=self.task.max_response)
         init, iteration = rlhf.make_ppo(self.model, reward_fn, self.prefixes, self.prefix_len, config)
         hp = rlhf.PPOHparams(lr=self.args.ppo_lr, kl_coef=kl_coef, kl_target=self.args.kl_target)
-        carry = init(jax.random.PRNGKey(self.args.seed + 11), sft_params, hp)
+        carry = init(jax.random.PRNGKey(self.args.seed + 11), sft_params, hp, scale)
 
         def step(c):
             c, m, seqs = iteration(c)
             return c, {**m, "true_score": self.true_scores(seqs).mean()}
-        res = self.run_stage(name, step, carry, iterations or self.size["ppo"], lambda c: c.params)
+        # one chunk length for every PPO stage (the longer kl0 run included), so they share a program
+        res = self.run_stage(name, step, carry, iterations or self.size["ppo"], lambda c: c.params,
+                             chunk=max(1, self.size["ppo"] // 10))
         return res.carry.params, _read_csv(os.path.join(self.stage_dir(name), "metrics.csv"))
 
     def evaluate(self, params, n=512):
@@ -218,6 +234,12 @@ class Pipeline:
 def _sampler(model: Transformer, max_new: int):
     """One jitted sampler per model, so every stage's sampling reuses the same compiled program."""
     return jax.jit(lambda p, k, x, t: generate(model, p, k, x, max_new, t))
+
+
+@functools.lru_cache(maxsize=4)
+def _scorer(model: Transformer):
+    """One jitted reward-model scorer per model: `f(params, seqs) -> [B]`."""
+    return jax.jit(lambda p, s: rlhf.reward_scores(model, p, s))
 
 
 def _read_csv(path):

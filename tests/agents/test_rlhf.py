@@ -92,7 +92,7 @@ def test_ppo_iteration_is_one_jitted_function_and_improves_a_simple_reward():
     def prefixes(key, n):
         return jnp.concatenate([jnp.ones((n, 1), jnp.int32), task.sample_prompts(key, n)], 1)
 
-    def reward(seqs):
+    def reward(_, seqs):  # needs no reward model: reward_params stays ()
         resp = seqs[:, 5:]
         return ((resp == task.DIGIT0 + 7).sum(1) / jnp.maximum((resp != 0).sum(1), 1)).astype(jnp.float32)
     init, iteration = rlhf.make_ppo(m, reward, prefixes, 5, rlhf.PPOConfig(batch_size=32, max_new=tc.max_response))
