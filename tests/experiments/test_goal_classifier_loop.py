@@ -9,8 +9,8 @@ from rl_core import driver
 TINY = GoalConfig(task="point_mass", num_envs=4, buffer_rows=200, warmup_steps=5, sac_batch_size=32,
                   hidden_sizes=(16, 16), classifier_hidden=(16, 16), classifier_batch_size=32, classifier_every=2,
                   classifier_steps=4, pretrain_steps=50, query_every=3, queries_per_round=4, query_budget=5)
-# the first test runs the loop on MJX; the ones that vary one option use the closed-form point mass,
-# which compiles in a fraction of MJX's time and behaves the same away from the walls
+# the active-query test runs the loop on MJX; the others use the closed-form point mass, which
+# compiles in a fraction of MJX's time and behaves the same away from the walls
 FAST = TINY._replace(backend="jax")
 
 
@@ -22,8 +22,8 @@ def _run(config, iterations=60):
 
 
 def test_adversarial_loop_compiles_once_and_trains_the_classifier_on_policy_states():
-    adv = _run(TINY._replace(mode="adversarial"))
-    naive = _run(TINY._replace(mode="naive"))
+    adv = _run(FAST._replace(mode="adversarial"))
+    naive = _run(FAST._replace(mode="naive"))
     assert adv.trace_count == 1
     # the adversarial classifier has seen the visited states as negatives, so it rates them lower
     # and classifies them better than the frozen naive one
@@ -33,7 +33,7 @@ def test_adversarial_loop_compiles_once_and_trains_the_classifier_on_policy_stat
 
 
 def test_active_queries_respect_the_budget():
-    res = _run(FAST._replace(mode="raq"))
+    res = _run(TINY._replace(mode="raq"))
     used = [r["queries_used_total"] for r in res.history]
     assert used[-1] == 5 and all(u <= 5 for u in used)
     added = res.history[-1]["positives_total"] - TINY.num_success_examples

@@ -60,7 +60,8 @@ def test_nan_in_parameters_is_caught():
 
 
 def _sac_setup():
-    env = envs.make("inverted_pendulum", 2, backend="generalized", max_episode_steps=50)
+    # the closed-form point mass: what is tested is the driver, and it compiles quickly
+    env = envs.make("point_mass", 2, backend="jax", max_episode_steps=50)
     agent = make_sac(SACConfig(hidden_sizes=(16, 16)))
     init, step = make_online_step(env, agent, OnlineConfig(batch_size=16, buffer_rows=64, warmup_steps=5,
                                                            updates_per_step=1))
