@@ -27,25 +27,28 @@ def test_closed_form_point_mass_follows_mjx_and_stops_at_the_walls():
     mjx_fns, jax_fns = envs.registry.make_fns("point_mass", "mjx"), envs.registry.make_fns("point_mass", "jax")
     assert jax_fns.spec == mjx_fns.spec
 
-    def roll(fns, key, actions):
-        state, obs0 = fns.reset(key)
-        step = lambda s, a: (lambda out: (out[0], out[1:3]))(fns.step(s, a))
-        return obs0, jax.lax.scan(step, state, actions)[1]
+    def roll(fns, actions):  # reset and step jitted apart, and stepped from Python: quick to compile
+        reset, step = jax.jit(fns.reset), jax.jit(fns.step)
+        state, obs0 = reset(jax.random.PRNGKey(5))
+        first, out = state, []
+        for a in actions:
+            state, obs, reward, _ = step(state, a)
+            out.append((obs, reward))
+        return first, obs0, np.stack([o for o, _ in out]), np.stack([r for _, r in out])
 
     # small pushes keep the mass inside the square, where the two must agree to float precision
-    actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (100, 2), minval=-1.0, maxval=1.0)
-    (o0_m, (obs_m, r_m)), (o0_j, (obs_j, r_j)) = (jax.jit(lambda a, f=f: roll(f, jax.random.PRNGKey(5), a))(actions)
-                                                   for f in (mjx_fns, jax_fns))
+    actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (60, 2), minval=-1.0, maxval=1.0)
+    s_m, o0_m, obs_m, r_m = roll(mjx_fns, actions)
+    s_j, o0_j, obs_j, r_j = roll(jax_fns, actions)
     np.testing.assert_array_equal(o0_j, o0_m)
-    from envs.render import render_state_fn  # frames are drawn from either state alike
-    draw = render_state_fn("point_mass")
-    np.testing.assert_array_equal(draw(jax_fns.reset(jax.random.PRNGKey(5))[0]),
-                                  draw(mjx_fns.reset(jax.random.PRNGKey(5))[0]))
-    assert float(jnp.abs(obs_m[:, :2]).max()) < 0.29 and float(jnp.abs(obs_m[:, 2:4]).max()) > 0.05  # it moved
+    assert np.abs(obs_m[:, :2]).max() < 0.29 and np.abs(obs_m[:, 2:4]).max() > 0.05  # it moved
     np.testing.assert_allclose(obs_j, obs_m, atol=1e-6)
     np.testing.assert_allclose(r_j, r_m, atol=1e-6)
+    from envs.render import render_state_fn  # frames are drawn from either state alike
+    draw = render_state_fn("point_mass")
+    np.testing.assert_array_equal(draw(s_j), draw(s_m))
     # full force into a corner: the closed form stops dead at ±0.3 (MuJoCo's soft limit lets it sink in)
-    _, (obs, _) = jax.jit(lambda a: roll(jax_fns, jax.random.PRNGKey(5), a))(jnp.tile(jnp.array([1.0, -1.0]), (100, 1)))
+    _, _, obs, _ = roll(jax_fns, jnp.tile(jnp.array([1.0, -1.0]), (100, 1)))
     np.testing.assert_allclose(obs[-1, :4], [0.3, -0.3, 0.0, 0.0], atol=1e-6)
 
 

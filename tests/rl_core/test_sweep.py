@@ -23,7 +23,8 @@ def test_grid_batch_and_gather_by_hand():
 
 
 def test_vmapped_online_training_sweep_equals_separate_runs():
-    env = envs.make("inverted_pendulum", 2, backend="generalized", max_episode_steps=30)
+    # the closed-form point mass: the sweep's machinery is under test, and it compiles quickly
+    env = envs.make("point_mass", 2, backend="jax", max_episode_steps=30)
     agent = make_sac(SACConfig(hidden_sizes=(16, 16)))
     init, step = make_online_step(env, agent, OnlineConfig(batch_size=16, buffer_rows=40, warmup_steps=5))
 
