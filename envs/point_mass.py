@@ -66,6 +66,21 @@ def observation(data, goal: jax.Array) -> jax.Array:
     return jnp.concatenate([pos, vel, goal, goal - pos])
 
 
+SPEC = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
+
+
+def _draw_start(key) -> tuple[jax.Array, jax.Array]:
+    """The mass's start position and the goal, each uniform in the ±GOAL_RANGE square."""
+    k_pos, k_goal = jax.random.split(key)
+    qpos = jax.random.uniform(k_pos, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+    goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+    return qpos, goal
+
+
+def _reward(obs: jax.Array, action: jax.Array) -> jax.Array:
+    return -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
+
+
 def point_mass_fns() -> EnvFns:
     """Pure single-env functions of the point-mass reaching task."""
     mj_model = mujoco.MjModel.from_xml_string(POINT_MASS_XML)
@@ -73,9 +88,7 @@ def point_mass_fns() -> EnvFns:
     data0 = mjx.make_data(model)
 
     def reset(key):
-        k_pos, k_goal = jax.random.split(key)
-        qpos = jax.random.uniform(k_pos, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
-        goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        qpos, goal = _draw_start(key)
         data = mjx.forward(model, data0.replace(qpos=qpos, qvel=jnp.zeros(2)))
         return PointMassState(data, goal), observation(data, goal)
 
@@ -83,11 +96,9 @@ def point_mass_fns() -> EnvFns:
         data = state.data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
         data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(model, d), data)
         obs = observation(data, state.goal)
-        reward = -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
-        return state.replace(data=data), obs, reward, jnp.zeros((), bool)
+        return state.replace(data=data), obs, _reward(obs, action), jnp.zeros((), bool)
 
-    spec = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
-    return EnvFns(reset=reset, step=step, spec=spec)
+    return EnvFns(reset=reset, step=step, spec=SPEC)
 
 
 @struct.dataclass
@@ -105,9 +116,7 @@ def point_mass_jax_fns() -> EnvFns:
     velocity into it (a hard stop; see the module docstring for how that differs from MJX).
     """
     def reset(key):
-        k_pos, k_goal = jax.random.split(key)
-        qpos = jax.random.uniform(k_pos, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
-        goal = jax.random.uniform(k_goal, (2,), minval=-GOAL_RANGE, maxval=GOAL_RANGE)
+        qpos, goal = _draw_start(key)
         state = PointMassJaxState(qpos, jnp.zeros(2), goal)
         return state, observation(state, goal)
 
@@ -123,8 +132,6 @@ def point_mass_jax_fns() -> EnvFns:
         q, v, _ = jax.lax.fori_loop(0, FRAME_SKIP, physics, (state.qpos, state.qvel, u))
         state = state.replace(qpos=q, qvel=v)
         obs = observation(state, state.goal)
-        reward = -jnp.linalg.norm(obs[6:8]) - 0.01 * jnp.sum(action**2)
-        return state, obs, reward, jnp.zeros((), bool)
+        return state, obs, _reward(obs, action), jnp.zeros((), bool)
 
-    spec = EnvSpec(name="point_mass", observation_size=8, action_size=2, max_episode_steps=200)
-    return EnvFns(reset=reset, step=step, spec=spec)
+    return EnvFns(reset=reset, step=step, spec=SPEC)
