@@ -88,6 +88,9 @@ def make_goal_rl(config: GoalConfig):
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
     if config.negative_window < 0:
         raise ValueError(f"negative_window must be 0 (every visited state) or positive, got {config.negative_window}")
+    if config.negative_window > config.buffer_rows:
+        raise ValueError(f"negative_window ({config.negative_window} vector steps) is more than the buffer holds "
+                         f"(buffer_rows={config.buffer_rows})")
     task = make_goal_task(config.task, backend=config.backend)
     env = envs.make(task.env_name, config.num_envs, backend=config.backend, max_episode_steps=config.episode_length,
                     autoreset=config.autoreset)

@@ -92,6 +92,8 @@ def make_trajectory_buffer(capacity: int, num_envs: int) -> TrajectoryBuffer:
         over every filled item while fewer rows are filled."""
         if rows <= 0:
             raise ValueError(f"rows must be positive, got {rows}")
+        if rows > capacity:
+            raise ValueError(f"rows ({rows}) is more than the buffer holds ({capacity} rows)")
         k_row, k_env = jax.random.split(key)
         window = jnp.maximum(jnp.minimum(rows, state.rows_filled), 1)
         back = jax.random.randint(k_row, (batch_size,), 0, window)  # 0 = the newest row

@@ -55,6 +55,8 @@ def test_sample_recent_draws_only_the_newest_rows_across_the_ring_wrap():
     assert set(np.asarray(batch.obs[:, 0]).tolist()) == {5.0, 6.0, 7.0}
     with pytest.raises(ValueError, match="rows must be positive"):
         buf.sample_recent(state, jax.random.PRNGKey(0), 4, 0)
+    with pytest.raises(ValueError, match=r"rows \(6\) is more than the buffer holds \(5 rows\)"):
+        buf.sample_recent(state, jax.random.PRNGKey(0), 4, 6)
 
 
 def test_segments_are_contiguous_single_env_and_masked_after_done():
