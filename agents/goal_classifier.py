@@ -126,6 +126,8 @@ def make_goal_classifier(config: ClassifierConfig = ClassifierConfig()) -> GoalC
         raise ValueError(f"reward must be 'log_d' or 'logit', got {config.reward!r}")
     if config.batch_size < 2:
         raise ValueError(f"batch_size must be at least 2 (one of each class), got {config.batch_size}")
+    if not 0.0 <= config.dropout < 1.0:
+        raise ValueError(f"dropout must be in [0, 1), got {config.dropout}")
     net = ClassifierNet(tuple(config.hidden_sizes), config.dropout)
 
     def tx(hp):

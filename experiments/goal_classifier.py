@@ -51,6 +51,7 @@ class GoalConfig(NamedTuple):
     hidden_sizes: tuple = (256, 256)
     classifier_hidden: tuple = (256, 256)
     classifier_batch_size: int = 256
+    classifier_dropout: float = 0.0  # the classifier's dropout rate (static: changing it compiles a new program)
     classifier_every: int = 10
     classifier_steps: int = 10
     pretrain_steps: int = 200
@@ -98,7 +99,7 @@ def make_goal_rl(config: GoalConfig):
     sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
                                                 batch_size=config.classifier_batch_size, balanced=config.balanced,
-                                                reward=config.classifier_reward))
+                                                reward=config.classifier_reward, dropout=config.classifier_dropout))
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
 
@@ -239,6 +240,8 @@ def main(argv=None) -> dict:
                    help="SAC's reward: log D(s), VICE's choice and always <= 0, or the logit log D - log(1 - D)")
     p.add_argument("--negative-window", type=int, default=0,
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
+    p.add_argument("--classifier-dropout", type=float, default=0.0,
+                   help="the classifier's dropout rate (--no-regularisation sets it to 0)")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
     p.add_argument("--classifier-every", type=int, default=10)
@@ -257,6 +260,7 @@ def main(argv=None) -> dict:
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window,
+                        classifier_dropout=0.0 if args.no_regularisation else args.classifier_dropout,
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,

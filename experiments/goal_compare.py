@@ -31,6 +31,10 @@ variant once per setting, every (setting, seed) pair vmapped in one program, and
 `variant[NAME=V]`. One value overrides the default for every variant. The oracle, which never uses
 its classifier, runs once. The targets are checked on the plain `adversarial` row only; swept
 adversarial rows (and adversarial-logit) get an informational ratio to the oracle.
+
+The loop settings that are not classifier hyperparameters (`--negative-window`, `--classifier-steps`,
+`--classifier-dropout`, ...) are recorded with each row but do not name it, and a finished row in
+`--out` is not rerun: give each such setting its own `--out`.
 """
 from __future__ import annotations
 
@@ -84,7 +88,7 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
             "classifier_reward": config.classifier_reward, "negative_window": config.negative_window,
             "classifier_every": config.classifier_every, "classifier_steps": config.classifier_steps,
-            "updates_per_step": config.updates_per_step}
+            "classifier_dropout": config.classifier_dropout, "updates_per_step": config.updates_per_step}
 
 
 def row_name(name: str, setting: dict) -> str:
@@ -120,6 +124,8 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     spec = dict(VARIANTS[name])
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
+    if not regularise:  # no regulariser at all, dropout included
+        config = config._replace(classifier_dropout=0.0)
     settings = settings or [{}]
     hps = [ClassifierHparams(**{**({} if regularise else NO_REG), **s}) for s in settings]
     clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
@@ -252,6 +258,9 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-steps", type=int, default=10)
     p.add_argument("--negative-window", type=int, default=0,
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
+    p.add_argument("--classifier-dropout", type=float, default=0.0,
+                   help="the classifier's dropout rate, for every variant but no-regularisation; a static "
+                        "setting, so it is not a --sweep name (rows are not renamed: give each rate its own --out)")
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
@@ -287,7 +296,8 @@ def main(argv=None) -> dict:
     base = GoalConfig(task=args.task, backend=args.backend, num_envs=args.num_envs, hidden_sizes=tuple(args.hidden),
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
-                      classifier_steps=args.classifier_steps, negative_window=args.negative_window)
+                      classifier_steps=args.classifier_steps, negative_window=args.negative_window,
+                      classifier_dropout=args.classifier_dropout)
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

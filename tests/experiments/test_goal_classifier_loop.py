@@ -49,6 +49,8 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(TINY._replace(task="maze"))
     with pytest.raises(ValueError, match="negative_window"):
         make_goal_rl(TINY._replace(negative_window=-1))
+    with pytest.raises(ValueError, match=r"dropout must be in \[0, 1\), got 1.0"):
+        make_goal_rl(TINY._replace(classifier_dropout=1.0))
     with pytest.raises(ValueError, match="negative_window .* more than the buffer holds"):
         make_goal_rl(TINY._replace(negative_window=TINY.buffer_rows + 1))
 

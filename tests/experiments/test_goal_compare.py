@@ -38,7 +38,8 @@ def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
 def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(tmp_path):
     base = GoalConfig(task="point_mass", backend="jax", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
                       warmup_steps=5, sac_batch_size=16, classifier_batch_size=16, pretrain_steps=5,
-                      classifier_every=3, classifier_steps=2, query_every=4, queries_per_round=2, query_budget=5)
+                      classifier_every=3, classifier_steps=2, query_every=4, queries_per_round=2, query_budget=5,
+                      classifier_dropout=0.1)
     partial = []
     settings = gc.parse_sweep(["grad_penalty=0,1e3"])
     rows = gc.run_variant("raq", base, seeds=2, iterations=40, chunk=20, on_partial=partial.append,
@@ -49,6 +50,7 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     assert row["runs_in_program"] == 4  # 2 settings x 2 seeds, vmapped together
     # the loop settings that are not classifier hyperparameters are recorded with the row
     assert (row["classifier_every"], row["classifier_steps"], row["negative_window"]) == (3, 2, 0)
+    assert row["classifier_dropout"] == 0.1
     assert row["classifier_hparams"]["grad_penalty"] == 0.0 and other["classifier_hparams"]["grad_penalty"] == 1e3
     assert row["classifier_hparams"]["mixup_alpha"] == other["classifier_hparams"]["mixup_alpha"] > 0  # defaults
     # both settings use the same seeds, so differing curves mean the setting reached its runs
