@@ -32,9 +32,10 @@ variant once per setting, every (setting, seed) pair vmapped in one program, and
 its classifier, runs once. The targets are checked on the plain `adversarial` row only; swept
 adversarial rows (and adversarial-logit) get an informational ratio to the oracle.
 
-The loop settings that are not classifier hyperparameters (`--negative-window`, `--classifier-steps`,
-`--classifier-dropout`, ...) are recorded with each row but do not name it, and a finished row in
-`--out` is not rerun: give each such setting its own `--out`.
+A finished row in `--out` is reused, not rerun. The loop settings that are not classifier
+hyperparameters (`--negative-window`, `--classifier-steps`, `--classifier-dropout`, ...) are
+recorded with each row but do not name it, so a rerun into the same `--out` with another of them,
+or with other seeds or env steps, is refused: give each such setting its own `--out`.
 """
 from __future__ import annotations
 
@@ -91,6 +92,33 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "classifier_dropout": config.classifier_dropout, "updates_per_step": config.updates_per_step}
 
 
+def variant_config(name: str, base: GoalConfig) -> tuple[GoalConfig, bool]:
+    """The loop configuration of variant `name` on `base`, and whether its classifier is regularised."""
+    spec = dict(VARIANTS[name])
+    regularise = spec.pop("regularise", True)
+    config = base._replace(**spec)
+    if not regularise:  # no regulariser at all, dropout included
+        config = config._replace(classifier_dropout=0.0)
+    return config, regularise
+
+
+RECORDED = ("task", "seeds", "num_envs", "updates_per_step", "classifier_reward", "negative_window",
+            "classifier_every", "classifier_steps", "classifier_dropout")
+
+
+def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seeds: int, iterations: int):
+    """A finished row in `path` is reused only if it was run with this command's settings; rows from
+    older files that lack a field are not checked on it."""
+    want = {**{k: getattr(config, k) for k in RECORDED if hasattr(config, k)}, "seeds": seeds}
+    for k, v in want.items():
+        if k in row and row[k] != v:
+            raise ValueError(f"{path}: the finished row {name!r} was run with {k}={row[k]!r}, and this command asks "
+                             f"for {v!r}; give this run its own --out (finished rows in --out are reused, not rerun)")
+    if row.get("env_steps") and row["env_steps"][-1] != iterations * config.num_envs:
+        raise ValueError(f"{path}: the finished row {name!r} ran {row['env_steps'][-1]} env steps, and this command "
+                         f"asks for {iterations * config.num_envs}; give this run its own --out")
+
+
 def row_name(name: str, setting: dict) -> str:
     """`adversarial` or, for a swept setting, `adversarial[grad_penalty=0.0001]`."""
     return name if not setting else f"{name}[{','.join(f'{k}={v:g}' for k, v in setting.items())}]"
@@ -121,11 +149,7 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends.
     After every chunk each run's deterministic policy plays one episode in `eval_envs` fresh
     environments (0: no evaluation); wall-clock and throughput include that time."""
-    spec = dict(VARIANTS[name])
-    regularise = spec.pop("regularise", True)
-    config = base._replace(**spec)
-    if not regularise:  # no regulariser at all, dropout included
-        config = config._replace(classifier_dropout=0.0)
+    config, regularise = variant_config(name, base)
     settings = settings or [{}]
     hps = [ClassifierHparams(**{**({} if regularise else NO_REG), **s}) for s in settings]
     clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
@@ -308,6 +332,8 @@ def main(argv=None) -> dict:
         v_settings = [{}] if VARIANTS[name]["mode"] == "oracle" else settings
         names = [row_name(name, s) for s in v_settings]
         if all(n in rows and not rows[n].get("partial", False) for n in names):
+            for n in names:
+                check_finished_row(path, n, rows[n], variant_config(name, base)[0], args.seeds, iterations)
             continue
 
         def save_partial(new_rows):

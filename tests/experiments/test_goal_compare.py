@@ -92,6 +92,27 @@ def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
         gc.main(["--task", "reacher", "--out", str(out), "--merge", str(c)])
 
 
+def test_a_finished_row_is_reused_only_with_the_settings_it_was_run_with(tmp_path):
+    import json
+
+    import pytest
+    out = tmp_path / "out"
+    out.mkdir()
+    settings = dict(task="point_mass", seeds=2, num_envs=16, updates_per_step=8, classifier_reward="log_d",
+                    negative_window=0, classifier_every=10, classifier_steps=10, classifier_dropout=0.0)
+    done = {**_row([0.5, 0.9], [0, 0]), **settings, "env_steps": [32, 64], "partial": False}
+    (out / "point_mass-results.json").write_text(json.dumps({"oracle": done}))
+    cmd = ["--task", "point_mass", "--variants", "oracle", "--seeds", "2", "--steps", "64", "--num-envs", "16",
+           "--chunks", "2", "--final-chunks", "1", "--out", str(out)]
+    assert gc.main(cmd)["oracle"] == done  # the same settings: reused, nothing trained
+    with pytest.raises(ValueError, match="'oracle' was run with negative_window=0, and this command asks for 2"):
+        gc.main(cmd + ["--negative-window", "2"])
+    with pytest.raises(ValueError, match="was run with seeds=2, and this command asks for 3"):
+        gc.main(cmd + ["--seeds", "3"])
+    with pytest.raises(ValueError, match="ran 64 env steps, and this command asks for 128"):
+        gc.main(cmd + ["--steps", "128"])
+
+
 def test_sweep_specs_are_checked():
     import pytest
     assert gc.parse_sweep([]) == [{}]
