@@ -19,6 +19,7 @@ The comparison over all modes and ablations (plot, table, target checks) is
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 from typing import NamedTuple
 
@@ -227,6 +228,16 @@ def make_goal_eval_fn(config: GoalConfig, num_envs: int, vmapped: bool = False):
     return lambda c: evaluate(c.sac, jax.random.fold_in(jax.random.PRNGKey(10_000), c.iteration))
 
 
+NO_REGULARISATION = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
+
+
+def unregularised(config: GoalConfig, hparams: ClassifierHparams = ClassifierHparams()
+                  ) -> tuple[GoalConfig, ClassifierHparams]:
+    """The no-regularisation ablation: every classifier regulariser off, dropout (a static loop
+    setting, in `config`) and the rest (traced, in `hparams`) alike."""
+    return config._replace(classifier_dropout=0.0), dataclasses.replace(hparams, **NO_REGULARISATION)
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="point_mass")
@@ -260,13 +271,14 @@ def main(argv=None) -> dict:
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window,
-                        classifier_dropout=0.0 if args.no_regularisation else args.classifier_dropout,
+                        classifier_dropout=args.classifier_dropout,
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                         classifier_steps=args.classifier_steps, episode_length=args.episode_length)
-    clf_hp = ClassifierHparams(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0) \
-        if args.no_regularisation else ClassifierHparams()
+    clf_hp = ClassifierHparams()
+    if args.no_regularisation:
+        config, clf_hp = unregularised(config, clf_hp)
     init, step, _, _ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed), SACHparams(), clf_hp)
     eval_fn = make_goal_eval_fn(config, args.eval_envs)

@@ -49,7 +49,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_eval_fn, make_goal_rl
+from experiments.goal_classifier import NO_REGULARISATION, GoalConfig, make_goal_eval_fn, make_goal_rl, unregularised
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -63,7 +63,6 @@ VARIANTS = {
     "adversarial-logit": dict(mode="adversarial", classifier_reward="logit"),
 }
 DEFAULT_VARIANTS = ("oracle", "naive", "adversarial", "no-balance", "no-regularisation", "raq")  # the issue's six
-NO_REG = dict(weight_decay=0.0, mixup_alpha=0.0, label_smoothing=0.0, grad_penalty=0.0)
 
 
 CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
@@ -98,7 +97,7 @@ def variant_config(name: str, base: GoalConfig) -> tuple[GoalConfig, bool]:
     regularise = spec.pop("regularise", True)
     config = base._replace(**spec)
     if not regularise:  # no regulariser at all, dropout included
-        config = config._replace(classifier_dropout=0.0)
+        config, _ = unregularised(config)
     return config, regularise
 
 
@@ -151,7 +150,7 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     environments (0: no evaluation); wall-clock and throughput include that time."""
     config, regularise = variant_config(name, base)
     settings = settings or [{}]
-    hps = [ClassifierHparams(**{**({} if regularise else NO_REG), **s}) for s in settings]
+    hps = [ClassifierHparams(**{**({} if regularise else NO_REGULARISATION), **s}) for s in settings]
     clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
     init, step, env, _ = make_goal_rl(config)
     t0 = time.perf_counter()

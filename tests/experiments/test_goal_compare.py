@@ -135,3 +135,18 @@ def test_report_names_the_logit_rows_and_rates_them_against_the_oracle(tmp_path)
 def test_default_variants_are_the_issues_six_and_extra_variants_run_on_request():
     assert gc.DEFAULT_VARIANTS == ("oracle", "naive", "adversarial", "no-balance", "no-regularisation", "raq")
     assert set(gc.DEFAULT_VARIANTS) < set(gc.VARIANTS) and "adversarial-logit" not in gc.DEFAULT_VARIANTS
+
+
+def test_no_regularisation_turns_every_regulariser_off_in_both_entry_points():
+    from agents.goal_classifier import ClassifierHparams
+    from experiments.goal_classifier import unregularised
+
+    base = GoalConfig(task="point_mass", classifier_dropout=0.2)
+    config, hp = unregularised(base, ClassifierHparams(lr=1e-3))
+    assert config.classifier_dropout == 0.0 and hp.lr == 1e-3  # the learning rate is not a regulariser
+    assert (hp.weight_decay, hp.mixup_alpha, hp.label_smoothing, hp.grad_penalty) == (0.0, 0.0, 0.0, 0.0)
+    assert ClassifierHparams().weight_decay > 0 and ClassifierHparams().mixup_alpha > 0  # so the check bites
+    compare_config, regularise = gc.variant_config("no-regularisation", base)
+    assert not regularise and compare_config == config._replace(mode="adversarial")
+    kept, regularise = gc.variant_config("adversarial", base)
+    assert regularise and kept.classifier_dropout == 0.2
