@@ -88,7 +88,13 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
             "classifier_reward": config.classifier_reward, "negative_window": config.negative_window,
             "classifier_every": config.classifier_every, "classifier_steps": config.classifier_steps,
-            "classifier_dropout": config.classifier_dropout, "updates_per_step": config.updates_per_step}
+            "classifier_dropout": config.classifier_dropout, "updates_per_step": config.updates_per_step,
+            "goal_config": config_record(config)}
+
+
+def config_record(config: GoalConfig) -> dict:
+    """Every field of the loop's configuration, as JSON writes it (tuples become lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config._asdict().items()}
 
 
 def variant_config(name: str, base: GoalConfig) -> tuple[GoalConfig, bool]:
@@ -101,21 +107,35 @@ def variant_config(name: str, base: GoalConfig) -> tuple[GoalConfig, bool]:
     return config, regularise
 
 
-RECORDED = ("task", "seeds", "num_envs", "updates_per_step", "classifier_reward", "negative_window",
+# what rows written before `goal_config` was recorded can be checked on
+RECORDED = ("task", "num_envs", "updates_per_step", "classifier_reward", "negative_window",
             "classifier_every", "classifier_steps", "classifier_dropout")
 
 
-def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seeds: int, iterations: int):
-    """A finished row in `path` is reused only if it was run with this command's settings; rows from
-    older files that lack a field are not checked on it."""
-    want = {**{k: getattr(config, k) for k in RECORDED if hasattr(config, k)}, "seeds": seeds}
-    for k, v in want.items():
-        if k in row and row[k] != v:
-            raise ValueError(f"{path}: the finished row {name!r} was run with {k}={row[k]!r}, and this command asks "
-                             f"for {v!r}; give this run its own --out (finished rows in --out are reused, not rerun)")
+def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seeds: int, iterations: int,
+                       eval_envs: int | None = None):
+    """A finished row in `path` is reused only if it was run with this command's settings: every
+    field of the loop's configuration (`goal_config`), the seed count, the env-step budget and the
+    evaluation's size. Rows from older files that lack a field are not checked on it."""
+    def refuse(what, was, asked):
+        raise ValueError(f"{path}: the finished row {name!r} was run with {what}={was!r}, and this command asks "
+                         f"for {asked!r}; give this run its own --out (finished rows in --out are reused, not rerun)")
     if row.get("env_steps") and row["env_steps"][-1] != iterations * config.num_envs:
         raise ValueError(f"{path}: the finished row {name!r} ran {row['env_steps'][-1]} env steps, and this command "
                          f"asks for {iterations * config.num_envs}; give this run its own --out")
+    if "seeds" in row and row["seeds"] != seeds:
+        refuse("seeds", row["seeds"], seeds)
+    if eval_envs is not None and "eval_envs" in row and row["eval_envs"] != eval_envs:
+        refuse("eval_envs", row["eval_envs"], eval_envs)
+    if "goal_config" in row:
+        want = config_record(config)
+        for k in sorted(set(want) | set(row["goal_config"])):
+            if row["goal_config"].get(k) != want.get(k):
+                refuse(k, row["goal_config"].get(k), want.get(k))
+        return
+    for k in RECORDED:
+        if k in row and hasattr(config, k) and row[k] != getattr(config, k):
+            refuse(k, row[k], getattr(config, k))
 
 
 def row_name(name: str, setting: dict) -> str:
@@ -164,6 +184,7 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
             row = _row(name, config, seeds, chunk, history, part, time.perf_counter() - t0, traces, partial,
                        len(settings) * seeds)
             row["classifier_hparams"] = dataclasses.asdict(hps[i])
+            row["eval_envs"] = eval_envs
             out[row_name(name, s)] = row
         return out
 
@@ -332,7 +353,8 @@ def main(argv=None) -> dict:
         names = [row_name(name, s) for s in v_settings]
         if all(n in rows and not rows[n].get("partial", False) for n in names):
             for n in names:
-                check_finished_row(path, n, rows[n], variant_config(name, base)[0], args.seeds, iterations)
+                check_finished_row(path, n, rows[n], variant_config(name, base)[0], args.seeds, iterations,
+                                   args.eval_envs)
             continue
 
         def save_partial(new_rows):

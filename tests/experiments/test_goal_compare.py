@@ -52,6 +52,17 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     assert (row["classifier_every"], row["classifier_steps"], row["negative_window"]) == (3, 2, 0)
     assert row["classifier_dropout"] == 0.1
     assert row["classifier_hparams"]["grad_penalty"] == 0.0 and other["classifier_hparams"]["grad_penalty"] == 1e3
+    # the whole loop configuration too: a finished row is reused only by a command with all of it
+    import json
+
+    import pytest
+    saved, config = json.loads(json.dumps(row)), gc.variant_config("raq", base)[0]  # as read back from --out
+    assert saved["goal_config"] == gc.config_record(config) and saved["eval_envs"] == 16
+    gc.check_finished_row("out.json", "raq", saved, config, 2, 40, 16)  # the same settings: no error
+    with pytest.raises(ValueError, match=r"run with hidden_sizes=\[16\], and this command asks for \[32\]"):
+        gc.check_finished_row("out.json", "raq", saved, config._replace(hidden_sizes=(32,)), 2, 40, 16)
+    with pytest.raises(ValueError, match="run with eval_envs=16, and this command asks for 8"):
+        gc.check_finished_row("out.json", "raq", saved, config, 2, 40, 8)
     assert row["classifier_hparams"]["mixup_alpha"] == other["classifier_hparams"]["mixup_alpha"] > 0  # defaults
     # both settings use the same seeds, so differing curves mean the setting reached its runs
     assert row["curves"]["classifier_reward"] != other["curves"]["classifier_reward"]
