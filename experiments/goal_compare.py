@@ -49,7 +49,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import NO_REGULARISATION, GoalConfig, make_goal_eval_fn, make_goal_rl, unregularised
+from experiments.goal_classifier import GoalConfig, make_goal_eval_fn, make_goal_rl, unregularised
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -170,7 +170,8 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     environments (0: no evaluation); wall-clock and throughput include that time."""
     config, regularise = variant_config(name, base)
     settings = settings or [{}]
-    hps = [ClassifierHparams(**{**({} if regularise else NO_REGULARISATION), **s}) for s in settings]
+    base_hp = ClassifierHparams() if regularise else unregularised(config)[1]
+    hps = [dataclasses.replace(base_hp, **s) for s in settings]  # a swept weight overrides the zero
     clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
     init, step, env, _ = make_goal_rl(config)
     t0 = time.perf_counter()
