@@ -59,12 +59,16 @@ def check_sweep_command(tmp):
     import envs
     from envs.collection import collect_dataset, uniform_policy
     from rl_core import datasets
-    env = envs.make("inverted_pendulum", 4, backend="generalized", max_episode_steps=50)
+    # the closed-form point mass: what is checked is the sharding, and Brax would only add compiling
+    # (110 s against 60 s for this check on the 2-core machine)
+    env = envs.make("point_mass", 4, backend="jax", max_episode_steps=50)
     ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
-                         {"env": "inverted_pendulum", "ref_min_score": 5.0, "ref_max_score": 50.0})
-    path = f"{tmp}/ip.h5"
+                         {"env": "point_mass", "ref_min_score": -50.0, "ref_max_score": 0.0})
+    path = f"{tmp}/point_mass.h5"
     datasets.save(path, ds)
-    args = TINY + ["--dataset-path", path, "--grid", "cql_alpha=0,5"]
+    tiny = list(TINY)
+    tiny[tiny.index("--env") + 1], tiny[tiny.index("--backend") + 1] = "point_mass", "jax"
+    args = tiny + ["--dataset-path", path, "--grid", "cql_alpha=0,5"]
     one = sweep_cmd.main(args + ["--devices", "1", "--log-dir", f"{tmp}/one"])
     # 4 runs over 8 devices would leave devices idle; over 3 devices: 2 padding runs
     three = sweep_cmd.main(args + ["--devices", "3", "--log-dir", f"{tmp}/three"])
