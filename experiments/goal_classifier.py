@@ -28,7 +28,8 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from agents.goal_classifier import ClassifierConfig, ClassifierHparams, check_examples, make_goal_classifier
+from agents.goal_classifier import (ClassifierConfig, ClassifierHparams, GoalClassifier, check_examples,
+                                    make_goal_classifier)
 from agents.sac import SACConfig, SACHparams, make_sac
 from envs.goals import make_goal_task
 from rl_core import driver
@@ -53,6 +54,10 @@ class GoalConfig(NamedTuple):
     classifier_hidden: tuple = (256, 256)
     classifier_batch_size: int = 256
     classifier_dropout: float = 0.0  # the classifier's dropout rate (static: changing it compiles a new program)
+    # observation dimensions the classifier does not see (zeroed at its input, for positives,
+    # negatives, rewards and queries alike); e.g. reacher's fingertip velocity (6, 7), which the
+    # success examples hold near zero (`experiments/bench/classifier_probe.py`)
+    classifier_ignore: tuple = ()
     classifier_every: int = 10
     classifier_steps: int = 10
     pretrain_steps: int = 200
@@ -81,6 +86,22 @@ class GoalCarry:
     clf_metrics: dict  # metrics of the last classifier training round (logged every step)
 
 
+def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
+    """`clf` with observation dimensions `dims` zeroed wherever it reads observations."""
+    dims = tuple(int(d) for d in dims)
+    if len(set(dims)) != len(dims) or any(not 0 <= d < obs_dim for d in dims):
+        raise ValueError(f"classifier_ignore must be distinct observation dimensions in [0, {obs_dim}), got {dims}")
+    if len(dims) == obs_dim:
+        raise ValueError(f"classifier_ignore hides all {obs_dim} observation dimensions from the classifier")
+    if not dims:
+        return clf
+    keep = jnp.ones(obs_dim).at[jnp.asarray(dims)].set(0.0)
+    return GoalClassifier(init=clf.init,
+                          update=lambda s, pos, neg, *a: clf.update(s, pos * keep, neg * keep, *a),
+                          reward=lambda s, obs: clf.reward(s, obs * keep),
+                          logits=lambda s, obs: clf.logits(s, obs * keep))
+
+
 def make_goal_rl(config: GoalConfig):
     """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task)."""
     if config.mode not in MODES:
@@ -101,6 +122,7 @@ def make_goal_rl(config: GoalConfig):
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
                                                 batch_size=config.classifier_batch_size, balanced=config.balanced,
                                                 reward=config.classifier_reward, dropout=config.classifier_dropout))
+    clf = ignoring(clf, config.classifier_ignore, obs_dim)
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
 
@@ -253,6 +275,8 @@ def main(argv=None) -> dict:
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate (--no-regularisation sets it to 0)")
+    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
+                   help="observation dimensions the classifier does not see (zeroed), e.g. 6 7 on reacher")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
     p.add_argument("--classifier-every", type=int, default=10)
@@ -272,6 +296,7 @@ def main(argv=None) -> dict:
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window,
                         classifier_dropout=args.classifier_dropout,
+                        classifier_ignore=tuple(args.classifier_ignore),
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,

@@ -116,7 +116,8 @@ def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seed
                        eval_envs: int | None = None):
     """A finished row in `path` is reused only if it was run with this command's settings: every
     field of the loop's configuration (`goal_config`), the seed count, the env-step budget and the
-    evaluation's size. Rows from older files that lack a field are not checked on it."""
+    evaluation's size. A recorded configuration that lacks a newer field is taken to have run at
+    that field's default; rows from before `goal_config` are checked on `RECORDED` only."""
     def refuse(what, was, asked):
         raise ValueError(f"{path}: the finished row {name!r} was run with {what}={was!r}, and this command asks "
                          f"for {asked!r}; give this run its own --out (finished rows in --out are reused, not rerun)")
@@ -129,9 +130,11 @@ def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seed
         refuse("eval_envs", row["eval_envs"], eval_envs)
     if "goal_config" in row:
         want = config_record(config)
-        for k in sorted(set(want) | set(row["goal_config"])):
-            if row["goal_config"].get(k) != want.get(k):
-                refuse(k, row["goal_config"].get(k), want.get(k))
+        # a field added to GoalConfig after the row was written ran at its default then
+        was = {**config_record(GoalConfig()), **row["goal_config"]}
+        for k in sorted(set(want) | set(was)):
+            if was.get(k) != want.get(k):
+                refuse(k, was.get(k), want.get(k))
         return
     for k in RECORDED:
         if k in row and hasattr(config, k) and row[k] != getattr(config, k):
@@ -306,6 +309,9 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate, for every variant but no-regularisation; a static "
                         "setting, so it is not a --sweep name (rows are not renamed: give each rate its own --out)")
+    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
+                   help="observation dimensions no variant's classifier sees (zeroed), e.g. 6 7 on reacher (the "
+                        "fingertip velocity); a static setting like --classifier-dropout: give it its own --out")
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
@@ -342,7 +348,7 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
-                      classifier_dropout=args.classifier_dropout)
+                      classifier_dropout=args.classifier_dropout, classifier_ignore=tuple(args.classifier_ignore))
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

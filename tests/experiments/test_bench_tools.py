@@ -106,3 +106,19 @@ def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_pat
     assert res["rows"][1]["classifier_hparams"]["grad_penalty"] == 1.0 and out.exists()
     with pytest.raises(ValueError, match="supports tasks"):
         classifier_shape.measure("pusher", [{}])
+
+
+def test_classifier_probe_finds_the_one_dimension_a_classifier_uses():
+    from experiments.bench import classifier_probe
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    # positives have dimension 1 near 0 ("at rest"), policy states far from it; dimension 0 is
+    # spread alike in both. The classifier reads dimension 1 only.
+    pos = jax.numpy.stack([jax.random.normal(k1, (400,)), 0.01 * jax.random.normal(k2, (400,))], 1)
+    pol = jax.numpy.stack([jax.random.normal(k2, (300,)), 3.0 + jax.random.normal(k1, (300,))], 1)
+    logits = lambda o: 1.0 - jax.numpy.abs(o[:, 1])
+    out = classifier_probe.probe(logits, pos, pol, jax.random.PRNGKey(1))
+    assert out["positives_classified_success"] == 1.0 and out["policy_classified_success"] < 0.05
+    # swapping the unused dimension changes nothing; swapping the used one moves both sets across
+    assert out["positives_kept"][0] == 1.0 and out["policy_flipped"][0] == out["policy_classified_success"]
+    assert out["positives_kept"][1] < 0.05 and out["policy_flipped"][1] == 1.0
+    assert len(out["positive_mean"]) == 2 and out["policy_std"][1] > 0.5

@@ -53,6 +53,43 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(TINY._replace(classifier_dropout=1.0))
     with pytest.raises(ValueError, match="negative_window .* more than the buffer holds"):
         make_goal_rl(TINY._replace(negative_window=TINY.buffer_rows + 1))
+    with pytest.raises(ValueError, match=r"classifier_ignore must be distinct observation dimensions in \[0, 8\)"):
+        make_goal_rl(FAST._replace(classifier_ignore=(2, 8)))
+    with pytest.raises(ValueError, match="classifier_ignore must be distinct"):
+        make_goal_rl(FAST._replace(classifier_ignore=(2, 2)))
+    with pytest.raises(ValueError, match="hides all 8 observation dimensions"):
+        make_goal_rl(FAST._replace(classifier_ignore=tuple(range(8))))
+
+
+def test_ignored_dimensions_never_reach_the_classifier():
+    from agents.goal_classifier import ClassifierConfig, make_goal_classifier
+    from experiments.goal_classifier import ignoring
+    import jax.numpy as jnp
+    import numpy as np
+    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=(16,), batch_size=16))
+    blind = ignoring(clf, (1, 3), 4)
+    state = clf.init(jax.random.PRNGKey(0), 4)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (50, 4))
+    moved = obs.at[:, jnp.array([1, 3])].set(jax.random.normal(jax.random.PRNGKey(2), (50, 2)))
+    np.testing.assert_array_equal(blind.logits(state, obs), blind.logits(state, moved))
+    np.testing.assert_array_equal(blind.reward(state, obs), blind.reward(state, moved))
+    assert not np.allclose(clf.logits(state, obs), clf.logits(state, moved))
+    # updates see the zeroed inputs too: pools that differ only in ignored dimensions train alike
+    update = jax.jit(blind.update)
+    a, _ = update(state, obs[:25], obs[25:])
+    b, _ = update(state, moved[:25], moved[25:])
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(x, y)
+    # and the loop's classifier is the blind one: after its pre-training (in init), Adam's second
+    # moment of the first layer's kernel is exactly 0 on the rows of the ignored inputs only
+    init, _, _, _ = make_goal_rl(FAST._replace(classifier_ignore=(2, 3)))
+    opt = jax.jit(init)(jax.random.PRNGKey(0), SACHparams(), ClassifierHparams()).clf.opt
+    nu = [leaf for path, leaf in jax.tree_util.tree_leaves_with_path(opt)
+          if "nu" in jax.tree_util.keystr(path) and "Dense_0" in jax.tree_util.keystr(path)
+          and "kernel" in jax.tree_util.keystr(path)]
+    rows = np.abs(np.asarray(nu[0])).sum(1)  # one per observation dimension
+    assert len(nu) == 1 and rows.shape == (8,)
+    assert (rows[[2, 3]] == 0).all() and (rows[[0, 1, 4, 5, 6, 7]] > 0).all()
 
 
 def test_the_logit_reward_option_reaches_the_loop():

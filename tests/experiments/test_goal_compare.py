@@ -63,6 +63,11 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
         gc.check_finished_row("out.json", "raq", saved, config._replace(hidden_sizes=(32,)), 2, 40, 16)
     with pytest.raises(ValueError, match="run with eval_envs=16, and this command asks for 8"):
         gc.check_finished_row("out.json", "raq", saved, config, 2, 40, 8)
+    # a row recorded before a GoalConfig field existed ran at that field's default
+    older = {**saved, "goal_config": {k: v for k, v in saved["goal_config"].items() if k != "classifier_ignore"}}
+    gc.check_finished_row("out.json", "raq", older, config, 2, 40, 16)
+    with pytest.raises(ValueError, match=r"run with classifier_ignore=\[\], and this command asks for \[6, 7\]"):
+        gc.check_finished_row("out.json", "raq", older, config._replace(classifier_ignore=(6, 7)), 2, 40, 16)
     assert row["classifier_hparams"]["mixup_alpha"] == other["classifier_hparams"]["mixup_alpha"] > 0  # defaults
     # both settings use the same seeds, so differing curves mean the setting reached its runs
     assert row["curves"]["classifier_reward"] != other["curves"]["classifier_reward"]
