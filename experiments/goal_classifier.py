@@ -102,6 +102,14 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
                           logits=lambda s, obs: clf.logits(s, obs * keep))
 
 
+def loop_classifier(config: GoalConfig, obs_dim: int) -> GoalClassifier:
+    """The success classifier that `make_goal_rl(config)` trains (for reading its `carry.clf` afterwards)."""
+    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
+                                                batch_size=config.classifier_batch_size, balanced=config.balanced,
+                                                reward=config.classifier_reward, dropout=config.classifier_dropout))
+    return ignoring(clf, config.classifier_ignore, obs_dim)
+
+
 def make_goal_rl(config: GoalConfig):
     """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task)."""
     if config.mode not in MODES:
@@ -119,10 +127,7 @@ def make_goal_rl(config: GoalConfig):
                     autoreset=config.autoreset)
     obs_dim = env.spec.observation_size
     sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
-    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
-                                                batch_size=config.classifier_batch_size, balanced=config.balanced,
-                                                reward=config.classifier_reward, dropout=config.classifier_dropout))
-    clf = ignoring(clf, config.classifier_ignore, obs_dim)
+    clf = loop_classifier(config, obs_dim)
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
     capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
 

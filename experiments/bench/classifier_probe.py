@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.goal_classifier import ClassifierConfig, ClassifierHparams, make_goal_classifier
+from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_rl
+from experiments.goal_classifier import GoalConfig, loop_classifier, make_goal_rl
 from rl_core import driver
 from rl_core.logging import write_json
 
@@ -48,12 +48,13 @@ def probe(clf_logits, positives: jax.Array, policy: jax.Array, key) -> dict:
 
 
 def run(task: str, steps: int, num_envs: int, updates_per_step: int, seed: int = 0, backend: str = "mjx",
-        policy_rows: int = 50, chunk: int = 500) -> dict:
+        policy_rows: int = 50, chunk: int = 500, classifier_ignore: tuple = (), classifier_dropout: float = 0.0) -> dict:
     iterations = max(steps // num_envs, 1)
     if policy_rows > iterations:
         raise ValueError(f"policy_rows ({policy_rows}) is more than the run's {iterations} vector steps")
     config = GoalConfig(task=task, backend=backend, mode="adversarial", num_envs=num_envs,
-                        buffer_rows=iterations, updates_per_step=updates_per_step)
+                        buffer_rows=iterations, updates_per_step=updates_per_step,
+                        classifier_ignore=tuple(classifier_ignore), classifier_dropout=classifier_dropout)
     init, step, _, task_ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(seed), SACHparams(), ClassifierHparams())
     res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=min(chunk, iterations),
@@ -66,12 +67,11 @@ def run(task: str, steps: int, num_envs: int, updates_per_step: int, seed: int =
     policy = jnp.asarray(obs)[last].reshape(-1, obs.shape[-1])
     policy = policy[~np.asarray(task_.success(policy))]
     held_out = task_.sample_success_examples(jax.random.PRNGKey(12345), 500)
-    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
-                                                batch_size=config.classifier_batch_size))
+    clf = loop_classifier(config, obs_dim=obs.shape[-1])
     logits = jax.jit(lambda o: clf.logits(c.clf, o))
     out = probe(logits, held_out, policy, jax.random.PRNGKey(seed + 1))
     out.update(task=task, steps=iterations * num_envs, num_envs=num_envs, updates_per_step=updates_per_step,
-               seed=seed, final=res.history[-1], device=jax.devices()[0].device_kind)
+               seed=seed, classifier_ignore=list(config.classifier_ignore), classifier_dropout=classifier_dropout, final=res.history[-1], device=jax.devices()[0].device_kind)
     return out
 
 
@@ -95,12 +95,17 @@ def main(argv=None) -> dict:
     p.add_argument("--updates-per-step", type=int, default=8)
     p.add_argument("--policy-rows", type=int, default=50, help="probe on the last this many vector steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
+                   help="observation dimensions hidden from the classifier (as goal_classifier's flag); "
+                        "their swaps then change nothing")
+    p.add_argument("--classifier-dropout", type=float, default=0.0)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     for f in ("steps", "num_envs", "updates_per_step", "policy_rows"):
         if getattr(args, f) <= 0:
             p.error(f"--{f.replace('_', '-')} must be positive, got {getattr(args, f)}")
-    result = run(args.task, args.steps, args.num_envs, args.updates_per_step, args.seed, args.backend, args.policy_rows)
+    result = run(args.task, args.steps, args.num_envs, args.updates_per_step, args.seed, args.backend, args.policy_rows,
+                 classifier_ignore=tuple(args.classifier_ignore), classifier_dropout=args.classifier_dropout)
     print(f"[{result['device']}] {args.task}, adversarial, {result['steps']} env steps: "
           f"true success {result['final']['true_success_rate']:.2f}")
     print(table(result))

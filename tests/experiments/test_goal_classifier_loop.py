@@ -63,7 +63,7 @@ def test_bad_configuration_fails_clearly():
 
 def test_ignored_dimensions_never_reach_the_classifier():
     from agents.goal_classifier import ClassifierConfig, make_goal_classifier
-    from experiments.goal_classifier import ignoring
+    from experiments.goal_classifier import ignoring, loop_classifier
     import jax.numpy as jnp
     import numpy as np
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=(16,), batch_size=16))
@@ -82,14 +82,21 @@ def test_ignored_dimensions_never_reach_the_classifier():
         np.testing.assert_array_equal(x, y)
     # and the loop's classifier is the blind one: after its pre-training (in init), Adam's second
     # moment of the first layer's kernel is exactly 0 on the rows of the ignored inputs only
-    init, _, _, _ = make_goal_rl(FAST._replace(classifier_ignore=(2, 3)))
-    opt = jax.jit(init)(jax.random.PRNGKey(0), SACHparams(), ClassifierHparams()).clf.opt
+    config = FAST._replace(classifier_ignore=(2, 3))
+    init, _, _, _ = make_goal_rl(config)
+    loop_clf = jax.jit(init)(jax.random.PRNGKey(0), SACHparams(), ClassifierHparams()).clf
+    opt = loop_clf.opt
     nu = [leaf for path, leaf in jax.tree_util.tree_leaves_with_path(opt)
           if "nu" in jax.tree_util.keystr(path) and "Dense_0" in jax.tree_util.keystr(path)
           and "kernel" in jax.tree_util.keystr(path)]
     rows = np.abs(np.asarray(nu[0])).sum(1)  # one per observation dimension
     assert len(nu) == 1 and rows.shape == (8,)
     assert (rows[[2, 3]] == 0).all() and (rows[[0, 1, 4, 5, 6, 7]] > 0).all()
+    # loop_classifier(config), which tools such as the feature probe use to read carry.clf, is blind too
+    reader = loop_classifier(config, 8)
+    obs8 = jax.random.normal(jax.random.PRNGKey(3), (20, 8))
+    np.testing.assert_array_equal(reader.logits(loop_clf, obs8), reader.logits(loop_clf, obs8.at[:, 2:4].set(5.0)))
+    assert not np.allclose(reader.logits(loop_clf, obs8), reader.logits(loop_clf, obs8.at[:, 0].set(5.0)))
 
 
 def test_the_logit_reward_option_reaches_the_loop():
