@@ -31,6 +31,13 @@ class GoalTask(NamedTuple):
     sample_success_examples: Callable[[jax.Array, int], jax.Array]
     threshold: float
     state_at_distance: Callable[[jax.Array, jax.Array], jax.Array] | None = None
+    velocity_dims: tuple = ()  # the observation dimensions that are velocities
+
+
+# which observation dimensions are velocities, per task: point_mass [pos 2, vel 2, goal 2, goal - pos 2];
+# Brax reacher [cos 2, sin 2, target 2, fingertip velocity xy 2, tip - target 3]; Brax pusher
+# [arm qpos 7, arm qvel 7, tip 3, object 3, goal 3]
+VELOCITY_DIMS = {"point_mass": (2, 3), "reacher": (6, 7), "pusher": tuple(range(7, 14))}
 
 
 POINT_MASS_RADIUS = 0.03
@@ -59,7 +66,7 @@ def _point_mass_task() -> GoalTask:
         vel = 0.05 * jax.random.normal(k_vel, (2,))
         return jnp.concatenate([pos, vel, goal, goal - pos])
 
-    return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS, at)
+    return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS, at, VELOCITY_DIMS["point_mass"])
 
 
 def _brax_env(name: str, backend: str):
@@ -98,7 +105,7 @@ def _reacher_task(backend: str) -> GoalTask:
         return env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))
 
     return GoalTask("reacher", "reacher", success, lambda key, n: jax.vmap(one)(jax.random.split(key, n)),
-                    REACHER_RADIUS, at)
+                    REACHER_RADIUS, at, VELOCITY_DIMS["reacher"])
 
 
 def _pusher_task(backend: str) -> GoalTask:
@@ -116,7 +123,7 @@ def _pusher_task(backend: str) -> GoalTask:
         return env._get_obs(env.pipeline_init(q, jnp.zeros(env.sys.qd_size())))
 
     return GoalTask("pusher", "pusher", success, lambda key, n: jax.vmap(one)(jax.random.split(key, n)),
-                    PUSHER_RADIUS)
+                    PUSHER_RADIUS, velocity_dims=VELOCITY_DIMS["pusher"])
 
 
 GOAL_TASKS = ("point_mass", "reacher", "pusher")

@@ -31,7 +31,7 @@ import envs
 from agents.goal_classifier import (ClassifierConfig, ClassifierHparams, GoalClassifier, check_examples,
                                     make_goal_classifier)
 from agents.sac import SACConfig, SACHparams, make_sac
-from envs.goals import make_goal_task
+from envs.goals import VELOCITY_DIMS, make_goal_task
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
 from rl_core.logging import write_json
@@ -100,6 +100,24 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
                           update=lambda s, pos, neg, *a: clf.update(s, pos * keep, neg * keep, *a),
                           reward=lambda s, obs: clf.reward(s, obs * keep),
                           logits=lambda s, obs: clf.logits(s, obs * keep))
+
+
+def ignore_dims(values, task: str) -> tuple:
+    """`--classifier-ignore` values as observation dimensions: integers, or `velocity` for the task's
+    velocity dimensions (`envs.goals.VELOCITY_DIMS`)."""
+    dims = []
+    for v in values:
+        if str(v) == "velocity":
+            if task not in VELOCITY_DIMS:
+                raise ValueError(f"classifier_ignore: task {task!r} names no velocity dimensions; give the "
+                                 f"dimensions as integers")
+            dims.extend(VELOCITY_DIMS[task])
+        else:
+            try:
+                dims.append(int(v))
+            except ValueError:
+                raise ValueError(f"classifier_ignore: {v!r} is neither an observation dimension nor 'velocity'") from None
+    return tuple(dims)
 
 
 def loop_classifier(config: GoalConfig, obs_dim: int) -> GoalClassifier:
@@ -280,8 +298,9 @@ def main(argv=None) -> dict:
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate (--no-regularisation sets it to 0)")
-    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
-                   help="observation dimensions the classifier does not see (zeroed), e.g. 6 7 on reacher")
+    p.add_argument("--classifier-ignore", nargs="+", default=[], metavar="DIM",
+                   help="observation dimensions the classifier does not see (zeroed), e.g. 6 7 on reacher; "
+                        "'velocity' names the task's velocity dimensions")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates-per-step", type=int, default=8, help="SAC updates per iteration")
     p.add_argument("--classifier-every", type=int, default=10)
@@ -301,7 +320,7 @@ def main(argv=None) -> dict:
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window,
                         classifier_dropout=args.classifier_dropout,
-                        classifier_ignore=tuple(args.classifier_ignore),
+                        classifier_ignore=ignore_dims(args.classifier_ignore, args.task),
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,

@@ -49,7 +49,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_eval_fn, make_goal_rl, unregularised
+from experiments.goal_classifier import GoalConfig, ignore_dims, make_goal_eval_fn, make_goal_rl, unregularised
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -309,9 +309,10 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate, for every variant but no-regularisation; a static "
                         "setting, so it is not a --sweep name (rows are not renamed: give each rate its own --out)")
-    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
+    p.add_argument("--classifier-ignore", nargs="+", default=[], metavar="DIM",
                    help="observation dimensions no variant's classifier sees (zeroed), e.g. 6 7 on reacher (the "
-                        "fingertip velocity); a static setting like --classifier-dropout: give it its own --out")
+                        "fingertip velocity), or 'velocity' for the task's velocity dimensions (recorded as "
+                        "integers); a static setting like --classifier-dropout: give it its own --out")
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
@@ -348,7 +349,7 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
-                      classifier_dropout=args.classifier_dropout, classifier_ignore=tuple(args.classifier_ignore))
+                      classifier_dropout=args.classifier_dropout, classifier_ignore=ignore_dims(args.classifier_ignore, args.task))
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

@@ -24,7 +24,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, loop_classifier, make_goal_rl
+from experiments.goal_classifier import GoalConfig, ignore_dims, loop_classifier, make_goal_rl
 from rl_core import driver
 from rl_core.logging import write_json
 
@@ -95,8 +95,8 @@ def main(argv=None) -> dict:
     p.add_argument("--updates-per-step", type=int, default=8)
     p.add_argument("--policy-rows", type=int, default=50, help="probe on the last this many vector steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--classifier-ignore", type=int, nargs="+", default=[], metavar="DIM",
-                   help="observation dimensions hidden from the classifier (as goal_classifier's flag); "
+    p.add_argument("--classifier-ignore", nargs="+", default=[], metavar="DIM",
+                   help="observation dimensions hidden from the classifier, or 'velocity' (as goal_classifier's flag); "
                         "their swaps then change nothing")
     p.add_argument("--classifier-dropout", type=float, default=0.0)
     p.add_argument("--out", default=None)
@@ -105,7 +105,7 @@ def main(argv=None) -> dict:
         if getattr(args, f) <= 0:
             p.error(f"--{f.replace('_', '-')} must be positive, got {getattr(args, f)}")
     result = run(args.task, args.steps, args.num_envs, args.updates_per_step, args.seed, args.backend, args.policy_rows,
-                 classifier_ignore=tuple(args.classifier_ignore), classifier_dropout=args.classifier_dropout)
+                 classifier_ignore=ignore_dims(args.classifier_ignore, args.task), classifier_dropout=args.classifier_dropout)
     print(f"[{result['device']}] {args.task}, adversarial, {result['steps']} env steps: "
           f"true success {result['final']['true_success_rate']:.2f}")
     print(table(result))

@@ -123,6 +123,39 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
         np.testing.assert_array_equal(task.success(obs), [True, True, False, False])
 
 
+@pytest.mark.parametrize("task_name", GOAL_TASKS)
+def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alone(task_name):
+    # same positions, random joint velocities: exactly the velocity dimensions change
+    from types import SimpleNamespace
+    from envs.goals import VELOCITY_DIMS, _brax_env
+    from envs.point_mass import observation
+    task = make_goal_task(task_name, backend="generalized")
+    assert task.velocity_dims == VELOCITY_DIMS[task_name]
+    k_q, k_qd = jax.random.split(jax.random.PRNGKey(3))
+    if task_name == "point_mass":
+        q, goal = jax.random.normal(k_q, (2,)), jnp.array([0.1, -0.1])
+        still = observation(SimpleNamespace(qpos=q, qvel=jnp.zeros(2)), goal)
+        moving = observation(SimpleNamespace(qpos=q, qvel=jax.random.normal(k_qd, (2,))), goal)
+    else:
+        env = _brax_env(task_name, "generalized")
+        q = env.reset(k_q).pipeline_state.q
+        qd = jax.random.normal(k_qd, (env.sys.qd_size(),))
+        obs = jax.jit(lambda qd: env._get_obs(env.pipeline_init(q, qd)))
+        still, moving = obs(jnp.zeros_like(qd)), obs(qd)
+    changed = np.flatnonzero(np.abs(np.asarray(moving - still)) > 1e-6)
+    assert tuple(changed) == task.velocity_dims
+
+
+def test_ignore_dims_reads_integers_and_velocity():
+    from experiments.goal_classifier import ignore_dims
+    assert ignore_dims(["velocity", "0"], "pusher") == (7, 8, 9, 10, 11, 12, 13, 0)
+    assert ignore_dims([6, "7"], "reacher") == (6, 7)
+    with pytest.raises(ValueError, match="classifier_ignore.*'fast'"):
+        ignore_dims(["fast"], "reacher")
+    with pytest.raises(ValueError, match="classifier_ignore.*no velocity"):
+        ignore_dims(["velocity"], "my_task")
+
+
 def test_flatten_time_major_is_env_major_and_closes_last_episodes():
     env = envs.make("point_mass", 2, backend="jax", max_episode_steps=4)
     traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.zeros((2, 2)), k, 6))(jax.random.PRNGKey(0))
