@@ -58,7 +58,7 @@ def run(task: str, steps: int, num_envs: int, updates_per_step: int, seed: int =
     init, step, _, task_ = make_goal_rl(config)
     carry = jax.jit(init)(jax.random.PRNGKey(seed), SACHparams(), ClassifierHparams())
     res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=min(chunk, iterations),
-                                                      progress=False))
+                                                      progress=True))  # tqdm bar on stderr, moved after each chunk
     c = res.carry
     # the last `policy_rows` vector steps of the buffer (rows are written in order, no wrap: the
     # buffer holds every iteration), minus any true successes
