@@ -71,7 +71,8 @@ def run(task: str, steps: int, num_envs: int, updates_per_step: int, seed: int =
     logits = jax.jit(lambda o: clf.logits(c.clf, o))
     out = probe(logits, held_out, policy, jax.random.PRNGKey(seed + 1))
     out.update(task=task, steps=iterations * num_envs, num_envs=num_envs, updates_per_step=updates_per_step,
-               seed=seed, classifier_ignore=list(config.classifier_ignore), classifier_dropout=classifier_dropout, final=res.history[-1], device=jax.devices()[0].device_kind)
+               seed=seed, classifier_ignore=list(config.classifier_ignore), classifier_dropout=classifier_dropout,
+               final=res.history[-1], device=jax.devices()[0].device_kind)
     return out
 
 
