@@ -120,6 +120,14 @@ def ignore_dims(values, task: str) -> tuple:
     return tuple(dims)
 
 
+def ignore_arg(parser, values, task: str) -> tuple:
+    """`ignore_dims` for a command line: a bad `--classifier-ignore` ends in `parser.error`, not a traceback."""
+    try:
+        return ignore_dims(values, task)
+    except ValueError as e:
+        parser.error(str(e).replace("classifier_ignore:", "--classifier-ignore:", 1))
+
+
 def loop_classifier(config: GoalConfig, obs_dim: int) -> GoalClassifier:
     """The success classifier that `make_goal_rl(config)` trains (for reading its `carry.clf` afterwards)."""
     clf = make_goal_classifier(ClassifierConfig(hidden_sizes=config.classifier_hidden,
@@ -320,7 +328,7 @@ def main(argv=None) -> dict:
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window,
                         classifier_dropout=args.classifier_dropout,
-                        classifier_ignore=ignore_dims(args.classifier_ignore, args.task),
+                        classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task),
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),
                         updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,

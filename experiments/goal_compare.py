@@ -49,7 +49,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, ignore_dims, make_goal_eval_fn, make_goal_rl, unregularised
+from experiments.goal_classifier import GoalConfig, ignore_arg, make_goal_eval_fn, make_goal_rl, unregularised
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -349,7 +349,8 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
-                      classifier_dropout=args.classifier_dropout, classifier_ignore=ignore_dims(args.classifier_ignore, args.task))
+                      classifier_dropout=args.classifier_dropout,
+                      classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task))
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

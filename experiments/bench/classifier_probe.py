@@ -24,7 +24,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, ignore_dims, loop_classifier, make_goal_rl
+from experiments.goal_classifier import GoalConfig, ignore_arg, loop_classifier, make_goal_rl
 from rl_core import driver
 from rl_core.logging import write_json
 
@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
         if getattr(args, f) <= 0:
             p.error(f"--{f.replace('_', '-')} must be positive, got {getattr(args, f)}")
     result = run(args.task, args.steps, args.num_envs, args.updates_per_step, args.seed, args.backend, args.policy_rows,
-                 classifier_ignore=ignore_dims(args.classifier_ignore, args.task), classifier_dropout=args.classifier_dropout)
+                 classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task), classifier_dropout=args.classifier_dropout)
     print(f"[{result['device']}] {args.task}, adversarial, {result['steps']} env steps: "
           f"true success {result['final']['true_success_rate']:.2f}")
     print(table(result))

@@ -156,6 +156,17 @@ def test_ignore_dims_reads_integers_and_velocity():
         ignore_dims(["velocity"], "my_task")
 
 
+@pytest.mark.parametrize("module", ["experiments.goal_classifier", "experiments.goal_compare",
+                                    "experiments.bench.classifier_probe"])
+def test_a_bad_classifier_ignore_is_a_usage_error_naming_the_flag(module, capsys):
+    import importlib
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as e:
+        main(["--task", "reacher", "--classifier-ignore", "6", "fast"])
+    assert e.value.code == 2
+    assert "--classifier-ignore: 'fast' is neither an observation dimension nor 'velocity'" in capsys.readouterr().err
+
+
 def test_flatten_time_major_is_env_major_and_closes_last_episodes():
     env = envs.make("point_mass", 2, backend="jax", max_episode_steps=4)
     traj = jax.jit(lambda k: rollout(env, lambda o, k: jnp.zeros((2, 2)), k, 6))(jax.random.PRNGKey(0))
