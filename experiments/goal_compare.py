@@ -261,12 +261,13 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
             # one colour per variant in every panel (the oracle has no curve in the last one)
             ax.plot(x, m, label=name, color=f"C{i % 10}")
             ax.fill_between(x, m - s, m + s, alpha=0.2, color=f"C{i % 10}")
-    axes[0].set_title(f"{task}: true success while training (stochastic)")
-    axes[1].set_title(f"{task}: true success, deterministic evaluation")
+    # two-line titles: on one line the three overlap at this width
+    axes[0].set_title(f"{task}: true success\nwhile training (stochastic)")
+    axes[1].set_title(f"{task}: true success,\ndeterministic evaluation")
     if not any(EVAL in r["curves"] for r in rows.values()):
         axes[1].text(0.5, 0.5, "no deterministic evaluation in these rows\n(run with --eval-envs 0, or older files)",
                      ha="center", va="center", transform=axes[1].transAxes)
-    axes[2].set_title(f"{task}: mean classifier reward on policy states (log D, or the logit where named)")
+    axes[2].set_title(f"{task}: mean classifier reward on policy states\n(log D, or the logit where named)")
     for ax in axes:
         ax.set_xlabel("environment steps per seed")
     axes[0].legend()
