@@ -102,30 +102,30 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
                           logits=lambda s, obs: clf.logits(s, obs * keep))
 
 
-def ignore_dims(values, task: str) -> tuple:
+def ignore_dims(values, task: str, field: str = "classifier_ignore") -> tuple:
     """`--classifier-ignore` values as observation dimensions: integers, or `velocity` for the task's
-    velocity dimensions (`envs.goals.VELOCITY_DIMS`)."""
+    velocity dimensions (`envs.goals.VELOCITY_DIMS`). Errors name `field`."""
     dims = []
     for v in values:
         if str(v) == "velocity":
             if task not in VELOCITY_DIMS:
-                raise ValueError(f"classifier_ignore: task {task!r} names no velocity dimensions; give the "
+                raise ValueError(f"{field}: task {task!r} names no velocity dimensions; give the "
                                  f"dimensions as integers")
             dims.extend(VELOCITY_DIMS[task])
         else:
             try:
                 dims.append(int(v))
             except ValueError:
-                raise ValueError(f"classifier_ignore: {v!r} is neither an observation dimension nor 'velocity'") from None
+                raise ValueError(f"{field}: {v!r} is neither an observation dimension nor 'velocity'") from None
     return tuple(dims)
 
 
 def ignore_arg(parser, values, task: str) -> tuple:
     """`ignore_dims` for a command line: a bad `--classifier-ignore` ends in `parser.error`, not a traceback."""
     try:
-        return ignore_dims(values, task)
+        return ignore_dims(values, task, field="--classifier-ignore")
     except ValueError as e:
-        parser.error(str(e).replace("classifier_ignore:", "--classifier-ignore:", 1))
+        parser.error(str(e))
 
 
 def loop_classifier(config: GoalConfig, obs_dim: int) -> GoalClassifier:
