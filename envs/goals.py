@@ -38,6 +38,8 @@ class GoalTask(NamedTuple):
 # Brax reacher [cos 2, sin 2, target 2, fingertip velocity xy 2, tip - target 3]; Brax pusher
 # [arm qpos 7, arm qvel 7, tip 3, object 3, goal 3]
 VELOCITY_DIMS = {"point_mass": (2, 3), "reacher": (6, 7), "pusher": tuple(range(7, 14))}
+# observation sizes, from the same layouts (so a command line can check dimensions before building an env)
+OBS_DIMS = {"point_mass": 8, "reacher": 11, "pusher": 23}
 
 
 POINT_MASS_RADIUS = 0.03

@@ -31,7 +31,7 @@ import envs
 from agents.goal_classifier import (ClassifierConfig, ClassifierHparams, GoalClassifier, check_examples,
                                     make_goal_classifier)
 from agents.sac import SACConfig, SACHparams, make_sac
-from envs.goals import VELOCITY_DIMS, make_goal_task
+from envs.goals import OBS_DIMS, VELOCITY_DIMS, make_goal_task
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
 from rl_core.logging import write_json
@@ -104,7 +104,8 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
 
 def ignore_dims(values, task: str, field: str = "classifier_ignore") -> tuple:
     """`--classifier-ignore` values as observation dimensions: integers, or `velocity` for the task's
-    velocity dimensions (`envs.goals.VELOCITY_DIMS`). Errors name `field`."""
+    velocity dimensions (`envs.goals.VELOCITY_DIMS`). For a task in `envs.goals.OBS_DIMS` the range is
+    checked here too. Errors name `field`."""
     dims = []
     for v in values:
         if str(v) == "velocity":
@@ -117,6 +118,11 @@ def ignore_dims(values, task: str, field: str = "classifier_ignore") -> tuple:
                 dims.append(int(v))
             except ValueError:
                 raise ValueError(f"{field}: {v!r} is neither an observation dimension nor 'velocity'") from None
+    size = OBS_DIMS.get(task)
+    if size is not None:
+        bad = [d for d in dims if not 0 <= d < size]
+        if bad:
+            raise ValueError(f"{field}: {task} observations have {size} dimensions (0 to {size - 1}), got {bad}")
     return tuple(dims)
 
 

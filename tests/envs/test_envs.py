@@ -127,7 +127,7 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
 def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alone(task_name):
     # same positions, random joint velocities: exactly the velocity dimensions change
     from types import SimpleNamespace
-    from envs.goals import VELOCITY_DIMS, _brax_env
+    from envs.goals import OBS_DIMS, VELOCITY_DIMS, _brax_env
     from envs.point_mass import observation
     task = make_goal_task(task_name, backend="generalized")
     assert task.velocity_dims == VELOCITY_DIMS[task_name]
@@ -144,6 +144,7 @@ def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alon
         still, moving = obs(jnp.zeros_like(qd)), obs(qd)
     changed = np.flatnonzero(np.abs(np.asarray(moving - still)) > 1e-6)
     assert tuple(changed) == task.velocity_dims
+    assert still.shape == (OBS_DIMS[task_name],)
 
 
 def test_ignore_dims_reads_integers_and_velocity():
@@ -154,6 +155,9 @@ def test_ignore_dims_reads_integers_and_velocity():
         ignore_dims(["fast"], "reacher")
     with pytest.raises(ValueError, match="classifier_ignore.*no velocity"):
         ignore_dims(["velocity"], "my_task")
+    with pytest.raises(ValueError, match=r"classifier_ignore: reacher observations have 11 dimensions \(0 to 10\), got \[11, -1\]"):
+        ignore_dims([6, 11, -1], "reacher")
+    assert ignore_dims([40], "my_task") == (40,)  # unknown size: checked when the env is built
 
 
 @pytest.mark.parametrize("module", ["experiments.goal_classifier", "experiments.goal_compare",
