@@ -86,13 +86,18 @@ class GoalCarry:
     clf_metrics: dict  # metrics of the last classifier training round (logged every step)
 
 
+def check_ignored(dims: tuple, obs_dim: int, field: str = "classifier_ignore") -> None:
+    """Dimensions to hide must be distinct, inside the observation, and leave the classifier something."""
+    if len(set(dims)) != len(dims) or any(not 0 <= d < obs_dim for d in dims):
+        raise ValueError(f"{field} must be distinct observation dimensions in [0, {obs_dim}), got {dims}")
+    if len(dims) == obs_dim:
+        raise ValueError(f"{field} hides all {obs_dim} observation dimensions from the classifier")
+
+
 def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
     """`clf` with observation dimensions `dims` zeroed wherever it reads observations."""
     dims = tuple(int(d) for d in dims)
-    if len(set(dims)) != len(dims) or any(not 0 <= d < obs_dim for d in dims):
-        raise ValueError(f"classifier_ignore must be distinct observation dimensions in [0, {obs_dim}), got {dims}")
-    if len(dims) == obs_dim:
-        raise ValueError(f"classifier_ignore hides all {obs_dim} observation dimensions from the classifier")
+    check_ignored(dims, obs_dim)
     if not dims:
         return clf
     keep = jnp.ones(obs_dim).at[jnp.asarray(dims)].set(0.0)
@@ -104,8 +109,8 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
 
 def ignore_dims(values, task: str, field: str = "classifier_ignore") -> tuple:
     """`--classifier-ignore` values as observation dimensions: integers, or `velocity` for the task's
-    velocity dimensions (`envs.goals.VELOCITY_DIMS`). For a task in `envs.goals.OBS_DIMS` the range is
-    checked here too. Errors name `field`."""
+    velocity dimensions (`envs.goals.VELOCITY_DIMS`). For a task in `envs.goals.OBS_DIMS` they are
+    checked here (`check_ignored`), before any env is built. Errors name `field`."""
     dims = []
     for v in values:
         if str(v) == "velocity":
@@ -118,12 +123,10 @@ def ignore_dims(values, task: str, field: str = "classifier_ignore") -> tuple:
                 dims.append(int(v))
             except ValueError:
                 raise ValueError(f"{field}: {v!r} is neither an observation dimension nor 'velocity'") from None
-    size = OBS_DIMS.get(task)
-    if size is not None:
-        bad = [d for d in dims if not 0 <= d < size]
-        if bad:
-            raise ValueError(f"{field}: {task} observations have {size} dimensions (0 to {size - 1}), got {bad}")
-    return tuple(dims)
+    dims = tuple(dims)
+    if task in OBS_DIMS:
+        check_ignored(dims, OBS_DIMS[task], field)
+    return dims
 
 
 def ignore_arg(parser, values, task: str) -> tuple:

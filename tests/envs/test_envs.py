@@ -155,8 +155,10 @@ def test_ignore_dims_reads_integers_and_velocity():
         ignore_dims(["fast"], "reacher")
     with pytest.raises(ValueError, match="classifier_ignore.*no velocity"):
         ignore_dims(["velocity"], "my_task")
-    with pytest.raises(ValueError, match=r"classifier_ignore: reacher observations have 11 dimensions \(0 to 10\), got \[11, -1\]"):
+    with pytest.raises(ValueError, match=r"classifier_ignore must be distinct observation dimensions in \[0, 11\), got \(6, 11, -1\)"):
         ignore_dims([6, 11, -1], "reacher")
+    with pytest.raises(ValueError, match=r"classifier_ignore must be distinct .* got \(6, 7, 6\)"):
+        ignore_dims(["velocity", 6], "reacher")
     assert ignore_dims([40], "my_task") == (40,)  # unknown size: checked when the env is built
 
 
