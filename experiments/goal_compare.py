@@ -65,8 +65,10 @@ VARIANTS = {
 DEFAULT_VARIANTS = ("oracle", "naive", "adversarial", "no-balance", "no-regularisation", "raq")  # the six
 
 
+# env_reward: the environment's own (dense) reward per training step, which only the oracle optimises: it
+# shows whether a run is getting closer while its success is still 0 (absent from older files)
 CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
-          "positive_fraction", "eval/success_rate", "eval/final_success")  # eval/*: absent with --eval-envs 0
+          "positive_fraction", "env_reward", "eval/success_rate", "eval/final_success")  # eval/*: not with --eval-envs 0
 
 
 def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
@@ -276,16 +278,19 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     save_figure(fig, png, dpi=120)
     plt.close(fig)
     lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
-             "| classifier reward | policy-state accuracy | seeds | env steps | wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| classifier reward | policy-state accuracy | task reward per step (first -> last) | seeds | env steps "
+             "| wall (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
         ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
                    for k in (EVAL, "eval/final_success"))
         label = f"{name} (partial: killed before the end)" if r.get("partial") else name
+        er = r["curves"].get("env_reward")
+        task_r = "n/a" if er is None else \
+            f"{np.mean(er['mean'][:chunks]):.3f} -> {final(r, 'env_reward', chunks)[0]:.3f}"
         unit = " (logit)" if r.get("classifier_reward") == "logit" else ""  # not comparable with log D rows
         lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f}{unit} | "
-                     f"{acc[0]:.2f} | {r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
+                     f"{acc[0]:.2f} | {task_r} | {r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
     write_text(os.path.join(out, f"{task}-goal-compare.md"), md + "\n")

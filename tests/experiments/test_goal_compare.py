@@ -83,8 +83,12 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     per_run = np.asarray(row["curves"]["true_success_rate"]["per_run"])
     assert per_run.shape == (2, 2) and np.allclose(per_run.mean(1), row["curves"]["true_success_rate"]["mean"])
     assert np.allclose(gc.final(row, "true_success_rate", 2), (per_run.mean(0).mean(), per_run.mean(0).std()))
+    # the environment's own reward per step, first chunk -> last, as the report's task-reward column
+    er = row["curves"]["env_reward"]["mean"]
+    assert len(er) == 2 and all(np.isfinite(er))
     md = gc.write_report({"raq": row}, str(tmp_path), "point_mass", 1)
     assert "| raq |" in md and os.path.exists(tmp_path / "point_mass-goal-compare.png")
+    assert f"| {er[0]:.3f} -> {er[1]:.3f} |" in md
     assert "| raq | 0." in md  # the eval column is filled
     swept = {"oracle": _row([0.5, 0.5], [0, 0]), "adversarial[grad_penalty=0]": _row([0.1, 0.4], [-1, -1])}
     assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle [true_success_rate]" in \
