@@ -319,6 +319,9 @@ def main(argv=None) -> dict:
                    help="observation dimensions no variant's classifier sees (zeroed), e.g. 6 7 on reacher (the "
                         "fingertip velocity), or 'velocity' for the task's velocity dimensions (recorded as "
                         "integers); a static setting like --classifier-dropout: give it its own --out")
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="steps per episode, in training and in the evaluation (default: the environment's own, "
+                        "1000 for the Brax tasks); a static setting: give it its own --out")
     p.add_argument("--chunks", type=int, default=10, help="logged chunks over the run")
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
@@ -346,6 +349,8 @@ def main(argv=None) -> dict:
         return rows
     if args.seeds <= 0 or args.steps < args.num_envs:
         p.error("--seeds must be positive and --steps at least --num-envs")
+    if args.episode_length is not None and args.episode_length <= 0:
+        p.error(f"--episode-length must be positive, got {args.episode_length}")
     if args.eval_envs < 0:
         p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
     iterations = args.steps // args.num_envs
@@ -355,7 +360,7 @@ def main(argv=None) -> dict:
                       classifier_hidden=tuple(args.hidden), buffer_rows=max(iterations, 1),
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
-                      classifier_dropout=args.classifier_dropout,
+                      classifier_dropout=args.classifier_dropout, episode_length=args.episode_length,
                       classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task))
     try:
         settings = parse_sweep(args.sweep)

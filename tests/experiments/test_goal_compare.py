@@ -1,6 +1,7 @@
 import os
 
 import numpy as np
+import pytest
 
 from experiments import goal_compare as gc
 from experiments.goal_classifier import GoalConfig
@@ -55,7 +56,6 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     # the whole loop configuration too: a finished row is reused only by a command with all of it
     import json
 
-    import pytest
     saved, config = json.loads(json.dumps(row)), gc.variant_config("raq", base)[0]  # as read back from --out
     assert saved["goal_config"] == gc.config_record(config) and saved["eval_envs"] == 16
     gc.check_finished_row("out.json", "raq", saved, config, 2, 40, 16)  # the same settings: no error
@@ -107,7 +107,6 @@ def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
     assert list(rows) == ["oracle", "naive"] and rows["oracle"]["env_steps"] == [1, 2]
     assert json.loads((out / "reacher-results.json").read_text()).keys() == rows.keys()
     c.write_text(json.dumps({"oracle": {**done, "task": "pusher"}}))
-    import pytest
     with pytest.raises(ValueError, match="task 'pusher'"):
         gc.main(["--task", "reacher", "--out", str(out), "--merge", str(c)])
 
@@ -115,7 +114,6 @@ def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
 def test_a_finished_row_is_reused_only_with_the_settings_it_was_run_with(tmp_path):
     import json
 
-    import pytest
     out = tmp_path / "out"
     out.mkdir()
     settings = dict(task="point_mass", seeds=2, num_envs=16, updates_per_step=8, classifier_reward="log_d",
@@ -134,7 +132,6 @@ def test_a_finished_row_is_reused_only_with_the_settings_it_was_run_with(tmp_pat
 
 
 def test_sweep_specs_are_checked():
-    import pytest
     assert gc.parse_sweep([]) == [{}]
     assert gc.parse_sweep(["grad_penalty=0,1", "mixup_alpha=0.2"]) == [
         {"grad_penalty": 0.0, "mixup_alpha": 0.2}, {"grad_penalty": 1.0, "mixup_alpha": 0.2}]
@@ -170,3 +167,9 @@ def test_no_regularisation_turns_every_regulariser_off_in_both_entry_points():
     assert not regularise and compare_config == config._replace(mode="adversarial")
     kept, regularise = gc.variant_config("adversarial", base)
     assert regularise and kept.classifier_dropout == 0.2
+
+
+def test_a_bad_episode_length_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        gc.main(["--task", "point_mass", "--episode-length", "0"])
+    assert e.value.code == 2 and "--episode-length must be positive, got 0" in capsys.readouterr().err
