@@ -235,9 +235,12 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         n = final(rows["naive"], k, chunks)[0]
         a = final(rows["adversarial"], k, chunks)[0]
         ok = rising and n < a
+        # a reward already near its maximum barely rises: say how many policy states it takes for successes
+        fooled = (f"; it takes {1 - final(rows['naive'], 'policy_state_accuracy', chunks)[0]:.1%} of the policy's "
+                  "states for successes" if "policy_state_accuracy" in rows["naive"]["curves"] else "")
         lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} -> "
                      f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "
-                     f"{n:.3f} vs adversarial {a:.3f} [{k}]")
+                     f"{n:.3f} vs adversarial {a:.3f} [{k}]" + fooled)
     if "oracle" in rows:
         for name, row in rows.items():
             k = success_key(rows["oracle"], row)

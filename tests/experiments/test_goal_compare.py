@@ -20,6 +20,7 @@ def test_targets_pass_fail_and_inconclusive():
             "naive": _row([0.1, 0.3], [-2.0, -0.1])}
     lines = gc.check_targets(rows, 1)
     assert lines[0].startswith("PASS adversarial") and lines[1].startswith("PASS naive exploitation")
+    assert lines[1].endswith("it takes 50.0% of the policy's states for successes")  # accuracy 0.5 in _row
     rows["adversarial"] = _row([0.1, 0.5], [-1, -1])
     assert gc.check_targets(rows, 1)[0].startswith("FAIL")
     rows["oracle"] = _row([0.0, 0.05], [0, 0])  # an oracle that never learned proves nothing
