@@ -10,8 +10,10 @@ half negatives (policy or initial states), whatever the sizes of the two pools; 
 sampled uniformly with replacement from its own pool (`balanced_batch`). Regularisers, each with
 a traced weight so sweeps vmap, each off at weight 0: weight decay (AdamW), mixup (α), label
 smoothing (ε), a gradient penalty λ E‖∇ₓ logit‖² on the mixed batch, and dropout (rate; static,
-since it changes the network). `balanced=False` draws the batch from the concatenated pools
-instead, the ablation the goal-classifier experiment reports.
+since it changes the network). `balanced=False` draws the batch from the union of the two pools
+instead, so the share of positives follows the pool sizes (200 success examples against every
+state the policy has visited, in the compiled loop): the ablation the goal-classifier experiment
+reports.
 
 The training modes (naive, adversarial, VICE-RAQ) live in the compiled SAC loop of
 `experiments/goal_classifier.py`, which calls this module's `update` and `reward`.
@@ -85,12 +87,16 @@ class GoalClassifier(NamedTuple):
 
 
 def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: int, balanced: bool = True,
-                   num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None):
+                   num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None,
+                   negative_pool_size: jax.Array | None = None):
     """A batch of observations and 0/1 labels: exactly batch_size/2 of each class when balanced.
 
     Pools may be fixed-size arrays of which only the first `num_positives` / `num_negatives` rows
-    are valid (pools that grow inside a compiled loop). Unbalanced, items are drawn uniformly from
-    the union of the valid rows, so labels follow the pool sizes.
+    are valid (pools that grow inside a compiled loop). Unbalanced, each item is a positive with
+    probability n_pos / (n_pos + n_neg_pool), so labels follow the pool sizes, as a uniform draw
+    from the union of the two pools would. `negative_pool_size` is the size of the pool that
+    `negatives` is itself a uniform sample of (the compiled loop hands over a batch-sized sample of
+    every visited state); by default it is the valid rows of `negatives`.
     """
     k_pos, k_neg, k_all = jax.random.split(key, 3)
     n_pos = positives.shape[0] if num_positives is None else jnp.maximum(num_positives, 1)
@@ -100,11 +106,12 @@ def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: 
         pos = positives[jax.random.randint(k_pos, (half,), 0, n_pos)]
         neg = negatives[jax.random.randint(k_neg, (batch_size - half,), 0, n_neg)]
         return jnp.concatenate([pos, neg]), jnp.concatenate([jnp.ones(half), jnp.zeros(batch_size - half)])
-    u = jax.random.randint(k_all, (batch_size,), 0, n_pos + n_neg)
-    is_pos = u < n_pos
-    x = jnp.where(is_pos[:, None], positives[jnp.minimum(u, positives.shape[0] - 1)],
-                  negatives[jnp.clip(u - n_pos, 0, negatives.shape[0] - 1)])
-    return x, is_pos.astype(jnp.float32)
+    n_pool = n_neg if negative_pool_size is None else jnp.maximum(negative_pool_size, 1)
+    p_pos = jnp.asarray(n_pos, jnp.float32) / (jnp.asarray(n_pos, jnp.float32) + jnp.asarray(n_pool, jnp.float32))
+    is_pos = jax.random.uniform(k_all, (batch_size,)) < p_pos
+    pos = positives[jax.random.randint(k_pos, (batch_size,), 0, n_pos)]
+    neg = negatives[jax.random.randint(k_neg, (batch_size,), 0, n_neg)]
+    return jnp.where(is_pos[:, None], pos, neg), is_pos.astype(jnp.float32)
 
 
 def check_examples(examples, obs_dim: int, name: str = "success_examples") -> None:
@@ -153,11 +160,13 @@ def make_goal_classifier(config: ClassifierConfig = ClassifierConfig()) -> GoalC
         return bce + hp.grad_penalty * gp, {"bce": bce, "grad_penalty": gp, "logits": logits}
 
     def update(state: ClassifierState, positives: jax.Array, negatives: jax.Array,
-               num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None):
-        """One step on a (balanced) batch drawn from the two pools (optionally only their first rows)."""
+               num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None,
+               negative_pool_size: jax.Array | None = None):
+        """One step on a (balanced) batch drawn from the two pools (optionally only their first rows;
+        `negative_pool_size`: see `balanced_batch`, used only when unbalanced)."""
         key, k_batch, k_mix, k_drop = jax.random.split(state.key, 4)
         x, y = balanced_batch(k_batch, positives, negatives, config.batch_size, config.balanced,
-                              num_positives, num_negatives)
+                              num_positives, num_negatives, negative_pool_size)
         xm, ym = mixup(k_mix, x, y, state.hparams.mixup_alpha)
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, xm, ym, k_drop)
         t = tx(state.hparams)

@@ -5,7 +5,8 @@
 Every iteration (one `lax.scan` step) does, in order: one vectorised step of N environments under
 the current policy; buffer writes; every `classifier_every` iterations, `classifier_steps`
 classifier updates with positives from the success examples and negatives from the states the
-policy visited (balanced 50/50 unless ablated); with active queries, the highest-reward states of
+policy visited (balanced 50/50; ablated, the share of positives follows the pool sizes, the
+success examples against every visited state or the negative window); with active queries, the highest-reward states of
 this step are checked with the task's true predicate under a query budget and true successes join
 the positives; then SAC updates whose reward is recomputed by the current classifier on each batch.
 
@@ -201,9 +202,12 @@ def make_goal_rl(config: GoalConfig):
                     if config.negative_window:  # the last negative_window vector steps only
                         negatives = buffer.sample_recent(buf, k, config.classifier_batch_size,
                                                          config.negative_window).next_obs
+                        pool = jnp.minimum(config.negative_window, buf.rows_filled) * config.num_envs
                     else:  # every visited policy state
                         negatives = buffer.sample(buf, k, config.classifier_batch_size).next_obs
-                    s, m = clf.update(s, positives, negatives, num_pos, None)
+                        pool = buffer.size(buf)
+                    # `negatives` is a uniform sample of `pool` states; unbalanced batches label by the pool sizes
+                    s, m = clf.update(s, positives, negatives, num_pos, None, pool)
                     return s, m
                 s, m = jax.lax.scan(one, state, jax.random.split(k_clf, config.classifier_steps))
                 return s, {"positive_fraction": m["positive_fraction"].mean(), "classifier_loss": m["loss"].mean()}

@@ -21,6 +21,17 @@ def test_balanced_batches_are_exactly_half_positive_whatever_the_pool_sizes(n_po
     assert abs(float(y_unbal.mean()) - n_pos / (n_pos + n_neg)) < 0.03
 
 
+def test_unbalanced_batches_follow_the_pool_that_the_negatives_were_sampled_from():
+    # the compiled loop hands over a batch-sized sample of every visited state: the labels must
+    # follow the size of that pool, not of the sample
+    pos, neg = jnp.ones((100, 2)), jnp.zeros((32, 2))
+    for pool in (10_000, 100):
+        x, y = balanced_batch(jax.random.PRNGKey(1), pos, neg, 8192, balanced=False, negative_pool_size=pool)
+        assert abs(float(y.mean()) - 100 / (100 + pool)) < 0.02 and bool((x[:, 0] == y).all())
+    _, y = balanced_batch(jax.random.PRNGKey(1), pos, neg, 64, negative_pool_size=10_000)
+    assert float(y.mean()) == 0.5  # balanced batches ignore the pool sizes
+
+
 def test_label_smoothing_and_bce_by_hand():
     np.testing.assert_allclose(smooth_labels(jnp.array([0.0, 1.0]), 0.2), [0.1, 0.9])
     z, y = 0.3, 0.9

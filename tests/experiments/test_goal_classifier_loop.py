@@ -32,6 +32,15 @@ def test_adversarial_loop_compiles_once_and_trains_the_classifier_on_policy_stat
     assert adv.history[-1]["positive_fraction"] == pytest.approx(0.5)
 
 
+def test_without_balancing_the_positive_share_follows_every_visited_state():
+    iterations, config = 60, FAST._replace(mode="adversarial", balanced=False, num_success_examples=20)
+    res = _run(config, iterations)
+    # the last classifier round (iteration 58) sees 59 rows of 4 envs against 20 success examples
+    visited = (iterations - 1) * config.num_envs
+    assert res.history[-1]["positive_fraction"] == pytest.approx(20 / (20 + visited), abs=0.07)
+    assert res.history[-1]["positive_fraction"] < 20 / (20 + config.classifier_batch_size) - 0.15
+
+
 def test_active_queries_respect_the_budget():
     res = _run(TINY._replace(mode="raq"))
     used = [r["queries_used_total"] for r in res.history]
