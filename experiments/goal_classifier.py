@@ -6,9 +6,10 @@ Every iteration (one `lax.scan` step) does, in order: one vectorised step of N e
 the current policy; buffer writes; every `classifier_every` iterations, `classifier_steps`
 classifier updates with positives from the success examples and negatives from the states the
 policy visited (balanced 50/50; ablated, the share of positives follows the pool sizes, the
-success examples against every visited state or the negative window); with active queries, the highest-reward states of
-this step are checked with the task's true predicate under a query budget and true successes join
-the positives; then SAC updates whose reward is recomputed by the current classifier on each batch.
+success examples against every visited state or the negative window); with active queries, the
+highest-reward states of this step are checked with the task's true predicate under a query
+budget and true successes join the positives; then SAC updates whose reward is recomputed by the
+current classifier on each batch.
 
 Modes: "oracle" (SAC on the environment's own reward), "naive" (classifier pre-trained on success
 examples against initial states, then frozen), "adversarial", "raq" (adversarial + active
