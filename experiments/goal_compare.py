@@ -281,8 +281,9 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     save_figure(fig, png, dpi=120)
     plt.close(fig)
     lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
-             "| classifier reward | policy-state accuracy | task reward per step (first -> last) | seeds | env steps "
-             "| wall (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| classifier reward | policy-state accuracy | task reward per step (first -> last) "
+             "| true-success labels queried | seeds | env steps | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
         ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
@@ -292,8 +293,11 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         task_r = "n/a" if er is None else \
             f"{np.mean(er['mean'][:chunks]):.3f} -> {final(r, 'env_reward', chunks)[0]:.3f}"
         unit = " (logit)" if r.get("classifier_reward") == "logit" else ""  # not comparable with log D rows
+        # VICE-RAQ asks the true success function about some visited states; the others never do
+        queried = "n/a" if "queries_used" not in r else f"{r['queries_used']:.0f}"
         lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f}{unit} | "
-                     f"{acc[0]:.2f} | {task_r} | {r['seeds']} | {r['env_steps'][-1]} | {r['wall_s_incl_compile']:.0f} |")
+                     f"{acc[0]:.2f} | {task_r} | {queried} | {r['seeds']} | {r['env_steps'][-1]} "
+                     f"| {r['wall_s_incl_compile']:.0f} |")
     lines += [""] + check_targets(rows, chunks)
     md = "\n".join(lines)
     write_text(os.path.join(out, f"{task}-goal-compare.md"), md + "\n")
