@@ -58,6 +58,9 @@ def parse(argv=None):
     p.add_argument("--actor-lr", type=float, default=1e-4)
     p.add_argument("--critic-lr", type=float, default=3e-4)
     p.add_argument("--discount", type=float, default=0.99)
+    p.add_argument("--normalize-reward", action="store_true",
+                   help="scale the dataset's rewards by 1000 / (max - min episode return), IQL's locomotion "
+                        "normalisation; the logged Q(s0, π(s0)) is scaled back to the true reward's units")
     p.add_argument("--eval-every", type=int, default=50_000, help="updates between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--episode-length", type=int, default=None)
@@ -130,10 +133,33 @@ def load_or_generate(args, spec) -> datasets.OfflineDataset:
     return datasets.load(path, spec)
 
 
+def reward_scale(ds: datasets.OfflineDataset) -> float:
+    """IQL's reward normalisation for locomotion (Kostrikov et al. 2021, appendix): the factor
+    1000 / (max - min undiscounted return over the dataset's complete episodes)."""
+    returns = ds.episode_returns()
+    if returns.size < 2:
+        raise datasets.DatasetError(f"--normalize-reward needs at least two complete episodes in the dataset "
+                                    f"(ended by 'terminals' or 'timeouts'); it has {returns.size}")
+    spread = float(returns.max() - returns.min())
+    if not spread > 0.0:
+        raise datasets.DatasetError(f"--normalize-reward: every episode in the dataset has the same return "
+                                    f"({float(returns[0]):g}), so 1000 / (max - min) is undefined")
+    return 1000.0 / spread
+
+
+def scale_rewards(args, ds: datasets.OfflineDataset) -> tuple[datasets.OfflineDataset, float]:
+    """(dataset, factor): the rewards scaled by `reward_scale` under --normalize-reward, else as given."""
+    if not args.normalize_reward:
+        return ds, 1.0
+    scale = reward_scale(ds)
+    print(f"--normalize-reward: rewards scaled by {scale:.4g}", flush=True)
+    return ds.replace(rewards=(np.asarray(ds.rewards, np.float64) * scale).astype(np.float32)), scale
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
-    ds = load_or_generate(args, env1.spec)
+    ds, scale = scale_rewards(args, load_or_generate(args, env1.spec))
     if args.batch_size > ds.size:
         raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset ({ds.size} transitions)")
     agent, hparams, q_fn = build_agent(args)
@@ -141,14 +167,14 @@ def main(argv=None) -> dict:
     keys = jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(args.seeds)])
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
     carry, step_fn, real_runs = place_runs(args, carry, jax.vmap(step), args.seeds)
-    eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs)
+    eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs, reward_scale=scale)
     chunk = min(args.eval_every, args.steps)
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
     final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
-               "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final,
+               "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
                "compiled_step_traces": result.trace_count}
     write_report(args, result.history, summary)
     return summary
@@ -174,8 +200,11 @@ def place_runs(args, carry, vmapped_step, num_runs: int):
     return carry, sweep.sharded_step(vmapped_step, mesh, carry), num_runs
 
 
-def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None):
+def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, reward_scale: float = 1.0):
     """A host-side eval function over a vmapped carry: evaluates every run's deterministic policy.
+
+    The critics learned rewards multiplied by `reward_scale`; their Q(s0, π(s0)) is divided by it,
+    so that it compares with the discounted return of the environment's own reward.
 
     `group(per_run: dict[str, np.ndarray [R]]) -> dict[str, np.ndarray]` reshapes per-run values
     (e.g. into [configs, seeds]); the returned summary holds means and stds over the last axis.
@@ -201,6 +230,8 @@ def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None):
         per_run = sweep.gather_runs(eval_runs(carry.agent, jax.random.fold_in(jax.random.PRNGKey(10_000), updates)))
         if num_runs is not None:  # drop the padding runs of a sharded sweep
             per_run = {k: np.asarray(v)[:num_runs] for k, v in per_run.items()}
+        if "q_s0" in per_run:
+            per_run["q_s0"] = np.asarray(per_run["q_s0"]) / reward_scale
         if has_refs:
             per_run["normalized_score"] = ds.normalized_score(per_run["return"])
         per_run = group(per_run)

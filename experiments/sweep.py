@@ -60,7 +60,7 @@ def main(argv=None) -> dict:
     configs = sweep.grid(**parse_grid(grid_specs))
 
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
-    ds = cql_cmd.load_or_generate(args, env1.spec)
+    ds, scale = cql_cmd.scale_rewards(args, cql_cmd.load_or_generate(args, env1.spec))
     agent, base, q_fn = cql_cmd.build_agent(args)
     for cfg in configs:  # host-side validation of every configuration, naming the bad field
         agent.init(jax.random.PRNGKey(0), env1.spec, hp_lib.replace(base, **cfg))
@@ -71,7 +71,7 @@ def main(argv=None) -> dict:
     n_cfg = len(configs)
     inner = cql_cmd.make_eval_fn(args, agent, q_fn, ds,
                                  lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()},
-                                 runs)
+                                 runs, reward_scale=scale)
 
     def eval_fn(c):  # flatten per-config arrays into scalar metrics for the driver's logs
         out = inner(c)

@@ -98,3 +98,30 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
         assert resumed["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
     rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
     assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
+
+
+def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset_path):
+    from rl_core.offline import make_offline_step
+    ds = datasets.load(dataset_path)
+    returns = ds.episode_returns()
+    assert cql_cmd.reward_scale(ds) == pytest.approx(1000.0 / (returns.max() - returns.min()))
+    args = cql_cmd.parse(TINY + ["--dataset-path", dataset_path, "--algo", "iql", "--normalize-reward"])
+    scaled, scale = cql_cmd.scale_rewards(args, ds)
+    np.testing.assert_allclose(scaled.rewards, ds.rewards * scale, rtol=1e-6)
+    np.testing.assert_allclose(scaled.episode_returns().max() - scaled.episode_returns().min(), 1000.0, rtol=1e-4)
+    assert cql_cmd.scale_rewards(cql_cmd.parse(TINY + ["--dataset-path", dataset_path]), ds)[1] == 1.0
+    # the same critics, evaluated as if trained on rewards x4: Q(s0, π(s0)) is reported divided by 4
+    agent, hp, q_fn = cql_cmd.build_agent(args)
+    init, _ = make_offline_step(agent, ds.as_transitions(), 32)
+    spec = envs.make("inverted_pendulum", 1, backend="generalized", max_episode_steps=50).spec
+    carry = jax.vmap(init, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(0), 2), spec, hp)
+    out = {s: cql_cmd.make_eval_fn(args, agent, q_fn, ds, lambda r: r, reward_scale=s)(carry) for s in (1.0, 4.0)}
+    np.testing.assert_allclose(out[4.0]["q_s0"], out[1.0]["q_s0"] / 4.0, rtol=1e-5)
+    np.testing.assert_allclose(out[4.0]["return_mean"], out[1.0]["return_mean"])
+    one_episode = ds.replace(terminals=np.zeros_like(ds.terminals), timeouts=np.zeros_like(ds.timeouts))
+    with pytest.raises(DatasetError, match="at least two complete episodes"):
+        cql_cmd.reward_scale(one_episode)
+    flat = ds.replace(rewards=np.ones_like(ds.rewards), terminals=np.zeros_like(ds.terminals),
+                      timeouts=(np.arange(ds.size) % 50 == 49))
+    with pytest.raises(DatasetError, match="same return"):
+        cql_cmd.reward_scale(flat)
