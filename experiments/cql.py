@@ -55,7 +55,9 @@ def parse(argv=None):
     p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
                         "(cql and sac; the fast setting of bench/cql_speed)")
-    p.add_argument("--actor-lr", type=float, default=1e-4)
+    p.add_argument("--actor-lr", type=float, default=None,
+                   help="default: 3e-4 for iql (its paper's), 1e-4 for the others (CQL's; offline SAC and BC "
+                        "share it so that the baselines differ from CQL only in their losses)")
     p.add_argument("--critic-lr", type=float, default=3e-4)
     p.add_argument("--discount", type=float, default=0.99)
     p.add_argument("--normalize-reward", action="store_true",
@@ -80,6 +82,8 @@ def parse(argv=None):
         p.error("--steps and --eval-every must be positive")
     if args.critic_dtype != "float32" and args.algo not in ("cql", "sac"):
         p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
+    if args.actor_lr is None:
+        args.actor_lr = 3e-4 if args.algo == "iql" else 1e-4
     args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
     return args
 

@@ -125,3 +125,10 @@ def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset
                       timeouts=(np.arange(ds.size) % 50 == 49))
     with pytest.raises(DatasetError, match="same return"):
         cql_cmd.reward_scale(flat)
+
+
+def test_actor_learning_rate_defaults_follow_each_algorithms_reference():
+    hp = {algo: cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", algo]))[1] for algo in cql_cmd.ALGOS}
+    assert float(hp["iql"].actor_lr) == pytest.approx(3e-4)  # IQL's paper
+    assert [float(hp[a].actor_lr) for a in ("cql", "sac", "bc")] == pytest.approx([1e-4] * 3)
+    assert float(cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "iql", "--actor-lr", "1e-3"]))[1].actor_lr) == pytest.approx(1e-3)
