@@ -83,7 +83,7 @@ def parse(argv=None):
     if args.critic_dtype != "float32" and args.algo not in ("cql", "sac"):
         p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
     if args.actor_lr is None:
-        args.actor_lr = 3e-4 if args.algo == "iql" else 1e-4
+        args.actor_lr = (IQLHparams if args.algo == "iql" else CQLHparams)().actor_lr  # one source for each value
     args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
     return args
 
