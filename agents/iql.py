@@ -5,7 +5,10 @@
     π:  max_π E_D[ min(exp(β (min_i Q̄_i(s,a) - V(s))), 100) · log π(a|s) ]   (AWR, β = 3)
 
 Unlike CQL it never queries Q at actions outside the dataset. Defaults follow the paper's MuJoCo
-settings (2x256 networks, lr 3e-4, τ = 0.7, β = 3).
+settings (2x256 networks, lr 3e-4, τ = 0.7, β = 3). The paper's reference code also decays the
+actor's learning rate along a cosine to 0 over the whole run; `actor_lr_decay_steps` turns that on
+(0, the default here, keeps it constant, because only the caller knows the run's length;
+`experiments.cql --algo iql` sets it to `--steps`).
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ class IQLHparams:
     tau: float = 5e-3
     expectile: float = 0.7
     beta: float = 3.0
+    actor_lr_decay_steps: float = 0.0  # > 0: cosine decay of actor_lr to 0 over this many updates
 
 
 class IQLConfig(NamedTuple):
@@ -55,6 +59,14 @@ class IQLState:
     spec: EnvSpec = struct.field(pytree_node=False)
 
 
+def cosine_decayed(lr, step, decay_steps):
+    """`lr` decayed along a cosine from `lr` at step 0 to 0 at `decay_steps` (and after); `lr` itself
+    where `decay_steps` is 0. All three may be traced, so a sweep can vary the schedule's length."""
+    decay_steps = jnp.asarray(decay_steps, jnp.float32)
+    progress = jnp.clip(step / jnp.maximum(decay_steps, 1.0), 0.0, 1.0)
+    return jnp.where(decay_steps > 0, lr * 0.5 * (1.0 + jnp.cos(jnp.pi * progress)), lr)
+
+
 def make_iql(config: IQLConfig = IQLConfig()) -> Agent:
     """IQL as an `Agent` of pure functions closed over the static `config`."""
     tx = optim.adam()
@@ -69,6 +81,7 @@ def make_iql(config: IQLConfig = IQLConfig()) -> Agent:
         hp_lib.check_positive(hparams, "actor_lr", "critic_lr", "value_lr")
         hp_lib.check_range(hparams, "expectile", 0.0, 1.0)
         hp_lib.check_range(hparams, "discount", 0.0, 1.0)
+        hp_lib.check_range(hparams, "actor_lr_decay_steps", 0.0, float("inf"))
         k_a, k_c, k_v, key = jax.random.split(key, 4)
         obs, act = jnp.zeros((1, spec.observation_size)), jnp.zeros((1, spec.action_size))
         a, c, v = actor(spec).init(k_a, obs), critic.init(k_c, obs, act), value_net.init(k_v, obs)
@@ -104,13 +117,14 @@ def make_iql(config: IQLConfig = IQLConfig()) -> Agent:
             return -jnp.mean(weights * logp)
 
         a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor_params)
-        actor_params, actor_opt = optim.apply_updates(tx, a_grads, state.actor_opt, state.actor_params, hp.actor_lr)
+        actor_lr = cosine_decayed(hp.actor_lr, state.step, hp.actor_lr_decay_steps)
+        actor_params, actor_opt = optim.apply_updates(tx, a_grads, state.actor_opt, state.actor_params, actor_lr)
         state = state.replace(actor_params=actor_params, actor_opt=actor_opt, critic_params=critic_params,
                               critic_opt=critic_opt, value_params=value_params, value_opt=value_opt,
                               target_critic_params=optim.polyak(state.target_critic_params, critic_params, hp.tau),
                               step=state.step + 1)
         return state, {"value_loss": v_loss, "critic_loss": c_loss, "actor_loss": a_loss, "q_data": q.mean(),
-                       "v_mean": v.mean(), "adv_weight_mean": weights.mean()}
+                       "v_mean": v.mean(), "adv_weight_mean": weights.mean(), "actor_lr": actor_lr}
 
     def act(state: IQLState, obs, key, deterministic: bool = False):
         return policy_action(actor(state.spec), state.actor_params, obs, key, state.spec.action_low,

@@ -58,6 +58,9 @@ def parse(argv=None):
     p.add_argument("--actor-lr", type=float, default=None,
                    help="default: 3e-4 for iql (its paper's), 1e-4 for the others (CQL's; offline SAC and BC "
                         "share it so that the baselines differ from CQL only in their losses)")
+    p.add_argument("--actor-lr-schedule", default=None, choices=("constant", "cosine"),
+                   help="cosine: the actor's learning rate decays to 0 over --steps updates (iql only; its "
+                        "reference code's schedule and the default for iql); constant: the default for the others")
     p.add_argument("--critic-lr", type=float, default=3e-4)
     p.add_argument("--discount", type=float, default=0.99)
     p.add_argument("--normalize-reward", action="store_true",
@@ -82,6 +85,10 @@ def parse(argv=None):
         p.error("--steps and --eval-every must be positive")
     if args.critic_dtype != "float32" and args.algo not in ("cql", "sac"):
         p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
+    if args.actor_lr_schedule is None:
+        args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"
+    if args.actor_lr_schedule == "cosine" and args.algo != "iql":
+        p.error(f"--actor-lr-schedule cosine is implemented for --algo iql only, not {args.algo}")
     if args.actor_lr is None:
         args.actor_lr = (IQLHparams if args.algo == "iql" else CQLHparams)().actor_lr  # one source for each value
     args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
@@ -107,7 +114,8 @@ def build_agent(args):
     if args.algo == "iql":
         config = IQLConfig(hidden_sizes=hidden)
         hp = IQLHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, value_lr=args.critic_lr,
-                        discount=args.discount)
+                        discount=args.discount,
+                        actor_lr_decay_steps=float(args.steps) if args.actor_lr_schedule == "cosine" else 0.0)
 
         def q_iql(state, obs, action):
             from rl_core.networks import CriticEnsemble

@@ -35,3 +35,29 @@ def test_iql_picks_the_rewarded_dataset_action_where_bc_averages():
     a_bc = _train(make_bc(BCConfig(hidden_sizes=(32, 32))), BCHparams(actor_lr=3e-3))
     assert a_iql > 0.5, a_iql  # IQL's policy concentrates on the good action
     assert abs(a_bc) < a_iql  # BC imitates both modes
+
+
+def test_iql_cosine_actor_schedule_decays_to_zero_and_vmaps_over_its_length():
+    from agents.iql import cosine_decayed
+    np.testing.assert_allclose([float(cosine_decayed(1.0, s, 100.0)) for s in (0, 50, 100, 150)],
+                               [1.0, 0.5, 0.0, 0.0], atol=1e-6)
+    assert float(cosine_decayed(2e-4, 70, 0.0)) == np.float32(2e-4)  # 0: constant
+
+    agent = make_iql(IQLConfig(hidden_sizes=(8, 8)))
+    hps = [IQLHparams(actor_lr_decay_steps=d) for d in (0.0, 4.0)]
+    stacked = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *hps)
+    states = jax.vmap(agent.init, in_axes=(0, None, 0))(jax.random.split(jax.random.PRNGKey(0), 2), SPEC, stacked)
+    update = jax.jit(jax.vmap(agent.update, in_axes=(0, None)))
+    lrs = []
+    for _ in range(5):
+        states, m = update(states, _bandit(16))
+        lrs.append(np.asarray(m["actor_lr"]))
+    lrs = np.stack(lrs)  # [step, run]
+    np.testing.assert_allclose(lrs[:, 0], 3e-4, rtol=1e-6)  # no decay
+    np.testing.assert_allclose(lrs[:, 1], 3e-4 * 0.5 * (1 + np.cos(np.pi * np.minimum(np.arange(5) / 4, 1))),
+                               rtol=1e-5, atol=1e-12)
+    # the optimiser really stepped at that rate: the last update (lr 0) leaves the actor unchanged
+    before = states.actor_params
+    states, _ = update(states, _bandit(16))
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a)[1], np.asarray(b)[1]), before,
+                 states.actor_params)

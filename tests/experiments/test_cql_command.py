@@ -132,3 +132,9 @@ def test_actor_learning_rate_defaults_follow_each_algorithms_reference():
     assert float(hp["iql"].actor_lr) == pytest.approx(3e-4)  # IQL's paper
     assert [float(hp[a].actor_lr) for a in ("cql", "sac", "bc")] == pytest.approx([1e-4] * 3)
     assert float(cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "iql", "--actor-lr", "1e-3"]))[1].actor_lr) == pytest.approx(1e-3)
+    # IQL's reference decays its actor's rate along a cosine over the run; --actor-lr-schedule constant turns it off
+    assert float(hp["iql"].actor_lr_decay_steps) == 60.0
+    iql_const = cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "iql", "--actor-lr-schedule", "constant"]))[1]
+    assert float(iql_const.actor_lr_decay_steps) == 0.0
+    with pytest.raises(SystemExit):
+        cql_cmd.parse(TINY + ["--algo", "cql", "--actor-lr-schedule", "cosine"])
