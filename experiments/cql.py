@@ -60,7 +60,9 @@ def parse(argv=None):
                         "share it so that the baselines differ from CQL only in their losses)")
     p.add_argument("--actor-lr-schedule", default=None, choices=("constant", "cosine"),
                    help="cosine: the actor's learning rate decays to 0 over --steps updates (iql only; its "
-                        "reference code's schedule and the default for iql); constant: the default for the others")
+                        "reference code's schedule and the default for iql; --resume keeps the checkpoint's schedule, so a "
+                        "run extended to more --steps stays at 0 past its first length); constant: the default for "
+                        "the others")
     p.add_argument("--critic-lr", type=float, default=3e-4)
     p.add_argument("--discount", type=float, default=0.99)
     p.add_argument("--normalize-reward", action="store_true",
@@ -188,6 +190,8 @@ def main(argv=None) -> dict:
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
                "compiled_step_traces": result.trace_count}
+    if eval_fn.last_per_run is not None:  # the last evaluation, one value per seed
+        summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
     write_report(args, result.history, summary)
     return summary
 
@@ -247,6 +251,7 @@ def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, rewa
         if has_refs:
             per_run["normalized_score"] = ds.normalized_score(per_run["return"])
         per_run = group(per_run)
+        eval_fn.last_per_run = {k: np.asarray(v) for k, v in per_run.items()}  # for the summary's per-seed values
         out = {"return_mean": per_run["return"].mean(-1), "return_std": per_run["return"].std(-1),
                "mc_discounted_return": per_run["mc_discounted_return"].mean(-1)}
         if has_refs:
@@ -256,6 +261,7 @@ def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, rewa
             out["q_s0"] = per_run["q_s0"].mean(-1)
         return out
 
+    eval_fn.last_per_run = None
     return eval_fn
 
 

@@ -95,6 +95,7 @@ def main(argv=None):
                              "score": f.get("normalized_score_mean", float("nan")),
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
+                             "per_seed": s.get("final_per_seed", {}),
                              "device": jax.devices()[0].device_kind})
                 write_json(args.results, rows)
     lines = ["| env | dataset | algo | normalised score | Q(s0,π(s0)) | MC return |", "| --- | --- | --- | --- | --- | --- |"]

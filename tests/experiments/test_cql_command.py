@@ -34,6 +34,10 @@ def test_command_runs_end_to_end_and_writes_report(dataset_path, tmp_path, algo)
     final = summary["final"]
     assert np.isfinite(final["normalized_score_mean"]) and final["return_mean"] > 0
     assert ("q_s0" in final) == (algo != "bc")
+    per_seed = summary["final_per_seed"]  # the last evaluation's value for each of the 2 seeds
+    assert len(per_seed["normalized_score"]) == 2
+    assert np.mean(per_seed["normalized_score"]) == pytest.approx(final["normalized_score_mean"], rel=1e-5)
+    assert np.std(per_seed["return"]) == pytest.approx(final["return_std"], rel=1e-4, abs=1e-6)
     for f in ("curves.png", "results.md", "results.json", "metrics.csv"):
         assert os.path.exists(os.path.join(log, f))
     assert json.load(open(os.path.join(log, "results.json")))["algo"] == algo
