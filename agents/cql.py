@@ -96,7 +96,7 @@ def validate_hparams(hp: CQLHparams) -> None:
     hp_lib.check_range(hp, "tau", 0.0, 1.0)
 
 
-def _sac_config(config: CQLConfig) -> sac.SACConfig:
+def sac_config(config: CQLConfig) -> sac.SACConfig:
     return sac.SACConfig(hidden_sizes=tuple(config.hidden_sizes), num_critics=config.num_critics,
                          layer_norm=config.layer_norm, orthogonal=config.orthogonal,
                          backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha,
@@ -116,7 +116,7 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         raise ValueError(f"next_action_scoring must be 'current' or 'next', got {config.next_action_scoring!r}")
     if config.num_sampled_actions <= 0:
         raise ValueError(f"num_sampled_actions must be positive, got {config.num_sampled_actions}")
-    sconf = _sac_config(config)
+    sconf = sac_config(config)
     n = config.num_sampled_actions
 
     def init(key, spec: EnvSpec, hparams: CQLHparams = CQLHparams()) -> CQLState:

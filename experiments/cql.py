@@ -24,6 +24,7 @@ import envs
 from agents import sac
 from agents.bc import BCConfig, BCHparams, make_bc
 from agents.cql import CQLConfig, CQLHparams, make_cql
+from agents.cql import sac_config as cql_sac_config
 from agents.iql import IQLConfig, IQLHparams, make_iql
 from rl_core import datasets, driver, sweep
 from rl_core.evaluation import evaluate
@@ -51,6 +52,16 @@ def parse(argv=None):
     p.add_argument("--lagrange", action="store_true")
     p.add_argument("--target-action-gap", type=float, default=5.0)
     p.add_argument("--num-sampled-actions", type=int, default=10)
+    p.add_argument("--num-critics", type=int, default=2, help="critic ensemble size (cql, sac, iql)")
+    p.add_argument("--layer-norm", action="store_true", help="LayerNorm after every hidden layer (all algos)")
+    p.add_argument("--orthogonal-init", action="store_true", help="orthogonal initialisation (cql, sac)")
+    p.add_argument("--max-backup", action="store_true",
+                   help="cql: back up the max over --num-sampled-actions a' ~ π(s') of the min-Q")
+    p.add_argument("--backup-entropy", action=argparse.BooleanOptionalAction, default=None,
+                   help="subtract α log π(a'|s') in the backup (cql, sac); default: off for cql (its paper's), "
+                        "on for sac (SAC's)")
+    p.add_argument("--next-action-scoring", default="current", choices=("current", "next"),
+                   help="cql: score the penalty's a' ~ π(s') at Q(s, a') (the reference code's) or at Q(s', a')")
     p.add_argument("--bc-steps", type=int, default=0)
     p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
@@ -87,6 +98,14 @@ def parse(argv=None):
         p.error("--steps and --eval-every must be positive")
     if args.critic_dtype != "float32" and args.algo not in ("cql", "sac"):
         p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
+    if args.num_critics < 1:
+        p.error(f"--num-critics must be at least 1, got {args.num_critics}")
+    only = {"orthogonal_init": ("cql", "sac"), "max_backup": ("cql",), "backup_entropy": ("cql", "sac")}
+    for name, algos in only.items():
+        if getattr(args, name) and args.algo not in algos:
+            p.error(f"--{name.replace('_', '-')} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+    if args.next_action_scoring != "current" and args.algo != "cql":
+        p.error(f"--next-action-scoring is a cql option, not one of {args.algo}")
     if args.actor_lr_schedule is None:
         args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"
     if args.actor_lr_schedule == "cosine" and args.algo != "iql":
@@ -101,29 +120,34 @@ def build_agent(args):
     """(agent, hparams, q_fn) for --algo; q_fn(state, obs, action) -> min-Q, or None for BC."""
     hidden = tuple(args.hidden)
     dtype = None if args.critic_dtype == "float32" else args.critic_dtype
+    shared = dict(hidden_sizes=hidden, num_critics=args.num_critics, layer_norm=args.layer_norm)
     if args.algo == "cql":
-        config = CQLConfig(hidden_sizes=hidden, lagrange=args.lagrange, bc_steps=args.bc_steps,
-                           num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype)
+        entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}
+        config = CQLConfig(**shared, **entropy, lagrange=args.lagrange, bc_steps=args.bc_steps,
+                           num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype,
+                           orthogonal=args.orthogonal_init, max_backup=args.max_backup,
+                           next_action_scoring=args.next_action_scoring)
         hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
                         critic_lr=args.critic_lr, discount=args.discount)
-        sconf = sac.SACConfig(hidden_sizes=hidden, critic_dtype=dtype)
-        return make_cql(config), hp, _q_fn(sconf)
+        return make_cql(config), hp, _q_fn(cql_sac_config(config))
     if args.algo == "sac":
-        sconf = sac.SACConfig(hidden_sizes=hidden, critic_dtype=dtype)
+        entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}
+        sconf = sac.SACConfig(**shared, **entropy, critic_dtype=dtype, orthogonal=args.orthogonal_init)
         hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
                             discount=args.discount)
         return sac.make_sac(sconf), hp, _q_fn(sconf)
     if args.algo == "iql":
-        config = IQLConfig(hidden_sizes=hidden)
+        config = IQLConfig(**shared)
         hp = IQLHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, value_lr=args.critic_lr,
                         discount=args.discount,
                         actor_lr_decay_steps=float(args.steps) if args.actor_lr_schedule == "cosine" else 0.0)
 
         def q_iql(state, obs, action):
             from rl_core.networks import CriticEnsemble
-            return CriticEnsemble(hidden, config.num_critics).apply(state.critic_params, obs, action).min(axis=0)
+            return CriticEnsemble(hidden, config.num_critics, config.layer_norm).apply(
+                state.critic_params, obs, action).min(axis=0)
         return make_iql(config), hp, q_iql
-    return make_bc(BCConfig(hidden_sizes=hidden)), BCHparams(actor_lr=args.actor_lr), None
+    return make_bc(BCConfig(hidden_sizes=hidden, layer_norm=args.layer_norm)), BCHparams(actor_lr=args.actor_lr), None
 
 
 def _q_fn(sconf):

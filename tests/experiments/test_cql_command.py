@@ -142,3 +142,31 @@ def test_actor_learning_rate_defaults_follow_each_algorithms_reference():
     assert float(iql_const.actor_lr_decay_steps) == 0.0
     with pytest.raises(SystemExit):
         cql_cmd.parse(TINY + ["--algo", "cql", "--actor-lr-schedule", "cosine"])
+
+
+def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic():
+    import jax
+    import jax.numpy as jnp
+
+    from envs import make
+    args = cql_cmd.parse(TINY + ["--algo", "cql", "--layer-norm", "--num-critics", "3", "--max-backup",
+                                 "--orthogonal-init", "--backup-entropy", "--next-action-scoring", "next"])
+    agent, hp, q_fn = cql_cmd.build_agent(args)
+    spec = make("inverted_pendulum", 1, backend="generalized").spec
+    state = agent.init(jax.random.PRNGKey(0), spec, hp)
+    leaves = jax.tree_util.tree_leaves_with_path(state.critic_params)
+    assert any("LayerNorm" in jax.tree_util.keystr(p) for p, _ in leaves)
+    assert {x.shape[0] for _, x in leaves} == {3}  # three ensemble members
+    q = q_fn(state, jnp.zeros((4, spec.observation_size)), jnp.zeros((4, spec.action_size)))
+    assert q.shape == (4,)
+    for algo in ("sac", "iql", "bc"):
+        a, h, qf = cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", algo, "--layer-norm"]))
+        st = a.init(jax.random.PRNGKey(0), spec, h)
+        params = st.critic_params if qf is not None else st.actor_params
+        assert any("LayerNorm" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(params))
+        if qf is not None:
+            assert qf(st, jnp.zeros((2, spec.observation_size)), jnp.zeros((2, spec.action_size))).shape == (2,)
+    for bad in (["--algo", "bc", "--max-backup"], ["--algo", "iql", "--orthogonal-init"],
+                ["--algo", "sac", "--next-action-scoring", "next"], ["--num-critics", "0"]):
+        with pytest.raises(SystemExit):
+            cql_cmd.parse(TINY + bad)
