@@ -67,12 +67,17 @@ def cosine_decayed(lr, step, decay_steps):
     return jnp.where(decay_steps > 0, lr * 0.5 * (1.0 + jnp.cos(jnp.pi * progress)), lr)
 
 
+def critic_network(config: IQLConfig) -> CriticEnsemble:
+    """IQL's twin critics for `config` (also what callers use to read Q from a state's critic_params)."""
+    return CriticEnsemble(tuple(config.hidden_sizes), config.num_critics, config.layer_norm)
+
+
 def make_iql(config: IQLConfig = IQLConfig()) -> Agent:
     """IQL as an `Agent` of pure functions closed over the static `config`."""
     tx = optim.adam()
     hidden = tuple(config.hidden_sizes)
     value_net = MLP(hidden, 1, layer_norm=config.layer_norm)
-    critic = CriticEnsemble(hidden, config.num_critics, config.layer_norm)
+    critic = critic_network(config)
 
     def actor(spec):
         return TanhGaussianPolicy(hidden, spec.action_size, config.layer_norm)

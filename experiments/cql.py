@@ -26,6 +26,7 @@ from agents.bc import BCConfig, BCHparams, make_bc
 from agents.cql import CQLConfig, CQLHparams, make_cql
 from agents.cql import sac_config as cql_sac_config
 from agents.iql import IQLConfig, IQLHparams, make_iql
+from agents.iql import critic_network as iql_critic_network
 from rl_core import datasets, driver, sweep
 from rl_core.evaluation import evaluate
 from rl_core.logging import save_figure, write_json, write_text
@@ -121,8 +122,8 @@ def build_agent(args):
     hidden = tuple(args.hidden)
     dtype = None if args.critic_dtype == "float32" else args.critic_dtype
     shared = dict(hidden_sizes=hidden, num_critics=args.num_critics, layer_norm=args.layer_norm)
+    entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}  # else each default
     if args.algo == "cql":
-        entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}
         config = CQLConfig(**shared, **entropy, lagrange=args.lagrange, bc_steps=args.bc_steps,
                            num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype,
                            orthogonal=args.orthogonal_init, max_backup=args.max_backup,
@@ -131,7 +132,6 @@ def build_agent(args):
                         critic_lr=args.critic_lr, discount=args.discount)
         return make_cql(config), hp, _q_fn(cql_sac_config(config))
     if args.algo == "sac":
-        entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}
         sconf = sac.SACConfig(**shared, **entropy, critic_dtype=dtype, orthogonal=args.orthogonal_init)
         hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
                             discount=args.discount)
@@ -143,9 +143,7 @@ def build_agent(args):
                         actor_lr_decay_steps=float(args.steps) if args.actor_lr_schedule == "cosine" else 0.0)
 
         def q_iql(state, obs, action):
-            from rl_core.networks import CriticEnsemble
-            return CriticEnsemble(hidden, config.num_critics, config.layer_norm).apply(
-                state.critic_params, obs, action).min(axis=0)
+            return iql_critic_network(config).apply(state.critic_params, obs, action).min(axis=0)
         return make_iql(config), hp, q_iql
     return make_bc(BCConfig(hidden_sizes=hidden, layer_norm=args.layer_norm)), BCHparams(actor_lr=args.actor_lr), None
 

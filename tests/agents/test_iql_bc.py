@@ -4,6 +4,7 @@ import numpy as np
 
 from agents.bc import BCConfig, BCHparams, make_bc
 from agents.iql import IQLConfig, IQLHparams, make_iql
+from rl_core import hparams as hp_lib
 from rl_core.losses import advantage_weights, expectile_loss
 from rl_core.types import EnvSpec, Transition
 
@@ -45,7 +46,7 @@ def test_iql_cosine_actor_schedule_decays_to_zero_and_vmaps_over_its_length():
 
     agent = make_iql(IQLConfig(hidden_sizes=(8, 8)))
     hps = [IQLHparams(actor_lr_decay_steps=d) for d in (0.0, 4.0)]
-    stacked = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *hps)
+    stacked = hp_lib.stack(hps)
     states = jax.vmap(agent.init, in_axes=(0, None, 0))(jax.random.split(jax.random.PRNGKey(0), 2), SPEC, stacked)
     update = jax.jit(jax.vmap(agent.update, in_axes=(0, None)))
     lrs = []

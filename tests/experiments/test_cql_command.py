@@ -144,14 +144,22 @@ def test_actor_learning_rate_defaults_follow_each_algorithms_reference():
         cql_cmd.parse(TINY + ["--algo", "cql", "--actor-lr-schedule", "cosine"])
 
 
-def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic():
+def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeypatch):
     import jax
     import jax.numpy as jnp
 
     from envs import make
+    configs = []
+    real_make_cql = cql_cmd.make_cql
+    monkeypatch.setattr(cql_cmd, "make_cql", lambda config: configs.append(config) or real_make_cql(config))
     args = cql_cmd.parse(TINY + ["--algo", "cql", "--layer-norm", "--num-critics", "3", "--max-backup",
                                  "--orthogonal-init", "--backup-entropy", "--next-action-scoring", "next"])
     agent, hp, q_fn = cql_cmd.build_agent(args)
+    (config,) = configs
+    assert (config.layer_norm, config.num_critics, config.max_backup, config.orthogonal, config.backup_entropy,
+            config.next_action_scoring) == (True, 3, True, True, True, "next")
+    cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "cql"]))
+    assert configs[1].backup_entropy is False  # CQL's own default when the flag is not given
     spec = make("inverted_pendulum", 1, backend="generalized").spec
     state = agent.init(jax.random.PRNGKey(0), spec, hp)
     leaves = jax.tree_util.tree_leaves_with_path(state.critic_params)
