@@ -7,7 +7,7 @@ Every (configuration, seed) pair is one slice of a single `jit(vmap(step))`, so 
 compile once and train together. `--grid name=v1,v2,...` may be repeated for a Cartesian product;
 names are fields of the algorithm's hparams (CQLHparams, SACHparams, IQLHparams, BCHparams). Other
 arguments are those of `experiments.cql`. Writes `sweep.md`, `sweep.json` and `sweep.png` (final
-score per configuration, mean ± std over seeds) to --log-dir.
+score per configuration, mean ± std over seeds, and in `sweep.json` each seed's value) to --log-dir.
 """
 from __future__ import annotations
 
@@ -92,6 +92,8 @@ def main(argv=None) -> dict:
                   "mc_discounted_return"):
             if f"eval/cfg{i}/{k}" in last:
                 row[k] = last[f"eval/cfg{i}/{k}"]
+        if inner.last_per_run is not None:  # the last evaluation, one value per seed
+            row["per_seed"] = {k: np.asarray(v)[i].tolist() for k, v in inner.last_per_run.items()}
         rows.append(row)
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "configs": rows, "runs": len(index), "compiled_step_traces": result.trace_count,
@@ -105,7 +107,8 @@ def write(args, rows, metric, summary):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in ("q_s0", "mc_discounted_return")]
+    reported = ("q_s0", "mc_discounted_return", "per_seed")
+    names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in reported]
     labels = [", ".join(f"{n}={r[n]:g}" for n in names) for r in rows]
     header = names + [f"{metric} (mean ± std)", "Q(s0,π(s0))", "MC return"]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]

@@ -85,6 +85,9 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     assert summary["runs"] == 4 and summary["compiled_step_traces"] == 1
     assert [r["cql_alpha"] for r in summary["configs"]] == [0.0, 5.0]
     assert all(np.isfinite(r["normalized_score_mean"]) for r in summary["configs"])
+    for r in summary["configs"]:  # the per-seed values behind each row's mean
+        assert len(r["per_seed"]["normalized_score"]) == 2
+        np.testing.assert_allclose(np.mean(r["per_seed"]["normalized_score"]), r["normalized_score_mean"], rtol=1e-5)
     # the penalty makes the critic more conservative at the start states
     assert summary["configs"][1]["q_s0"] < summary["configs"][0]["q_s0"]
     assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
