@@ -8,6 +8,12 @@ are scored at Q(s, ·) by default (`next_action_scoring="current"`): they are si
 for the integral over actions at s. `"next"` scores them at Q(s', ·) instead, which pushes down
 values at next states rather than at s.
 
+`importance_sampling=False` drops the densities: the logsumexp runs over the raw Q values of the
+dataset action and the 3N samples (`rl_core.losses.cql_sampled_logsumexp`, the authors' code's
+other setting). The importance-sampled estimate gives a concentrated policy's samples little
+weight (their log-density is large), so once SAC's entropy has fallen the penalty mostly pushes on
+the uniform actions; without the weights it pushes on the policy's actions as hard.
+
 Lagrange mode (`lagrange=True`) multiplies the penalty by α' = clip(exp(log α'), 0, 1e6), trained
 by dual descent to hold the gap near `target_action_gap`.
 
@@ -40,7 +46,7 @@ from flax import struct
 from agents import sac
 from rl_core import hparams as hp_lib
 from rl_core import optim
-from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
+from rl_core.losses import cql_importance_sampled_logsumexp, cql_sampled_logsumexp, lagrange_alpha_prime_loss
 from rl_core.networks import sample_tanh_gaussian, tanh_gaussian_log_prob
 from rl_core.types import Agent, EnvSpec, Transition
 
@@ -70,6 +76,7 @@ class CQLConfig(NamedTuple):
     layer_norm: bool = False
     orthogonal: bool = False
     num_sampled_actions: int = 10
+    importance_sampling: bool = True  # False: unweighted logsumexp over the data action and the samples
     lagrange: bool = False
     max_backup: bool = False  # back up max over N sampled a' of min_i Q̄_i(s', a')
     backup_entropy: bool = False
@@ -140,8 +147,11 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         else:
             q_next = nets.critic.apply(critic_params, batch.next_obs[:, None], next_a)
         td = jnp.mean((q_data - target[None]) ** 2, axis=1)  # [K]
-        lse = cql_importance_sampled_logsumexp(q_rand, q_pi, q_next, pi_logp[None], next_logp[None],
-                                               state.spec.action_size, hp.cql_temperature)  # [K, B]
+        if config.importance_sampling:
+            lse = cql_importance_sampled_logsumexp(q_rand, q_pi, q_next, pi_logp[None], next_logp[None],
+                                                   state.spec.action_size, hp.cql_temperature)  # [K, B]
+        else:
+            lse = cql_sampled_logsumexp(q_data, q_rand, q_pi, q_next, hp.cql_temperature)  # [K, B]
         gap = jnp.mean(lse - q_data, axis=1)  # [K]
         if config.lagrange:
             alpha_prime = jnp.clip(jnp.exp(state.log_alpha_prime), 0.0, 1e6)

@@ -63,6 +63,9 @@ def parse(argv=None):
                         "on for sac (SAC's)")
     p.add_argument("--next-action-scoring", default="current", choices=("current", "next"),
                    help="cql: score the penalty's a' ~ π(s') at Q(s, a') (the reference code's) or at Q(s', a')")
+    p.add_argument("--no-importance-sampling", dest="importance_sampling", action="store_false",
+                   help="cql: the penalty's logsumexp over the raw Q of the data action and the samples, without "
+                        "dividing by their densities (the reference code's other setting; agents/cql.py)")
     p.add_argument("--bc-steps", type=int, default=0)
     p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
@@ -105,6 +108,8 @@ def parse(argv=None):
     for name, algos in only.items():
         if getattr(args, name) and args.algo not in algos:
             p.error(f"--{name.replace('_', '-')} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+    if not args.importance_sampling and args.algo != "cql":
+        p.error(f"--no-importance-sampling is a cql option, not one of {args.algo}")
     if args.next_action_scoring != "current" and args.algo != "cql":
         p.error(f"--next-action-scoring is a cql option, not one of {args.algo}")
     if args.actor_lr_schedule is None:
@@ -127,7 +132,8 @@ def build_agent(args):
         config = CQLConfig(**shared, **entropy, lagrange=args.lagrange, bc_steps=args.bc_steps,
                            num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype,
                            orthogonal=args.orthogonal_init, max_backup=args.max_backup,
-                           next_action_scoring=args.next_action_scoring)
+                           next_action_scoring=args.next_action_scoring,
+                           importance_sampling=args.importance_sampling)
         hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
                         critic_lr=args.critic_lr, discount=args.discount)
         return make_cql(config), hp, _q_fn(cql_sac_config(config))

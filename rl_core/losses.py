@@ -30,6 +30,23 @@ def cql_importance_sampled_logsumexp(q_random: jax.Array, q_policy: jax.Array, q
     return temperature * jax.nn.logsumexp(cat / temperature, axis=-1)
 
 
+def cql_sampled_logsumexp(q_data: jax.Array, q_random: jax.Array, q_policy: jax.Array, q_next_policy: jax.Array,
+                          temperature: float | jax.Array = 1.0) -> jax.Array:
+    """The penalty's logsumexp without importance weights: τ · logsumexp_j (Q(s, a_j) / τ) over the
+    dataset action, N uniform actions, N actions from π(·|s) and N from π(·|s').
+
+    This is the authors' code's other setting (its `min_q_version` 2; 3 is
+    `cql_importance_sampled_logsumexp`). Every sample counts once, whatever its density, so the
+    actions of a concentrated policy are pushed down as hard as uniform ones. The importance-sampled
+    estimate divides each sample by its density instead, and a policy of entropy H < 0 has
+    log π ≈ -H > 0, so its samples weigh exp(-H - d log 2) times less than uniform ones at equal Q.
+    q_data: [...]; the others [..., N]. Returns [...].
+    """
+    chex.assert_equal_shape([q_random, q_policy, q_next_policy])
+    cat = jnp.concatenate([q_random, q_data[..., None], q_next_policy, q_policy], axis=-1)
+    return temperature * jax.nn.logsumexp(cat / temperature, axis=-1)
+
+
 def cql_discrete_penalty(q_values: jax.Array, action: jax.Array, temperature: float | jax.Array = 1.0) -> jax.Array:
     """Closed-form discrete CQL(H) penalty for one state: τ logsumexp_a (Q(s, a)/τ) - Q(s, a_data).
 

@@ -5,7 +5,7 @@ import pytest
 
 from agents.cql import CQLConfig, CQLHparams, make_cql
 from rl_core import sweep
-from rl_core.losses import cql_importance_sampled_logsumexp, lagrange_alpha_prime_loss
+from rl_core.losses import cql_importance_sampled_logsumexp, cql_sampled_logsumexp, lagrange_alpha_prime_loss
 from rl_core.offline import make_offline_step
 from rl_core.types import EnvSpec
 from tests.helpers import assert_vmap_matches_separate_runs, random_batch
@@ -28,6 +28,35 @@ def test_importance_sampled_logsumexp_matches_hand_computation():
     got = cql_importance_sampled_logsumexp(jnp.array(q_rand), jnp.array(q_pi), jnp.array(q_next),
                                            jnp.array(lp_pi), jnp.array(lp_next), d, temp)
     np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def test_unweighted_logsumexp_matches_hand_computation_and_weighs_policy_samples_fully():
+    q_data, q_rand, q_pi, q_next = np.array(0.7), np.array([0.5, -1.0]), np.array([2.0, 1.0]), np.array([0.0, 3.0])
+    temp = 2.0
+    terms = np.concatenate([q_rand, [q_data], q_next, q_pi])
+    expected = temp * np.log(np.sum(np.exp(terms / temp)))
+    got = cql_sampled_logsumexp(jnp.array(q_data), jnp.array(q_rand), jnp.array(q_pi), jnp.array(q_next), temp)
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+    # A concentrated policy (log π = +6, entropy about -6 in 6 dimensions) at equal Q: the importance
+    # weights give each policy sample exp(-6 - 6 log 2) of a uniform sample's push; unweighted, the same.
+    q = jnp.zeros(2)
+    g_is = jax.grad(lambda qp: cql_importance_sampled_logsumexp(q, qp, q, jnp.full(2, 6.0), jnp.full(2, 6.0), 6))(q)
+    g_rand = jax.grad(lambda qr: cql_importance_sampled_logsumexp(qr, q, q, jnp.full(2, 6.0), jnp.full(2, 6.0), 6))(q)
+    np.testing.assert_allclose(g_is / g_rand, np.exp(-6.0 - 6 * np.log(2.0)), rtol=1e-4)
+    g_pi = jax.grad(lambda qp: cql_sampled_logsumexp(jnp.array(0.0), q, qp, q))(q)
+    g_r = jax.grad(lambda qr: cql_sampled_logsumexp(jnp.array(0.0), qr, q, q))(q)
+    np.testing.assert_allclose(g_pi, g_r, rtol=1e-6)
+
+
+def test_unweighted_penalty_in_update_is_nonnegative_and_leaves_td_unchanged():
+    batch = _batch(jax.random.PRNGKey(2))
+    out = {}
+    for weighted in (True, False):
+        agent = make_cql(SMALL._replace(importance_sampling=weighted))
+        _, out[weighted] = jax.jit(agent.update)(agent.init(jax.random.PRNGKey(0), SPEC), batch)
+    assert float(out[False]["cql_gap"]) >= 0.0  # the logsumexp includes Q(s, a_data) itself
+    assert out[True]["cql_gap"] != pytest.approx(out[False]["cql_gap"])
+    assert out[True]["td_loss"] == pytest.approx(out[False]["td_loss"], rel=1e-5)
 
 
 def test_lagrange_dual_loss_raises_alpha_prime_when_gap_exceeds_target():

@@ -156,13 +156,15 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     real_make_cql = cql_cmd.make_cql
     monkeypatch.setattr(cql_cmd, "make_cql", lambda config: configs.append(config) or real_make_cql(config))
     args = cql_cmd.parse(TINY + ["--algo", "cql", "--layer-norm", "--num-critics", "3", "--max-backup",
-                                 "--orthogonal-init", "--backup-entropy", "--next-action-scoring", "next"])
+                                 "--orthogonal-init", "--backup-entropy", "--next-action-scoring", "next",
+                                 "--no-importance-sampling"])
     agent, hp, q_fn = cql_cmd.build_agent(args)
     (config,) = configs
     assert (config.layer_norm, config.num_critics, config.max_backup, config.orthogonal, config.backup_entropy,
-            config.next_action_scoring) == (True, 3, True, True, True, "next")
+            config.next_action_scoring, config.importance_sampling) == (True, 3, True, True, True, "next", False)
     cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "cql"]))
     assert configs[1].backup_entropy is False  # CQL's own default when the flag is not given
+    assert configs[1].importance_sampling is True
     spec = make("inverted_pendulum", 1, backend="generalized").spec
     state = agent.init(jax.random.PRNGKey(0), spec, hp)
     leaves = jax.tree_util.tree_leaves_with_path(state.critic_params)
@@ -178,6 +180,7 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
         if qf is not None:
             assert qf(st, jnp.zeros((2, spec.observation_size)), jnp.zeros((2, spec.action_size))).shape == (2,)
     for bad in (["--algo", "bc", "--max-backup"], ["--algo", "iql", "--orthogonal-init"],
-                ["--algo", "sac", "--next-action-scoring", "next"], ["--num-critics", "0"]):
+                ["--algo", "sac", "--next-action-scoring", "next"], ["--algo", "iql", "--no-importance-sampling"],
+                ["--num-critics", "0"]):
         with pytest.raises(SystemExit):
             cql_cmd.parse(TINY + bad)
