@@ -66,6 +66,9 @@ def parse(argv=None):
     p.add_argument("--no-importance-sampling", dest="importance_sampling", action="store_false",
                    help="cql: the penalty's logsumexp over the raw Q of the data action and the samples, without "
                         "dividing by their densities (the reference code's other setting; agents/cql.py)")
+    p.add_argument("--target-entropy-scale", type=float, default=None,
+                   help="cql, sac: SAC's temperature is tuned toward entropy -scale * action_dim (default 1, SAC's); "
+                        "0 keeps the policy from collapsing onto the critic's maxima (NOTES, twenty-eighth session)")
     p.add_argument("--bc-steps", type=int, default=0)
     p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
@@ -108,6 +111,8 @@ def parse(argv=None):
     for name, algos in only.items():
         if getattr(args, name) and args.algo not in algos:
             p.error(f"--{name.replace('_', '-')} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+    if args.target_entropy_scale is not None and args.algo not in ("cql", "sac"):
+        p.error(f"--target-entropy-scale is implemented for --algo cql and sac only, not {args.algo}")
     if not args.importance_sampling and args.algo != "cql":
         p.error(f"--no-importance-sampling is a cql option, not one of {args.algo}")
     if args.next_action_scoring != "current" and args.algo != "cql":
@@ -128,6 +133,7 @@ def build_agent(args):
     dtype = None if args.critic_dtype == "float32" else args.critic_dtype
     shared = dict(hidden_sizes=hidden, num_critics=args.num_critics, layer_norm=args.layer_norm)
     entropy = {} if args.backup_entropy is None else {"backup_entropy": args.backup_entropy}  # else each default
+    target_entropy = {} if args.target_entropy_scale is None else {"target_entropy_scale": args.target_entropy_scale}
     if args.algo == "cql":
         config = CQLConfig(**shared, **entropy, lagrange=args.lagrange, bc_steps=args.bc_steps,
                            num_sampled_actions=args.num_sampled_actions, critic_dtype=dtype,
@@ -135,12 +141,12 @@ def build_agent(args):
                            next_action_scoring=args.next_action_scoring,
                            importance_sampling=args.importance_sampling)
         hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
-                        critic_lr=args.critic_lr, discount=args.discount)
+                        critic_lr=args.critic_lr, discount=args.discount, **target_entropy)
         return make_cql(config), hp, _q_fn(cql_sac_config(config))
     if args.algo == "sac":
         sconf = sac.SACConfig(**shared, **entropy, critic_dtype=dtype, orthogonal=args.orthogonal_init)
         hp = sac.SACHparams(actor_lr=args.actor_lr, critic_lr=args.critic_lr, alpha_lr=args.actor_lr,
-                            discount=args.discount)
+                            discount=args.discount, **target_entropy)
         return sac.make_sac(sconf), hp, _q_fn(sconf)
     if args.algo == "iql":
         config = IQLConfig(**shared)

@@ -157,7 +157,7 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     monkeypatch.setattr(cql_cmd, "make_cql", lambda config: configs.append(config) or real_make_cql(config))
     args = cql_cmd.parse(TINY + ["--algo", "cql", "--layer-norm", "--num-critics", "3", "--max-backup",
                                  "--orthogonal-init", "--backup-entropy", "--next-action-scoring", "next",
-                                 "--no-importance-sampling"])
+                                 "--no-importance-sampling", "--target-entropy-scale", "0"])
     agent, hp, q_fn = cql_cmd.build_agent(args)
     (config,) = configs
     assert (config.layer_norm, config.num_critics, config.max_backup, config.orthogonal, config.backup_entropy,
@@ -165,6 +165,9 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "cql"]))
     assert configs[1].backup_entropy is False  # CQL's own default when the flag is not given
     assert configs[1].importance_sampling is True
+    assert hp.target_entropy_scale == 0.0
+    assert cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "sac", "--target-entropy-scale", "0.5"]))[1] \
+        .target_entropy_scale == 0.5
     spec = make("inverted_pendulum", 1, backend="generalized").spec
     state = agent.init(jax.random.PRNGKey(0), spec, hp)
     leaves = jax.tree_util.tree_leaves_with_path(state.critic_params)
@@ -181,6 +184,7 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
             assert qf(st, jnp.zeros((2, spec.observation_size)), jnp.zeros((2, spec.action_size))).shape == (2,)
     for bad in (["--algo", "bc", "--max-backup"], ["--algo", "iql", "--orthogonal-init"],
                 ["--algo", "sac", "--next-action-scoring", "next"], ["--algo", "iql", "--no-importance-sampling"],
+                ["--algo", "bc", "--target-entropy-scale", "0"],
                 ["--num-critics", "0"]):
         with pytest.raises(SystemExit):
             cql_cmd.parse(TINY + bad)
