@@ -14,9 +14,9 @@ other setting). The importance-sampled estimate gives a concentrated policy's sa
 weight (their log-density is large), so once SAC's entropy has fallen the penalty mostly pushes on
 the uniform actions; without the weights it pushes on the policy's actions as hard. On
 halfcheetah at reduced scale (experiments/bench/NOTES.md, twenty-eighth session) that loss of hold
-let the whole Q level rise past the policy's return. Turning the weights off, or SAC's entropy
-target up (`target_entropy_scale=0`), kept Q below the return and the score up. The defaults stay
-the paper's.
+let the whole Q level rise past the policy's return. Turning the weights off kept Q below the
+return and the score up on all three datasets measured there (raising SAC's entropy target instead
+helped on medium only). The defaults stay the paper's.
 
 Lagrange mode (`lagrange=True`) multiplies the penalty by α' = clip(exp(log α'), 0, 1e6), trained
 by dual descent to hold the gap near `target_action_gap`.

@@ -67,8 +67,8 @@ def parse(argv=None):
                    help="cql: the penalty's logsumexp over the raw Q of the data action and the samples, without "
                         "dividing by their densities (the reference code's other setting; agents/cql.py)")
     p.add_argument("--target-entropy-scale", type=float, default=None,
-                   help="cql, sac: SAC's temperature is tuned toward entropy -scale * action_dim (default 1, SAC's); "
-                        "0 keeps the policy from collapsing onto the critic's maxima (NOTES, twenty-eighth session)")
+                   help="cql, sac: SAC's temperature is tuned toward entropy -scale * action_dim (default 1, SAC's; "
+                        "bench/NOTES.md, twenty-eighth session, measures 0 for cql)")
     p.add_argument("--bc-steps", type=int, default=0)
     p.add_argument("--critic-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="bfloat16: the critics' matmuls and activations in bf16, parameters and losses in float32 "
