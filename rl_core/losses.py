@@ -39,7 +39,7 @@ def cql_sampled_logsumexp(q_data: jax.Array, q_random: jax.Array, q_policy: jax.
     `cql_importance_sampled_logsumexp`). Every sample counts once, whatever its density, so the
     actions of a concentrated policy are pushed down as hard as uniform ones. The importance-sampled
     estimate divides each sample by its density instead, and a policy of entropy H < 0 has
-    log π ≈ -H > 0, so its samples weigh exp(-H - d log 2) times less than uniform ones at equal Q.
+    log π ≈ -H > 0, so at equal Q its samples weigh exp(H - d log 2) of a uniform sample.
     q_data: [...]; the others [..., N]. Returns [...].
     """
     chex.assert_equal_shape([q_random, q_policy, q_next_policy])
