@@ -107,16 +107,13 @@ def parse(argv=None):
         p.error(f"--critic-dtype {args.critic_dtype} is implemented for --algo cql and sac only, not {args.algo}")
     if args.num_critics < 1:
         p.error(f"--num-critics must be at least 1, got {args.num_critics}")
-    only = {"orthogonal_init": ("cql", "sac"), "max_backup": ("cql",), "backup_entropy": ("cql", "sac")}
+    # options of some algorithms only: given (not at the parser's default) to another one is an error
+    only = {"orthogonal_init": ("cql", "sac"), "max_backup": ("cql",), "backup_entropy": ("cql", "sac"),
+            "target_entropy_scale": ("cql", "sac"), "importance_sampling": ("cql",), "next_action_scoring": ("cql",)}
+    flags = {a.dest: a.option_strings[0] for a in p._actions if a.option_strings}
     for name, algos in only.items():
-        if getattr(args, name) and args.algo not in algos:
-            p.error(f"--{name.replace('_', '-')} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
-    if args.target_entropy_scale is not None and args.algo not in ("cql", "sac"):
-        p.error(f"--target-entropy-scale is implemented for --algo cql and sac only, not {args.algo}")
-    if not args.importance_sampling and args.algo != "cql":
-        p.error(f"--no-importance-sampling is a cql option, not one of {args.algo}")
-    if args.next_action_scoring != "current" and args.algo != "cql":
-        p.error(f"--next-action-scoring is a cql option, not one of {args.algo}")
+        if getattr(args, name) != p.get_default(name) and args.algo not in algos:
+            p.error(f"{flags[name]} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
     if args.actor_lr_schedule is None:
         args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"
     if args.actor_lr_schedule == "cosine" and args.algo != "iql":
