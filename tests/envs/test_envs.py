@@ -138,7 +138,8 @@ def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alon
         moving = observation(SimpleNamespace(qpos=q, qvel=jax.random.normal(k_qd, (2,))), goal)
     else:
         env = _brax_env(task_name, "generalized")
-        q = env.reset(k_q).pipeline_state.q
+        # a pose near the initial one (not env.reset, which runs op by op: 78 s on pusher)
+        q = jnp.asarray(env.sys.init_q) + 0.1 * jax.random.normal(k_q, (env.sys.q_size(),))
         qd = jax.random.normal(k_qd, (env.sys.qd_size(),))
         obs = jax.jit(lambda qd: env._get_obs(env.pipeline_init(q, qd)))
         still, moving = obs(jnp.zeros_like(qd)), obs(qd)
