@@ -108,12 +108,13 @@ def parse(argv=None):
     if args.num_critics < 1:
         p.error(f"--num-critics must be at least 1, got {args.num_critics}")
     # options of some algorithms only: given (not at the parser's default) to another one is an error
-    only = {"orthogonal_init": ("cql", "sac"), "max_backup": ("cql",), "backup_entropy": ("cql", "sac"),
-            "target_entropy_scale": ("cql", "sac"), "importance_sampling": ("cql",), "next_action_scoring": ("cql",)}
-    flags = {a.dest: a.option_strings[0] for a in p._actions if a.option_strings}
-    for name, algos in only.items():
+    only = {"--orthogonal-init": ("cql", "sac"), "--max-backup": ("cql",), "--backup-entropy": ("cql", "sac"),
+            "--target-entropy-scale": ("cql", "sac"), "--no-importance-sampling": ("cql",),
+            "--next-action-scoring": ("cql",)}
+    for flag, algos in only.items():
+        name = flag.removeprefix("--no-" if flag == "--no-importance-sampling" else "--").replace("-", "_")
         if getattr(args, name) != p.get_default(name) and args.algo not in algos:
-            p.error(f"{flags[name]} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+            p.error(f"{flag} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
     if args.actor_lr_schedule is None:
         args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"
     if args.actor_lr_schedule == "cosine" and args.algo != "iql":

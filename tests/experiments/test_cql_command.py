@@ -147,7 +147,7 @@ def test_actor_learning_rate_defaults_follow_each_algorithms_reference():
         cql_cmd.parse(TINY + ["--algo", "cql", "--actor-lr-schedule", "cosine"])
 
 
-def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeypatch):
+def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeypatch, capsys):
     import jax
     import jax.numpy as jnp
 
@@ -188,3 +188,6 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
                 ["--num-critics", "0"]):
         with pytest.raises(SystemExit):
             cql_cmd.parse(TINY + bad)
+        err = capsys.readouterr().err
+        named = "--num-critics must be at least 1" if bad[0] == "--num-critics" else f"{bad[2]} is implemented for --algo"
+        assert named in err, err
