@@ -112,7 +112,7 @@ def parse(argv=None):
             "--target-entropy-scale": ("cql", "sac"), "--no-importance-sampling": ("cql",),
             "--next-action-scoring": ("cql",)}
     for flag, algos in only.items():
-        name = flag.removeprefix("--no-" if flag == "--no-importance-sampling" else "--").replace("-", "_")
+        name = flag[2:].removeprefix("no-").replace("-", "_")  # --no-importance-sampling stores importance_sampling
         if getattr(args, name) != p.get_default(name) and args.algo not in algos:
             p.error(f"{flag} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
     if args.actor_lr_schedule is None:
