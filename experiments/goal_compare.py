@@ -202,15 +202,18 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     return rows_of(res.history, res.run_history, res.trace_count, False)
 
 
-def final(row: dict, key: str, chunks: int) -> tuple[float, float]:
-    """Mean and spread over seeds of the last `chunks` chunks: each seed's mean over those chunks,
-    then mean ± std across seeds. Rows written before `per_run` existed give the mean of the
-    per-chunk stds instead (which is larger when a seed's value moves between chunks)."""
+def final(row: dict, key: str, chunks: int, end: int | None = None) -> tuple[float, float]:
+    """Mean and spread over seeds of the last `chunks` chunks (of the first `end` chunks, when
+    given): each seed's mean over those chunks, then mean ± std across seeds. Rows written before
+    `per_run` existed give the mean of the per-chunk stds instead (which is larger when a seed's
+    value moves between chunks)."""
     c = row["curves"][key]
+    end = len(c["mean"]) if end is None else end
+    start = max(end - chunks, 0)
     if "per_run" in c:
-        per_seed = np.mean(np.asarray(c["per_run"][-chunks:], float), axis=0)
+        per_seed = np.mean(np.asarray(c["per_run"][start:end], float), axis=0)
         return float(per_seed.mean()), float(per_seed.std())
-    return float(np.mean(c["mean"][-chunks:])), float(np.mean(c["std"][-chunks:]))
+    return float(np.mean(c["mean"][start:end])), float(np.mean(c["std"][start:end]))
 
 
 EVAL = "eval/success_rate"
@@ -227,7 +230,13 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         k = success_key(rows["oracle"], rows["adversarial"])
         o, a = final(rows["oracle"], k, chunks)[0], final(rows["adversarial"], k, chunks)[0]
         verdict = "INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1 else "PASS" if a >= 0.8 * o else "FAIL"
-        lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]")
+        line = f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
+        n_a, n_o = len(rows["adversarial"]["env_steps"]), len(rows["oracle"]["env_steps"])
+        if n_a < n_o:  # a run cut short: the verdict holds for the steps it ran, and says so
+            at = final(rows["oracle"], k, chunks, end=n_a)[0]
+            line += (f"; the adversarial run stopped at {rows['adversarial']['env_steps'][-1]} of "
+                     f"{rows['oracle']['env_steps'][-1]} env steps, where the oracle had {at:.3f}")
+        lines.append(line)
     if "naive" in rows and "adversarial" in rows:
         cr = rows["naive"]["curves"]["classifier_reward"]["mean"]
         rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
