@@ -224,19 +224,24 @@ def success_key(*rows: dict) -> str:
     return EVAL if all(EVAL in r["curves"] for r in rows) else "true_success_rate"
 
 
+def cut_short(row: dict, oracle: dict, key: str, chunks: int) -> str:
+    """For a row that stopped before the oracle's last chunk (a run killed by a time limit), where it
+    stopped and the oracle's value there, since the comparison above is with the oracle's final one."""
+    n = len(row["env_steps"])
+    if n >= len(oracle["env_steps"]):
+        return ""
+    return (f"; the run stopped at {row['env_steps'][-1]} of {oracle['env_steps'][-1]} env steps, "
+            f"where the oracle had {final(oracle, key, chunks, end=n)[0]:.3f}")
+
+
 def check_targets(rows: dict, chunks: int) -> list[str]:
     lines = []
     if "oracle" in rows and "adversarial" in rows:
         k = success_key(rows["oracle"], rows["adversarial"])
         o, a = final(rows["oracle"], k, chunks)[0], final(rows["adversarial"], k, chunks)[0]
         verdict = "INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1 else "PASS" if a >= 0.8 * o else "FAIL"
-        line = f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
-        n_a, n_o = len(rows["adversarial"]["env_steps"]), len(rows["oracle"]["env_steps"])
-        if n_a < n_o:  # a run cut short: the verdict holds for the steps it ran, and says so
-            at = final(rows["oracle"], k, chunks, end=n_a)[0]
-            line += (f"; the adversarial run stopped at {rows['adversarial']['env_steps'][-1]} of "
-                     f"{rows['oracle']['env_steps'][-1]} env steps, where the oracle had {at:.3f}")
-        lines.append(line)
+        lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
+                     + cut_short(rows["adversarial"], rows["oracle"], k, chunks))
     if "naive" in rows and "adversarial" in rows:
         cr = rows["naive"]["curves"]["classifier_reward"]["mean"]
         rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
@@ -256,7 +261,8 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
             o = final(rows["oracle"], k, chunks)[0]
             if (name.startswith("adversarial[") or name.startswith("adversarial-logit")) and o > 0:
                 a = final(row, k, chunks)[0]
-                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]")
+                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]"
+                             + cut_short(row, rows["oracle"], k, chunks))
     return lines
 
 

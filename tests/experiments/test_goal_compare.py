@@ -29,7 +29,7 @@ def test_targets_pass_fail_and_inconclusive():
     rows = {"oracle": _row([0.1, 0.3, 0.9], [0, 0, 0]), "adversarial": _row([0.1, 0.8], [-1, -1])}
     line = gc.check_targets(rows, 1)[0]
     assert line.startswith("PASS adversarial success 0.800 >= 0.8 x oracle 0.900")
-    assert line.endswith("the adversarial run stopped at 2 of 3 env steps, where the oracle had 0.300")
+    assert line.endswith("the run stopped at 2 of 3 env steps, where the oracle had 0.300")
     assert gc.final(rows["oracle"], "true_success_rate", 2, end=2)[0] == pytest.approx(0.2)
 
 
