@@ -31,6 +31,10 @@ Speed (experiments/bench/cql_speed.py measures each choice):
   this step's critic update. That is the order of the authors' code (its policy loss is computed
   before the Q-function step) and of JaxCQL. `fused_update=False` keeps the sequential order (actor
   against the freshly updated critic), which costs a second dependent pass per update.
+- `merged_actor_pass=True` (fused update only; not yet timed on a GPU, so off by default): the
+  actor's Q(s, π(s)) is one more column of that same critic call instead of a call of its own. Its
+  rows are gated out of the critics' weight gradients (`rl_core.networks.gated_matmul`), so the
+  update is the same function; a test checks it against the default.
 - `critic_dtype="bfloat16"` runs the critics' matmuls and activations in bf16 with float32
   parameters and losses.
 
@@ -90,6 +94,7 @@ class CQLConfig(NamedTuple):
     critic_dtype: str | None = None  # "bfloat16" runs the critics' matmuls in bf16 (speed; measure learning)
     fused_update: bool = True  # one backward pass for critic, actor and temperature (see the module doc)
     flat_optimizer: bool = False  # sac.SACConfig.flat_optimizer: Adam over one vector per parameter tree
+    merged_actor_pass: bool = False  # fused update only: the actor's Q(s, π(s)) rides in the critic loss's pass
 
 
 @struct.dataclass
@@ -127,6 +132,10 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         raise ValueError(f"next_action_scoring must be 'current' or 'next', got {config.next_action_scoring!r}")
     if config.num_sampled_actions <= 0:
         raise ValueError(f"num_sampled_actions must be positive, got {config.num_sampled_actions}")
+    if config.merged_actor_pass and not config.fused_update:
+        raise ValueError("merged_actor_pass needs fused_update=True (the actor must see the pre-update critic)")
+    if config.merged_actor_pass and config.layer_norm:
+        raise ValueError("merged_actor_pass is not supported with layer_norm")
     sconf = sac_config(config)
     n = config.num_sampled_actions
 
@@ -138,16 +147,24 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         return CQLState(**{f: getattr(base, f) for f in base.__dataclass_fields__},
                         log_alpha_prime=log_ap, alpha_prime_opt=nets.tx.init(log_ap))
 
-    def critic_loss(critic_params, state: CQLState, batch: Transition, target, samples):
+    def critic_loss(critic_params, state: CQLState, batch: Transition, target, samples, actor_action=None):
+        """The critics' loss. With `actor_action` [B, d] (`merged_actor_pass`), that action is scored
+        in the same pass as one more column whose rows do not count in the critics' gradients
+        (`networks.gated_matmul`); its Q values [K, B] come back in the aux as `q_actor`."""
         nets = sac.make_networks(sconf, state.spec.action_size)
         hp = state.hparams
         rand_a, pi_a, pi_logp, next_a, next_logp = samples
         at_s = [batch.action[:, None], rand_a, pi_a] + ([next_a] if config.next_action_scoring == "current" else [])
-        actions = jnp.concatenate(at_s, axis=1)  # [B, 1+2N(+N), d]
-        q_all = nets.critic.apply(critic_params, batch.obs[:, None], actions)  # [K, B, 1+...]
+        gate = None
+        if actor_action is not None:
+            cols = sum(x.shape[1] for x in at_s)
+            at_s = at_s + [actor_action[:, None]]
+            gate = jnp.concatenate([jnp.ones(cols), jnp.zeros(1)])
+        actions = jnp.concatenate(at_s, axis=1)  # [B, 1+2N(+N)(+1), d]
+        q_all = nets.critic.apply(critic_params, batch.obs[:, None], actions, gate)  # [K, B, 1+...]
         q_data, q_rand, q_pi = q_all[..., 0], q_all[..., 1:1 + n], q_all[..., 1 + n:1 + 2 * n]
         if config.next_action_scoring == "current":
-            q_next = q_all[..., 1 + 2 * n:]
+            q_next = q_all[..., 1 + 2 * n:1 + 3 * n]
         else:
             q_next = nets.critic.apply(critic_params, batch.next_obs[:, None], next_a)
         td = jnp.mean((q_data - target[None]) ** 2, axis=1)  # [K]
@@ -165,6 +182,8 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         loss = jnp.sum(td + penalty)
         aux = {"td_loss": td.sum(), "cql_gap": gap.mean(), "q_data": q_data.mean(), "q_random": q_rand.mean(),
                "q_policy": q_pi.mean(), "gap_per_critic": gap}
+        if actor_action is not None:
+            aux["q_actor"] = q_all[..., -1]
         return loss, aux
 
     def update(state: CQLState, batch: Transition):
@@ -197,9 +216,14 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
             return (rand_a, pi_a, pi_logp, next_a, next_logp), target
 
         # Actor: behaviour cloning for the first bc_steps updates, then the SAC objective.
-        def actor_loss_from(m, ls, critic_params):
-            a, logp = sample_tanh_gaussian(k_actor, m, ls, spec.action_low, spec.action_high)
-            q = nets.critic.apply(critic_params, batch.obs, a).min(axis=0)
+        def actor_sample(m, ls):
+            return sample_tanh_gaussian(k_actor, m, ls, spec.action_low, spec.action_high)
+
+        def actor_loss_from(m, ls, critic_params, sample=None, q=None):
+            """`sample` and `q` (min over critics of Q(s, a)) when already computed (merged pass)."""
+            a, logp = actor_sample(m, ls) if sample is None else sample
+            if q is None:
+                q = nets.critic.apply(critic_params, batch.obs, a).min(axis=0)
             sac_loss = jnp.mean(alpha * logp - q)
             bc_loss = jnp.mean(alpha * logp - tanh_gaussian_log_prob(batch.action, m, ls, spec.action_low,
                                                                      spec.action_high))
@@ -214,8 +238,13 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
                 actor_p, critic_p, log_alpha = params
                 mean, log_std = nets.actor.apply(actor_p, both_obs)
                 samples, target = proposals_and_target(mean, log_std)
-                c_loss, aux = critic_loss(critic_p, state, batch, target, samples)
-                a_loss, logp = actor_loss_from(mean[:b], log_std[:b], jax.lax.stop_gradient(critic_p))
+                if config.merged_actor_pass:  # Q(s, π(s)) scored in the critic loss's pass, gated out of its grads
+                    sample = actor_sample(mean[:b], log_std[:b])
+                    c_loss, aux = critic_loss(critic_p, state, batch, target, samples, actor_action=sample[0])
+                    a_loss, logp = actor_loss_from(mean[:b], log_std[:b], None, sample, aux.pop("q_actor").min(axis=0))
+                else:
+                    c_loss, aux = critic_loss(critic_p, state, batch, target, samples)
+                    a_loss, logp = actor_loss_from(mean[:b], log_std[:b], jax.lax.stop_gradient(critic_p))
                 t_loss = sac.alpha_loss(log_alpha, logp, target_entropy) if config.autotune_alpha else 0.0
                 return c_loss + a_loss + t_loss, (c_loss, a_loss, logp, aux)
 

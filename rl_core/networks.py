@@ -20,6 +20,86 @@ def orthogonal_init(scale: float = jnp.sqrt(2.0)):
     return nn.initializers.orthogonal(scale)
 
 
+def _sum_to(x: jax.Array, shape: tuple) -> jax.Array:
+    """Sum `x` down to `shape` (the reverse of broadcasting it from `shape`)."""
+    lead = x.ndim - len(shape)
+    x = jnp.sum(x, axis=tuple(range(lead))) if lead else x
+    axes = tuple(i for i, n in enumerate(shape) if n == 1 and x.shape[i] != 1)
+    return jnp.sum(x, axis=axes, keepdims=True) if axes else x
+
+
+@jax.custom_vjp
+def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array) -> jax.Array:
+    """`x @ w` whose gradient w.r.t. `w` counts only the output rows where `gate` is 1.
+
+    The gradient w.r.t. `x` is the ordinary one. The output's rows are `x`'s rows broadcast against
+    `gate` (e.g. x [B, 1, d] with gate [n] gives [B, n, features]: one state row serving n actions,
+    as in `ConcatDense`). One forward pass then serves two losses: one that trains the weights, and
+    one that needs only the input gradient, through weights it treats as constants (the actor's
+    loss through the critic, `CQLConfig.merged_actor_pass`).
+    """
+    return _gated_fwd(x, w, gate)[0]
+
+
+def _gated_fwd(x, w, gate):
+    rows = jnp.broadcast_shapes(x.shape[:-1], gate.shape)
+    return jnp.broadcast_to(x @ w, rows + w.shape[-1:]), (x, w, gate)
+
+
+def _gated_bwd(res, g):
+    x, w, gate = res
+    out_shape = x.shape[:-1] + w.shape[-1:]
+    dx = (_sum_to(g, out_shape) @ w.T.astype(g.dtype)).astype(x.dtype)
+    gg = _sum_to(g * gate[..., None].astype(g.dtype), out_shape)
+    dw = jnp.einsum("...i,...j->ij", x.astype(gg.dtype), gg)
+    return dx, dw.astype(w.dtype), jnp.zeros_like(gate)
+
+
+gated_matmul.defvjp(_gated_fwd, _gated_bwd)
+
+
+def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None) -> jax.Array:
+    return x @ w if gate is None else gated_matmul(x, w, gate)
+
+
+@jax.custom_vjp
+def _add_gated_bias(y: jax.Array, bias: jax.Array, gate: jax.Array) -> jax.Array:
+    """`y + bias`, the bias's gradient summed over the rows where `gate` is 1 only."""
+    return y + bias
+
+
+def _add_gated_bias_fwd(y, bias, gate):
+    return y + bias, gate
+
+
+def _add_gated_bias_bwd(gate, g):
+    db = jnp.sum(g * gate[..., None].astype(g.dtype), axis=tuple(range(g.ndim - 1)))
+    return g, db, jnp.zeros_like(gate)
+
+
+_add_gated_bias.defvjp(_add_gated_bias_fwd, _add_gated_bias_bwd)
+
+
+def _add_bias(y: jax.Array, bias: jax.Array, gate: jax.Array | None) -> jax.Array:
+    return y + bias if gate is None else _add_gated_bias(y, bias, gate)
+
+
+class GatedDense(nn.Module):
+    """`nn.Dense` (same parameters) with an optional `param_grad_gate`: see `gated_matmul`."""
+
+    features: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        dtype = self.dtype or jnp.result_type(x, jnp.float32)
+        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate)
+        return _add_bias(y, bias.astype(dtype), param_grad_gate)
+
+
 class ConcatDense(nn.Module):
     """`Dense` over the concatenation of `parts`, without materialising it.
 
@@ -35,16 +115,17 @@ class ConcatDense(nn.Module):
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, parts: Sequence[jax.Array]) -> jax.Array:
+    def __call__(self, parts: Sequence[jax.Array], param_grad_gate: jax.Array | None = None) -> jax.Array:
         sizes = [p.shape[-1] for p in parts]
         kernel = self.param("kernel", self.kernel_init, (sum(sizes), self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
-        out, start = bias.astype(dtype), 0
+        out, start = None, 0
         for part, size in zip(parts, sizes):
-            out = out + part.astype(dtype) @ kernel[start:start + size].astype(dtype)
+            term = _matmul(part.astype(dtype), kernel[start:start + size].astype(dtype), param_grad_gate)
+            out = term if out is None else out + term
             start += size
-        return out
+        return _add_bias(out, bias.astype(dtype), param_grad_gate)
 
 
 class MLP(nn.Module):
@@ -63,14 +144,20 @@ class MLP(nn.Module):
     dtype: Any = None  # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32
 
     @nn.compact
-    def __call__(self, x) -> jax.Array:
+    def __call__(self, x, param_grad_gate: jax.Array | None = None) -> jax.Array:
+        """`param_grad_gate` (rows the weights' gradients count, see `gated_matmul`): None for all."""
+        if param_grad_gate is not None and self.layer_norm:
+            raise ValueError("param_grad_gate is not supported with layer_norm (LayerNorm's own parameters "
+                             "would still get every row's gradient)")
         kinit = orthogonal_init() if self.orthogonal else nn.initializers.lecun_normal()
         sizes = list(self.hidden_sizes) + ([self.output_size] if self.output_size is not None else [])
         for i, size in enumerate(sizes):
             if i == len(self.hidden_sizes):  # the output layer
                 kinit = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
             if isinstance(x, (tuple, list)):
-                x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
+                x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x, param_grad_gate)
+            elif param_grad_gate is not None:  # same parameters as nn.Dense
+                x = GatedDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x, param_grad_gate)
             else:
                 x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
             if i < len(self.hidden_sizes):
@@ -93,12 +180,12 @@ class QNetwork(nn.Module):
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, action: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
         # obs may have size-1 axes where action has several (one state, many actions): then the first
         # layer broadcasts s·W_s instead of copying the state per action. Same function and parameters.
         x = (obs, action) if obs.shape[:-1] != action.shape[:-1] else jnp.concatenate([obs, action], axis=-1)
         return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, orthogonal=self.orthogonal,
-                   final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype)(x)[..., 0]
+                   final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype)(x, param_grad_gate)[..., 0]
 
 
 class CriticEnsemble(nn.Module):
@@ -115,7 +202,8 @@ class CriticEnsemble(nn.Module):
     dtype: Any = None  # compute dtype of the critics' matmuls; None = float32
 
     @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, action: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
+        """`param_grad_gate`: see `gated_matmul` (same for every member)."""
         ensemble = nn.vmap(
             QNetwork,
             variable_axes={"params": 0},
@@ -124,7 +212,7 @@ class CriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal, self.dtype)(obs, action)
+        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal, self.dtype)(obs, action, param_grad_gate)
 
 
 class DiscreteQNetwork(nn.Module):

@@ -12,7 +12,8 @@ networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset residen
   batch); `sequential` is the older order (actor after the critic step, a gather per field);
   `fused-flat` is `fused` with Adam over one concatenated vector per parameter tree
   (`CQLConfig.flat_optimizer`, optax.flatten), which trades the per-leaf optimiser kernels for a
-  concatenation and a split.
+  concatenation and a split; `fused-merged` is `fused` with the actor's Q(s, π(s)) scored in the
+  critic loss's pass (`CQLConfig.merged_actor_pass`), one critic call fewer per update.
 - `--profile DIR` traces one more call of each loop and prints kernels per update, kernel time and
   how busy the GPU was (`experiments/bench/gpu_profile.py`).
 - `--barrier DIR --barrier-count K` lets K processes (e.g. one per precision or per `XLA_FLAGS`)
@@ -83,7 +84,7 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
 def _agent(precision: str, variant: str):
     critic_dtype = "bfloat16" if precision == "bf16-critic" else None
     return make_cql(CQLConfig(critic_dtype=critic_dtype, fused_update=variant.startswith("fused"),
-                              flat_optimizer=variant == "fused-flat"))
+                              flat_optimizer=variant == "fused-flat", merged_actor_pass=variant == "fused-merged"))
 
 
 def update_flops(precision: str, variant: str, batch: int, data: Transition) -> float:
@@ -177,10 +178,11 @@ def main(argv=None):
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
                         "bf16-critic: default precision with the critics computed in bfloat16")
     p.add_argument("--variant", nargs="+", default=["fused", "sequential"],
-                   choices=["fused", "sequential", "fused-flat"],
+                   choices=["fused", "sequential", "fused-flat", "fused-merged"],
                    help="fused: one backward pass per update and one packed batch gather (the default agent); "
                         "sequential: actor after the critic step and a gather per field; fused-flat: fused with "
-                        "Adam over one vector per parameter tree")
+                        "Adam over one vector per parameter tree; fused-merged: fused with the actor's critic call "
+                        "merged into the critic loss's")
     p.add_argument("--unroll", type=int, nargs="+", default=[1],
                    help="lax.scan unroll factor(s) of the compiled loop (fewer loop iterations per update on the GPU)")
     p.add_argument("--host-loop", action=argparse.BooleanOptionalAction, default=True,

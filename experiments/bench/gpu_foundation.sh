@@ -42,7 +42,7 @@ case $part in
     for setting in default:threefry2x32 bf16-critic:threefry2x32 bf16-critic:unsafe_rbg; do
       IFS=: read -r prec prng <<< "$setting"
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
-        --prng $prng --label prng=$prng --variant fused fused-flat --profile /tmp/cql_prof_${prec}_$prng \
+        --prng $prng --label prng=$prng --variant fused fused-flat fused-merged --profile /tmp/cql_prof_${prec}_$prng \
         --out "$OUT/cql_speed_${prec}_$prng.json" > "$OUT/cql_${prec}_$prng.raw.log" 2>&1 &
     done
     wait

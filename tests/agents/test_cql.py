@@ -190,3 +190,29 @@ def test_flat_optimizer_takes_the_same_steps_and_vmaps():
         return agent.update(s, batch)
 
     assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-5)
+
+
+def test_merged_actor_pass_takes_the_same_steps_as_a_separate_actor_call():
+    # The actor's Q(s, π(s)) rides in the critic loss's pass with its rows gated out of the critics'
+    # gradients: every parameter must move exactly as with the actor's own critic call.
+    batch = _batch(jax.random.PRNGKey(8))
+    states, metrics = [], []
+    for merged in (False, True):
+        agent = make_cql(SMALL._replace(merged_actor_pass=merged, autotune_alpha=True))
+        state = agent.init(jax.random.PRNGKey(0), SPEC)
+        for _ in range(3):
+            state, m = jax.jit(agent.update)(state, batch)
+        states.append(state)
+        metrics.append(m)
+    for a, b in zip(jax.tree.leaves((states[0].actor_params, states[0].critic_params, states[0].log_alpha)),
+                    jax.tree.leaves((states[1].actor_params, states[1].critic_params, states[1].log_alpha))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    assert set(metrics[0]) == set(metrics[1])
+    np.testing.assert_allclose(float(metrics[0]["actor_loss"]), float(metrics[1]["actor_loss"]), rtol=1e-5)
+    assert float(jnp.abs(states[1].actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+                         - make_cql(SMALL).init(jax.random.PRNGKey(0), SPEC).actor_params["params"]["MLP_0"]
+                         ["Dense_0"]["kernel"]).max()) > 0  # the actor did learn through the merged column
+    with pytest.raises(ValueError, match="fused_update"):
+        make_cql(SMALL._replace(merged_actor_pass=True, fused_update=False))
+    with pytest.raises(ValueError, match="layer_norm"):
+        make_cql(SMALL._replace(merged_actor_pass=True, layer_norm=True))

@@ -75,3 +75,20 @@ def test_critic_scores_many_actions_per_state_without_copying_the_state():
     # and the single-action call (the concatenating path) agrees with the split one
     np.testing.assert_allclose(np.asarray(net.apply(params, obs, acts[:, 3])), np.asarray(split[:, :, 3]),
                                rtol=1e-5, atol=1e-6)
+
+
+def test_gated_matmul_weight_gradient_counts_only_gated_rows_and_input_gradient_all():
+    from rl_core.networks import gated_matmul
+    kx, kw, kc = jax.random.split(jax.random.PRNGKey(0), 3)
+    x = jax.random.normal(kx, (4, 1, 3))  # one state row broadcast over 5 action rows
+    w = jax.random.normal(kw, (3, 2))
+    c = jax.random.normal(kc, (4, 5, 2))  # a fixed cotangent
+    gate = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0])
+    f = lambda x, w: jnp.sum(gated_matmul(x, w, gate) * c)
+    y = gated_matmul(x, w, gate)
+    np.testing.assert_allclose(y, np.broadcast_to(np.asarray(x) @ np.asarray(w), (4, 5, 2)), rtol=1e-6)
+    dx, dw = jax.grad(f, argnums=(0, 1))(x, w)
+    xn, wn, cn, gn = map(np.asarray, (x, w, c, gate))
+    np.testing.assert_allclose(dx, (cn.sum(1, keepdims=True)) @ wn.T, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(dw, np.einsum("bi,bj->ij", xn[:, 0], (cn * gn[None, :, None]).sum(1)),
+                               rtol=1e-5, atol=1e-6)
