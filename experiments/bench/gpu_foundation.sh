@@ -37,7 +37,7 @@ case $part in
     # whole while loop in CUDA graphs was tried on 2026-12-14 and gained nothing: NOTES.md.) The
     # third process is the fastest precision with jax's RngBitGenerator PRNG instead of threefry.
     rm -rf /tmp/cql_barrier
-    common="--updates 1000 --seeds 1 32 --unroll 1 4 --barrier /tmp/cql_barrier --barrier-count 3 --barrier-timeout 240"
+    common="--updates 1000 --seeds 1 32 --unroll 4 --barrier /tmp/cql_barrier --barrier-count 3 --barrier-timeout 240"
     L=${CQL_LIMIT:-540}
     for setting in default:threefry2x32 bf16-critic:threefry2x32 bf16-critic:unsafe_rbg; do
       IFS=: read -r prec prng <<< "$setting"
