@@ -120,12 +120,12 @@ class ConcatDense(nn.Module):
         kernel = self.param("kernel", self.kernel_init, (sum(sizes), self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
-        out, start = None, 0
+        out, start = (bias.astype(dtype) if param_grad_gate is None else None), 0
         for part, size in zip(parts, sizes):
             term = _matmul(part.astype(dtype), kernel[start:start + size].astype(dtype), param_grad_gate)
             out = term if out is None else out + term
             start += size
-        return _add_bias(out, bias.astype(dtype), param_grad_gate)
+        return out if param_grad_gate is None else _add_bias(out, bias.astype(dtype), param_grad_gate)
 
 
 class MLP(nn.Module):

@@ -18,6 +18,23 @@ def _batch(key, n=32):
     return random_batch(key, n, obs_dim=3, action_dim=2)
 
 
+def _three_updates(configs, batch, hp=CQLHparams()):
+    """(state, metrics) after three jitted updates on `batch`, one pair per config, same init key."""
+    out = []
+    for config in configs:
+        agent = make_cql(config)
+        state = agent.init(jax.random.PRNGKey(0), SPEC, hp)
+        for _ in range(3):
+            state, m = jax.jit(agent.update)(state, batch)
+        out.append((state, m))
+    return out
+
+
+def _assert_same_leaves(a, b, rtol):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=1e-6)
+
+
 def test_importance_sampled_logsumexp_matches_hand_computation():
     q_rand, q_pi, q_next = np.array([0.5, -1.0]), np.array([2.0, 1.0]), np.array([0.0, 3.0])
     lp_pi, lp_next = np.array([-0.2, -1.5]), np.array([0.3, -0.7])
@@ -149,18 +166,10 @@ def test_fused_update_differs_from_sequential_only_in_which_critic_the_actor_see
     # With a negligible critic learning rate (Adam moves each weight by about lr) the critic does not
     # move, so "pre-update" and "updated" critic are the same and both orders must give the same step.
     batch = _batch(jax.random.PRNGKey(4))
-    hp = CQLHparams(critic_lr=1e-12)
-    outs = []
-    for fused in (True, False):
-        agent = make_cql(SMALL._replace(fused_update=fused))
-        state = agent.init(jax.random.PRNGKey(0), SPEC, hp)
-        for _ in range(3):
-            state, m = jax.jit(agent.update)(state, batch)
-        outs.append((state, m))
-    (s_f, m_f), (s_s, m_s) = outs
-    for a, b in zip(jax.tree.leaves((s_f.actor_params, s_f.critic_params, s_f.log_alpha)),
-                    jax.tree.leaves((s_s.actor_params, s_s.critic_params, s_s.log_alpha))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    (s_f, m_f), (s_s, m_s) = _three_updates([SMALL._replace(fused_update=f) for f in (True, False)], batch,
+                                            CQLHparams(critic_lr=1e-12))
+    _assert_same_leaves((s_f.actor_params, s_f.critic_params, s_f.log_alpha),
+                        (s_s.actor_params, s_s.critic_params, s_s.log_alpha), rtol=1e-4)
     np.testing.assert_allclose(float(m_f["actor_loss"]), float(m_s["actor_loss"]), rtol=1e-4)
     # With a learning critic they differ: the sequential actor is scored by the freshly updated critic.
     init = make_cql(SMALL).init(jax.random.PRNGKey(0), SPEC, CQLHparams(critic_lr=1e-2))
@@ -172,16 +181,9 @@ def test_fused_update_differs_from_sequential_only_in_which_critic_the_actor_see
 def test_flat_optimizer_takes_the_same_steps_and_vmaps():
     # Adam is elementwise, so one concatenated vector per tree must give the per-leaf result
     batch = _batch(jax.random.PRNGKey(7))
-    states = []
-    for flat in (False, True):
-        agent = make_cql(SMALL._replace(flat_optimizer=flat, lagrange=True))
-        state = agent.init(jax.random.PRNGKey(0), SPEC)
-        for _ in range(3):
-            state, _ = jax.jit(agent.update)(state, batch)
-        states.append(state)
-    for a, b in zip(jax.tree.leaves((states[0].actor_params, states[0].critic_params, states[0].log_alpha_prime)),
-                    jax.tree.leaves((states[1].actor_params, states[1].critic_params, states[1].log_alpha_prime))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    (s0, _), (s1, _) = _three_updates([SMALL._replace(flat_optimizer=f, lagrange=True) for f in (False, True)], batch)
+    _assert_same_leaves((s0.actor_params, s0.critic_params, s0.log_alpha_prime),
+                        (s1.actor_params, s1.critic_params, s1.log_alpha_prime), rtol=1e-5)
     agent = make_cql(SMALL._replace(flat_optimizer=True))
     hp, keys, _ = sweep.batch(CQLHparams(), sweep.grid(critic_lr=[1e-4, 1e-3]), seeds=1)
 
@@ -196,20 +198,13 @@ def test_merged_actor_pass_takes_the_same_steps_as_a_separate_actor_call():
     # The actor's Q(s, π(s)) rides in the critic loss's pass with its rows gated out of the critics'
     # gradients: every parameter must move exactly as with the actor's own critic call.
     batch = _batch(jax.random.PRNGKey(8))
-    states, metrics = [], []
-    for merged in (False, True):
-        agent = make_cql(SMALL._replace(merged_actor_pass=merged, autotune_alpha=True))
-        state = agent.init(jax.random.PRNGKey(0), SPEC)
-        for _ in range(3):
-            state, m = jax.jit(agent.update)(state, batch)
-        states.append(state)
-        metrics.append(m)
-    for a, b in zip(jax.tree.leaves((states[0].actor_params, states[0].critic_params, states[0].log_alpha)),
-                    jax.tree.leaves((states[1].actor_params, states[1].critic_params, states[1].log_alpha))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    assert set(metrics[0]) == set(metrics[1])
-    np.testing.assert_allclose(float(metrics[0]["actor_loss"]), float(metrics[1]["actor_loss"]), rtol=1e-5)
-    assert float(jnp.abs(states[1].actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    (s0, m0), (s1, m1) = _three_updates(
+        [SMALL._replace(merged_actor_pass=m, autotune_alpha=True) for m in (False, True)], batch)
+    _assert_same_leaves((s0.actor_params, s0.critic_params, s0.log_alpha),
+                        (s1.actor_params, s1.critic_params, s1.log_alpha), rtol=1e-4)
+    assert set(m0) == set(m1)
+    np.testing.assert_allclose(float(m0["actor_loss"]), float(m1["actor_loss"]), rtol=1e-5)
+    assert float(jnp.abs(s1.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
                          - make_cql(SMALL).init(jax.random.PRNGKey(0), SPEC).actor_params["params"]["MLP_0"]
                          ["Dense_0"]["kernel"]).max()) > 0  # the actor did learn through the merged column
     with pytest.raises(ValueError, match="fused_update"):
