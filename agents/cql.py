@@ -19,7 +19,16 @@ return and the score up on all three datasets measured there (raising SAC's entr
 helped on medium only). The defaults stay the paper's.
 
 Lagrange mode (`lagrange=True`) multiplies the penalty by α' = clip(exp(log α'), 0, 1e6), trained
-by dual descent to hold the gap near `target_action_gap`.
+by dual descent to hold the gap near `target_action_gap`. The gap's scale depends on N, the action
+size d and the estimator. With importance sampling even a critic that is constant over actions has
+a gap of log(N·2^d + Σ_j 1/π(a_j)) over the 2N policy samples: from log N + d·log 2 for a
+concentrated policy to about log 3N + d·log 2 for a broad one (3.5 to 4.6 on hopper with N = 4).
+Without it the constant critic's gap is log(3N + 1). So a target means something only next to the
+gap a fixed-α run logs (`cql_gap`). On hopper medium-replay at reduced scale
+(experiments/bench/NOTES.md, thirty-third session) the fixed-α run's gap sat at 4.5 to 4.7. A
+target of 4 drove α' to 2e4 to 4e4; targets of 5 and 10 let it fall to 0.1 and 1e-4, and Q rose
+to 14 and 4 times the return, as offline SAC's does. None of the three policies scored above 0.
+The fixed α stays the default.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in

@@ -65,6 +65,20 @@ def test_unweighted_logsumexp_matches_hand_computation_and_weighs_policy_samples
     np.testing.assert_allclose(g_pi, g_r, rtol=1e-6)
 
 
+def test_a_critic_constant_over_actions_has_the_gap_the_lagrange_target_must_clear():
+    # agents/cql.py: the gap's floor for a flat critic sets the scale of target_action_gap.
+    n, d, c = 4, 3, 7.0
+    flat = jnp.full(n, c)
+    for logp in (np.full(n, -3.0), np.array([0.5, 1.0, 2.0, 6.0]), np.full(n, 40.0)):
+        gap = cql_importance_sampled_logsumexp(flat, flat, flat, jnp.array(logp), jnp.array(logp), d) - c
+        np.testing.assert_allclose(gap, np.log(n * 2.0**d + 2 * np.sum(np.exp(-logp))), rtol=1e-5)
+        assert float(gap) >= np.log(n) + d * np.log(2.0) - 1e-5
+    # a concentrated policy (log π = 40) leaves only the uniform samples: log N + d log 2
+    np.testing.assert_allclose(gap, np.log(n) + d * np.log(2.0), rtol=1e-5)
+    unweighted = cql_sampled_logsumexp(jnp.array(c), flat, flat, flat) - c
+    np.testing.assert_allclose(unweighted, np.log(3 * n + 1), rtol=1e-5)
+
+
 def test_unweighted_penalty_in_update_is_nonnegative_and_leaves_td_unchanged():
     batch = _batch(jax.random.PRNGKey(2))
     out = {}
