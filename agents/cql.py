@@ -25,10 +25,11 @@ a gap of log(N·2^d + Σ_j 1/π(a_j)) over the 2N policy samples: from log N + d
 concentrated policy to about log 3N + d·log 2 for a broad one (3.5 to 4.6 on hopper with N = 4).
 Without it the constant critic's gap is log(3N + 1). So a target means something only next to the
 gap a fixed-α run logs (`cql_gap`). On hopper medium-replay at reduced scale
-(experiments/bench/NOTES.md, thirty-third session) the fixed-α run's gap sat at 4.5 to 4.7. A
-target of 4 drove α' to 2e4 to 4e4; targets of 5 and 10 let it fall to 0.1 and 1e-4, and Q rose
-to 14 and 4 times the return, as offline SAC's does. None of the three policies scored above 0.
-The fixed α stays the default.
+(experiments/bench/NOTES.md, thirty-third session) the fixed-α run's gap sat at 4.5 to 4.7. In
+40k updates a target of 4 drove α' to 2e4 to 4e4, and targets of 5 and 10 let it fall to 0.1 and
+1e-4 (no penalty left: offline SAC). The policies' scores from that run are not valid (they were
+evaluated in the wrong physics backend), so Lagrange mode's quality is not measured yet. The
+fixed α stays the default.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in
