@@ -182,6 +182,17 @@ def load_or_generate(args, spec) -> datasets.OfflineDataset:
     return datasets.load(path, spec)
 
 
+def check_backend(args, ds: datasets.OfflineDataset) -> None:
+    """Refuse to evaluate in other physics than the dataset's: our files record the backend they were
+    collected with (D4RL and Minari files do not, and pass). A policy trained on positional-backend
+    data and evaluated on MJX scores as a different task (bench/NOTES.md, thirty-third session)."""
+    recorded = ds.metadata.get("backend")
+    if recorded is not None and recorded != args.backend:
+        raise ValueError(f"the dataset was collected with backend {recorded!r} (its metadata 'backend') but "
+                         f"--backend is {args.backend!r}: evaluation would run different physics; "
+                         f"pass --backend {recorded}")
+
+
 def reward_scale(ds: datasets.OfflineDataset) -> float:
     """IQL's reward normalisation for locomotion (Kostrikov et al. 2021, appendix): the factor
     1000 / (max - min undiscounted return over the dataset's complete episodes)."""
@@ -209,6 +220,7 @@ def main(argv=None) -> dict:
     args = parse(argv)
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
     ds, scale = scale_rewards(args, load_or_generate(args, env1.spec))
+    check_backend(args, ds)
     if args.batch_size > ds.size:
         raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset ({ds.size} transitions)")
     agent, hparams, q_fn = build_agent(args)

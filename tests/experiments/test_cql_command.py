@@ -55,6 +55,12 @@ def test_bad_inputs_fail_clearly(dataset_path, tmp_path):
     datasets.save(wpath, wrong)
     with pytest.raises(DatasetError, match="'actions' has shape .* takes actions of size 1"):
         cql_cmd.main(TINY + ["--dataset-path", wpath, "--log-dir", str(tmp_path)])
+    other = datasets.load(dataset_path)
+    other = other.replace(metadata={**other.metadata, "backend": "positional"})
+    opath = str(tmp_path / "positional.h5")
+    datasets.save(opath, other)
+    with pytest.raises(ValueError, match="collected with backend 'positional' .* --backend is 'generalized'"):
+        cql_cmd.main(TINY + ["--dataset-path", opath, "--log-dir", str(tmp_path)])
 
 
 def test_critic_dtype_reaches_the_critics_of_cql_and_sac_only(tmp_path):
