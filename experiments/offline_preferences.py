@@ -159,6 +159,7 @@ def main(argv=None) -> dict:
     ds_args = cql_cmd.parse(["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path
                                                            else []) + common)
     ds = cql_cmd.load_or_generate(ds_args, env1.spec)
+    cql_cmd.check_backend(ds_args, ds)  # before the reward model trains, not in the first CQL call after it
     key = jax.random.PRNGKey(args.seed)
     if args.preferences:
         prefs, meta = preference_data.load(args.preferences, env1.spec.observation_size, env1.spec.action_size)
