@@ -233,6 +233,7 @@ def main(argv=None) -> dict:
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
+    check_resumed_length(args, result)
     final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
@@ -241,6 +242,19 @@ def main(argv=None) -> dict:
         summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
     write_report(args, result.history, summary)
     return summary
+
+
+def check_resumed_length(args, result) -> None:
+    """After `driver.run`: say so when --resume found a finished run (its report is rebuilt from its log),
+    and refuse a checkpoint past --steps, whose curves would not be the asked-for run's."""
+    if result.start_iteration > args.steps:
+        raise ValueError(f"--resume: the checkpoint in {args.log_dir} is at update {result.start_iteration}, past "
+                         f"--steps {args.steps}; pass --steps {result.start_iteration} or more, or a new --log-dir")
+    if args.resume and result.start_iteration and result.start_iteration >= args.steps:
+        print(f"--resume: the run in {args.log_dir} had already finished ({result.start_iteration} updates); "
+              "its report is rebuilt from its log", flush=True)
+    if not result.history:
+        raise ValueError(f"--resume: the checkpoint in {args.log_dir} has no metrics.csv beside it to report from")
 
 
 def place_runs(args, carry, vmapped_step, num_runs: int):

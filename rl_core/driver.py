@@ -6,7 +6,10 @@ CSV and TensorBoard, periodic evaluation, orbax checkpoints, and a finiteness ch
 run naming the metric and the iteration where a NaN or inf first appeared (parameters are checked
 too). With `resume=True` the run restarts from the newest checkpoint in `log_dir`; checkpoints are
 only taken at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run
-would, and on the CPU its results are bit-identical.
+would, and on the CPU its results are bit-identical. The returned history then starts with the
+rows logged before the checkpoint (read back from the CSV, so without the per-run values of a
+vmapped run, which the CSV does not hold), so the curves and final values of a resumed run are the
+whole run's; a run resumed after it finished runs no chunk and returns its logged history.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl_core.checkpoint import Checkpointer
-from rl_core.logging import MetricLogger
+from rl_core.logging import MetricLogger, read_metrics
 from rl_core.sweep import gather_runs
 
 
@@ -112,6 +115,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         bar = tqdm(total=num_chunks * chunk, initial=start, unit="it", dynamic_ncols=True)
 
     history: list[dict] = []
+    if config.resume and start and logger is not None:  # the rows of the chunks before the checkpoint
+        history = read_metrics(logger.path, upto=start)
     run_history: list[dict] = []
     first_chunk = start // chunk
     try:

@@ -28,6 +28,23 @@ def atomic_path(path: str) -> Iterator[str]:
             os.remove(tmp)
 
 
+def read_metrics(path: str, upto: int | None = None) -> list[dict]:
+    """The rows of a `MetricLogger` CSV as driver history rows: `{"iteration": step, name: value}`,
+    each with only the metrics logged at that step (an empty cell is a metric not logged there),
+    for the steps <= `upto` when given."""
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        step = int(float(r["step"]))
+        if upto is not None and step > upto:
+            continue
+        out.append({"iteration": step, **{k: float(v) for k, v in r.items() if k != "step" and v not in ("", None)}})
+    return out
+
+
 class MetricLogger:
     """Append scalar metrics to `<dir>/metrics.csv` and a TensorBoard event file."""
 

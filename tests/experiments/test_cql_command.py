@@ -111,6 +111,11 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
         assert resumed["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
     rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
     assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
+    # resuming the finished run trains nothing and reports it again from its log
+    again = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    assert again["final"] == pytest.approx(resumed["final"], rel=1e-6)
+    with pytest.raises(ValueError, match="past --steps 30"):
+        cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut"), "--resume"])
 
 
 def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset_path):

@@ -77,6 +77,13 @@ def test_resume_from_checkpoint_is_bit_identical_to_uninterrupted(tmp_path):
     resumed = driver.run(step, carry, driver.DriverConfig(num_iterations=40, log_dir=str(tmp_path / "b"),
                                                           resume=True, **cfg))
     assert resumed.start_iteration == 20
+    # the history is the whole run's: the rows before the checkpoint come back from the CSV
+    assert [r["iteration"] for r in resumed.history] == [10, 20, 30, 40]
+    for a, b in zip(full.history, resumed.history):
+        assert set(a) == set(b)
+        for k in a:
+            if k != "iterations_per_s":
+                assert a[k] == b[k], k
     for a, b in zip(jax.tree.leaves(full.carry), jax.tree.leaves(resumed.carry)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with open(tmp_path / "b" / "metrics.csv") as f:
