@@ -251,7 +251,9 @@ def make_goal_rl(config: GoalConfig):
             "heldout_positive_accuracy": (clf.logits(clf_state, held_out) > 0).mean(),
             "policy_state_accuracy": ((logits_policy > 0) == true_success).mean(),
             "positives_total": num_pos.astype(jnp.float32), "queries_used_total": used.astype(jnp.float32),
-            "critic_loss": critic_loss, "env_reward": tr.reward.mean(), **clf_metrics}
+            "critic_loss": critic_loss, "env_reward": tr.reward.mean(),
+            # the squared action norm of the acting policy: effort, which reacher's reward charges for
+            "action_sq": jnp.sum(jnp.square(action), -1).mean(), **clf_metrics}
         return GoalCarry(sac=sac_state, clf=clf_state, env=env_state, buffer=buf, positives=positives,
                          num_positives=num_pos, queries_used=used, key=key, iteration=c.iteration + 1,
                          clf_metrics=clf_metrics), metrics

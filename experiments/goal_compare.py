@@ -68,7 +68,8 @@ DEFAULT_VARIANTS = ("oracle", "naive", "adversarial", "no-balance", "no-regulari
 # env_reward: the environment's own (dense) reward per training step, which only the oracle optimises: it
 # shows whether a run is getting closer while its success is still 0 (absent from older files)
 CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "heldout_positive_accuracy",
-          "positive_fraction", "env_reward", "eval/success_rate", "eval/final_success")  # eval/*: not with --eval-envs 0
+          "positive_fraction", "env_reward", "action_sq", "eval/success_rate",
+          "eval/final_success")  # eval/*: not with --eval-envs 0; action_sq: sum of squared actions, absent from older files
 
 
 def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
@@ -296,7 +297,7 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     save_figure(fig, png, dpi=120)
     plt.close(fig)
     lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
-             "| classifier reward | policy-state accuracy | task reward per step (first -> last) "
+             "| classifier reward | policy-state accuracy | task reward per step (first -> last; Σa²: squared action) "
              "| true-success labels queried | seeds | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
@@ -307,6 +308,9 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         er = r["curves"].get("env_reward")
         task_r = "n/a" if er is None else \
             f"{np.mean(er['mean'][:chunks]):.3f} -> {final(r, 'env_reward', chunks)[0]:.3f}"
+        asq = r["curves"].get("action_sq")
+        if asq is not None:  # effort, to tell a policy that reaches with larger actions from one that reaches less
+            task_r += f" (Σa² {np.mean(asq['mean'][:chunks]):.2f} -> {final(r, 'action_sq', chunks)[0]:.2f})"
         unit = " (logit)" if r.get("classifier_reward") == "logit" else ""  # not comparable with log D rows
         # VICE-RAQ asks the true success function about some visited states; the others never do
         queried = "n/a" if "queries_used" not in r else f"{r['queries_used']:.0f}"
