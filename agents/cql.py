@@ -27,9 +27,12 @@ Without it the constant critic's gap is log(3N + 1). So a target means something
 gap a fixed-α run logs (`cql_gap`). On hopper medium-replay at reduced scale
 (experiments/bench/NOTES.md, thirty-third session) the fixed-α run's gap sat at 4.5 to 4.7. In
 40k updates a target of 4 drove α' to 2e4 to 4e4, and targets of 5 and 10 let it fall to 0.1 and
-1e-4 (no penalty left: offline SAC). The policies' scores from that run are not valid (they were
-evaluated in the wrong physics backend), so Lagrange mode's quality is not measured yet. The
-fixed α stays the default.
+1e-4 (no penalty left: offline SAC). Evaluated (thirty-fourth session), a target of 4.6 kept Q
+below the return and scored above the fixed α at 40k updates, while at 4.8 and 5 one seed of two
+collapsed with Q at 3 to 5 times its return. On hopper medium the fixed-α gap falls from 4.3 to
+3.8 over training; targets of 3.8 and 4 sat below it early, α' climbed into the thousands and the
+scores fell below behaviour cloning's. A target taken from a fixed-α run must hold for the whole
+run, not only its end. The fixed α stays the default.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in

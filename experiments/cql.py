@@ -53,8 +53,9 @@ def parse(argv=None):
     p.add_argument("--lagrange", action="store_true",
                    help="cql: tune α' by dual descent to hold the gap at --target-action-gap (off: fixed --cql-alpha)")
     p.add_argument("--target-action-gap", type=float, default=5.0,
-                   help="cql --lagrange: the gap to hold; set it from the cql_gap a fixed-α run logs, since its "
-                        "scale depends on --num-sampled-actions and the action size (agents/cql.py)")
+                   help="cql --lagrange: the gap to hold; set it from the cql_gap a fixed-α run logs over the whole "
+                        "run, since its scale depends on --num-sampled-actions, the action size and the data, and a "
+                        "target below the gap at any time drives α' up (agents/cql.py)")
     p.add_argument("--num-sampled-actions", type=int, default=10)
     p.add_argument("--num-critics", type=int, default=2, help="critic ensemble size (cql, sac, iql)")
     p.add_argument("--layer-norm", action="store_true", help="LayerNorm after every hidden layer (all algos)")
