@@ -14,6 +14,7 @@ At the end it writes `curves.png` and `results.md` / `results.json` in --log-dir
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import jax
@@ -234,7 +235,9 @@ def main(argv=None) -> dict:
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
-    check_resumed_length(args, result)
+    done = finished_report(args, result, "results.json")
+    if done is not None:
+        return done
     final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
@@ -245,17 +248,28 @@ def main(argv=None) -> dict:
     return summary
 
 
-def check_resumed_length(args, result) -> None:
-    """After `driver.run`: say so when --resume found a finished run (its report is rebuilt from its log),
-    and refuse a checkpoint past --steps, whose curves would not be the asked-for run's."""
+def finished_report(args, result, report: str) -> dict | None:
+    """After `driver.run`: the saved report `<log_dir>/<report>` when --resume found a run that had
+    already finished (nothing is rewritten, so nothing it holds is lost), else None; a finished run
+    without its report (killed while writing it) gets it rebuilt from its log. A checkpoint past
+    --steps is refused: its curves would not be the asked-for run's."""
     if result.start_iteration > args.steps:
         raise ValueError(f"--resume: the checkpoint in {args.log_dir} is at update {result.start_iteration}, past "
                          f"--steps {args.steps}; pass --steps {result.start_iteration} or more, or a new --log-dir")
-    if args.resume and result.start_iteration and result.start_iteration >= args.steps:
+    if not (args.resume and result.start_iteration and result.start_iteration >= args.steps):
+        return None
+    path = os.path.join(args.log_dir, report)
+    if os.path.exists(path):
         print(f"--resume: the run in {args.log_dir} had already finished ({result.start_iteration} updates); "
-              "its report is rebuilt from its log", flush=True)
+              f"its report is {path}", flush=True)
+        with open(path) as f:
+            return json.load(f)
     if not result.history:
-        raise ValueError(f"--resume: the checkpoint in {args.log_dir} has no metrics.csv beside it to report from")
+        raise ValueError(f"--resume: the finished run in {args.log_dir} has neither {report} nor metrics.csv "
+                         "to report from")
+    print(f"--resume: the run in {args.log_dir} had already finished ({result.start_iteration} updates); "
+          f"rebuilding its report from its log", flush=True)
+    return None
 
 
 def place_runs(args, carry, vmapped_step, num_runs: int):

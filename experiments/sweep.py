@@ -83,7 +83,9 @@ def main(argv=None) -> dict:
         num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
         eval_every_chunks=1, resume=args.resume, progress=not args.no_progress), eval_fn=eval_fn,
         params_of=lambda c: c.agent)
-    cql_cmd.check_resumed_length(args, result)
+    done = cql_cmd.finished_report(args, result, "sweep.json")
+    if done is not None:
+        return done
     last = result.history[-1]
     metric = "normalized_score" if "eval/cfg0/normalized_score_mean" in last else "return"
     rows = []

@@ -111,9 +111,16 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
         assert resumed["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
     rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
     assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
-    # resuming the finished run trains nothing and reports it again from its log
+    # resuming the finished run trains nothing, rewrites nothing and returns its saved report
+    report = tmp_path / "cut" / "results.json"
+    written = report.stat().st_mtime_ns
     again = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
     assert again["final"] == pytest.approx(resumed["final"], rel=1e-6)
+    assert again["final_per_seed"] == resumed["final_per_seed"] and report.stat().st_mtime_ns == written
+    # without its report (killed while writing it), the report is rebuilt from the log
+    report.unlink()
+    rebuilt = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    assert rebuilt["final"] == pytest.approx(resumed["final"], rel=1e-6) and report.exists()
     with pytest.raises(ValueError, match="past --steps 30"):
         cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut"), "--resume"])
 
