@@ -31,8 +31,9 @@ gap a fixed-α run logs (`cql_gap`). On hopper medium-replay at reduced scale
 below the return and scored above the fixed α at 40k updates, while at 4.8 and 5 one seed of two
 collapsed with Q at 3 to 5 times its return. On hopper medium the fixed-α gap falls from 4.3 to
 3.8 over training; targets of 3.8 and 4 sat below it early, α' climbed into the thousands and the
-scores fell below behaviour cloning's. A target taken from a fixed-α run must hold for the whole
-run, not only its end. The fixed α stays the default.
+scores fell below behaviour cloning's, while 4.3, the early gap, let α' fall to 0.03 once the gap
+drifted below it, and one seed of two collapsed. A target must hold for the whole run, not only
+its end or its start. The fixed α stays the default.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in
