@@ -252,11 +252,12 @@ def finished_report(args, result, report: str) -> dict | None:
     """After `driver.run`: the saved report `<log_dir>/<report>` when --resume found a run that had
     already finished (nothing is rewritten, so nothing it holds is lost), else None; a finished run
     without its report (killed while writing it) gets it rebuilt from its log. A checkpoint past
-    --steps is refused: its curves would not be the asked-for run's."""
-    if result.start_iteration > args.steps:
+    --steps (rounded up to whole --eval-every chunks, as the driver runs them) is refused: its curves
+    would not be the asked-for run's."""
+    if result.start_iteration > result.total_iterations:
         raise ValueError(f"--resume: the checkpoint in {args.log_dir} is at update {result.start_iteration}, past "
                          f"--steps {args.steps}; pass --steps {result.start_iteration} or more, or a new --log-dir")
-    if not (args.resume and result.start_iteration and result.start_iteration >= args.steps):
+    if not (args.resume and result.start_iteration and result.start_iteration == result.total_iterations):
         return None
     path = os.path.join(args.log_dir, report)
     if os.path.exists(path):

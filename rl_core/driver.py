@@ -50,6 +50,7 @@ class RunResult(NamedTuple):
     trace_count: int  # times the step function was traced (1 = compiled once)
     start_iteration: int  # 0, or the iteration resumed from
     run_history: list[dict] | None = None  # for vmapped steps (metrics [chunk, runs...]): per-run chunk values
+    total_iterations: int = 0  # where the run ends: num_iterations rounded up to whole chunks
 
 
 def _tree_all_finite(tree: Any) -> jax.Array:
@@ -160,7 +161,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         if ckpt:
             ckpt.close()
     return RunResult(carry=carry, history=history, trace_count=traces[0], start_iteration=start,
-                     run_history=run_history or None)
+                     run_history=run_history or None, total_iterations=num_chunks * chunk)
 
 
 def _check_finite(metrics: dict, first_iteration: int, chunk: int, params_ok) -> None:

@@ -123,6 +123,9 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     assert rebuilt["final"] == pytest.approx(resumed["final"], rel=1e-6) and report.exists()
     with pytest.raises(ValueError, match="past --steps 30"):
         cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    # --steps 50 runs two chunks of 30, so the checkpoint at 60 is that run's end, not past it
+    assert cql_cmd.main([a if a != "60" else "50" for a in base] + ["--log-dir", str(tmp_path / "cut"),
+                                                                    "--resume"])["final"] == again["final"]
 
 
 def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset_path):
