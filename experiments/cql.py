@@ -57,6 +57,10 @@ def parse(argv=None):
                    help="cql --lagrange: the gap to hold; set it from the cql_gap a fixed-α run logs over the whole "
                         "run, since its scale depends on --num-sampled-actions, the action size and the data, and a "
                         "target below the gap at any time drives α' up (agents/cql.py)")
+    p.add_argument("--alpha-prime-lr", type=float, default=3e-4,
+                   help="cql --lagrange: Adam's step size for log α' (default: the critic's, as in CQL's reference "
+                        "code); a 10 to 30x smaller one bounds how far α' can move from 1 over a run "
+                        "(bench/NOTES.md, thirty-fifth session)")
     p.add_argument("--num-sampled-actions", type=int, default=10)
     p.add_argument("--num-critics", type=int, default=2, help="critic ensemble size (cql, sac, iql)")
     p.add_argument("--layer-norm", action="store_true", help="LayerNorm after every hidden layer (all algos)")
@@ -115,11 +119,15 @@ def parse(argv=None):
     # options of some algorithms only: given (not at the parser's default) to another one is an error
     only = {"--orthogonal-init": ("cql", "sac"), "--max-backup": ("cql",), "--backup-entropy": ("cql", "sac"),
             "--target-entropy-scale": ("cql", "sac"), "--no-importance-sampling": ("cql",),
-            "--next-action-scoring": ("cql",)}
+            "--next-action-scoring": ("cql",), "--alpha-prime-lr": ("cql",)}
     for flag, algos in only.items():
         name = flag[2:].removeprefix("no-").replace("-", "_")  # --no-importance-sampling stores importance_sampling
         if getattr(args, name) != p.get_default(name) and args.algo not in algos:
             p.error(f"{flag} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+    for flag in ("--target-action-gap", "--alpha-prime-lr"):
+        name = flag[2:].replace("-", "_")
+        if getattr(args, name) != p.get_default(name) and not args.lagrange:
+            p.error(f"{flag} acts in Lagrange mode only: add --lagrange, or drop {flag} for fixed --cql-alpha")
     if args.actor_lr_schedule is None:
         args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"
     if args.actor_lr_schedule == "cosine" and args.algo != "iql":
@@ -144,7 +152,8 @@ def build_agent(args):
                            next_action_scoring=args.next_action_scoring,
                            importance_sampling=args.importance_sampling)
         hp = CQLHparams(cql_alpha=args.cql_alpha, target_action_gap=args.target_action_gap, actor_lr=args.actor_lr,
-                        critic_lr=args.critic_lr, discount=args.discount, **target_entropy)
+                        critic_lr=args.critic_lr, discount=args.discount, alpha_prime_lr=args.alpha_prime_lr,
+                        **target_entropy)
         return make_cql(config), hp, _q_fn(cql_sac_config(config))
     if args.algo == "sac":
         sconf = sac.SACConfig(**shared, **entropy, critic_dtype=dtype, orthogonal=args.orthogonal_init)

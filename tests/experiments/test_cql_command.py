@@ -187,6 +187,8 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     assert configs[1].backup_entropy is False  # CQL's own default when the flag is not given
     assert configs[1].importance_sampling is True
     assert hp.target_entropy_scale == 0.0
+    assert float(cql_cmd.build_agent(cql_cmd.parse(TINY + ["--lagrange", "--alpha-prime-lr", "1e-5"]))[1]
+                 .alpha_prime_lr) == pytest.approx(1e-5)
     assert cql_cmd.build_agent(cql_cmd.parse(TINY + ["--algo", "sac", "--target-entropy-scale", "0.5"]))[1] \
         .target_entropy_scale == 0.5
     spec = make("inverted_pendulum", 1, backend="generalized").spec
@@ -203,9 +205,13 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
         assert any("LayerNorm" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(params))
         if qf is not None:
             assert qf(st, jnp.zeros((2, spec.observation_size)), jnp.zeros((2, spec.action_size))).shape == (2,)
+    for flag in ("--alpha-prime-lr", "--target-action-gap"):
+        with pytest.raises(SystemExit):
+            cql_cmd.parse(TINY + [flag, "1e-3"])
+        assert f"{flag} acts in Lagrange mode only" in capsys.readouterr().err
     for bad in (["--algo", "bc", "--max-backup"], ["--algo", "iql", "--orthogonal-init"],
                 ["--algo", "sac", "--next-action-scoring", "next"], ["--algo", "iql", "--no-importance-sampling"],
-                ["--algo", "bc", "--target-entropy-scale", "0"],
+                ["--algo", "bc", "--target-entropy-scale", "0"], ["--algo", "iql", "--alpha-prime-lr", "1e-5"],
                 ["--num-critics", "0"]):
         with pytest.raises(SystemExit):
             cql_cmd.parse(TINY + bad)
