@@ -32,8 +32,13 @@ below the return and scored above the fixed α at 40k updates, while at 4.8 and 
 collapsed with Q at 3 to 5 times its return. On hopper medium the fixed-α gap falls from 4.3 to
 3.8 over training; targets of 3.8 and 4 sat below it early, α' climbed into the thousands and the
 scores fell below behaviour cloning's, while 4.3, the early gap, let α' fall to 0.03 once the gap
-drifted below it, and one seed of two collapsed. A target must hold for the whole run, not only
-its end or its start. The fixed α stays the default.
+drifted below it, and one seed of two collapsed. All of those runs moved log α' with Adam at
+`alpha_prime_lr` = 3e-4 (the critic's rate, as in CQL's reference code). At 1e-4 (thirty-fifth
+session) no seed collapsed at any target tried: 216 to 218 on medium at targets 4 and 4.3, the
+fixed α's level on medium-replay at 4.6 and 4.8, and 172 over six seeds at 5 there (none below
+0; the fixed α has 50.6 at 40k). At 1e-5
+to 3e-5, α' barely leaves 1 and the runs match the fixed α. So how fast α' moves matters as much
+as the target. The fixed α and the reference's 3e-4 stay the defaults until larger runs decide.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in

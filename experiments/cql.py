@@ -59,8 +59,9 @@ def parse(argv=None):
                         "target below the gap at any time drives α' up (agents/cql.py)")
     p.add_argument("--alpha-prime-lr", type=float, default=3e-4,
                    help="cql --lagrange: Adam's step size for log α' (default: the critic's, as in CQL's reference "
-                        "code); a 10 to 30x smaller one bounds how far α' can move from 1 over a run "
-                        "(bench/NOTES.md, thirty-fifth session)")
+                        "code). On hopper at reduced scale no seed collapsed at 1e-4 at any target tried, where "
+                        "3e-4 collapsed seeds or drove α' into the thousands; 1e-5 to 3e-5 keep α' near 1, i.e. "
+                        "the fixed α (agents/cql.py, bench/NOTES.md thirty-fifth session)")
     p.add_argument("--num-sampled-actions", type=int, default=10)
     p.add_argument("--num-critics", type=int, default=2, help="critic ensemble size (cql, sac, iql)")
     p.add_argument("--layer-norm", action="store_true", help="LayerNorm after every hidden layer (all algos)")

@@ -57,7 +57,11 @@ def main(argv=None) -> dict:
     args = cql_cmd.parse(rest)
     if "--log-dir" not in rest:
         args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{args.dataset}")
-    configs = sweep.grid(**parse_grid(grid_specs))
+    grid = parse_grid(grid_specs)
+    lagrange_only = sorted(set(grid) & {"target_action_gap", "alpha_prime_lr", "init_alpha_prime"})
+    if lagrange_only and not (args.algo == "cql" and args.lagrange):
+        raise SystemExit(f"--grid {', '.join(lagrange_only)} acts in cql's Lagrange mode only: add --lagrange")
+    configs = sweep.grid(**grid)
 
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
     ds, scale = cql_cmd.scale_rewards(args, cql_cmd.load_or_generate(args, env1.spec))

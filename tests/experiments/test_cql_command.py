@@ -99,6 +99,9 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
     with pytest.raises(ValueError, match="cql_alpha"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="alpha_prime_lr acts in cql's Lagrange mode only"):
+        sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "alpha_prime_lr=1e-4", "--log-dir",
+                               str(tmp_path)])
 
 
 def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
