@@ -120,7 +120,8 @@ def parse(argv=None):
     # options of some algorithms only: given (not at the parser's default) to another one is an error
     only = {"--orthogonal-init": ("cql", "sac"), "--max-backup": ("cql",), "--backup-entropy": ("cql", "sac"),
             "--target-entropy-scale": ("cql", "sac"), "--no-importance-sampling": ("cql",),
-            "--next-action-scoring": ("cql",), "--alpha-prime-lr": ("cql",)}
+            "--next-action-scoring": ("cql",), "--lagrange": ("cql",), "--target-action-gap": ("cql",),
+            "--alpha-prime-lr": ("cql",)}
     for flag, algos in only.items():
         name = flag[2:].removeprefix("no-").replace("-", "_")  # --no-importance-sampling stores importance_sampling
         if getattr(args, name) != p.get_default(name) and args.algo not in algos:

@@ -215,6 +215,7 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     for bad in (["--algo", "bc", "--max-backup"], ["--algo", "iql", "--orthogonal-init"],
                 ["--algo", "sac", "--next-action-scoring", "next"], ["--algo", "iql", "--no-importance-sampling"],
                 ["--algo", "bc", "--target-entropy-scale", "0"], ["--algo", "iql", "--alpha-prime-lr", "1e-5"],
+                ["--algo", "sac", "--lagrange"],
                 ["--num-critics", "0"]):
         with pytest.raises(SystemExit):
             cql_cmd.parse(TINY + bad)
