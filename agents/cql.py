@@ -35,9 +35,10 @@ scores fell below behaviour cloning's, while 4.3, the early gap, let α' fall to
 drifted below it, and one seed of two collapsed. All of those runs moved log α' with Adam at
 `alpha_prime_lr` = 3e-4 (the critic's rate, as in CQL's reference code). At 1e-4 (thirty-fifth
 session) no seed collapsed at any target tried: 216 to 218 on medium at targets 4 and 4.3, the
-fixed α's level on medium-replay at 4.6 and 4.8, and 172 over six seeds at 5 there (none below
-0; the fixed α has 50.6 at 40k). At 1e-5 to 3e-5, α' barely leaves 1 and the runs match the
-fixed α. So how fast α' moves matters as much as the target. The fixed α and the reference's 3e-4 stay the defaults until larger runs decide.
+fixed α's level on medium-replay at 4.6 and 4.8, and 172 over six seeds at 5 there (none below 0;
+the fixed α has 50.6 at 40k), and 105 to 204 on medium-expert at 2 and 3. At 1e-5 to 3e-5, α'
+barely leaves 1 and the runs match the fixed α. So how fast α' moves matters as much as the target.
+The fixed α and the reference's 3e-4 stay the defaults until larger runs decide.
 
 Speed (experiments/bench/cql_speed.py measures each choice):
 - All Q evaluations of one update at s (dataset action plus 3N samples) go through the ensemble in
