@@ -97,6 +97,10 @@ class CQLHparams:
     init_alpha_prime: float = 1.0
 
 
+# The hyperparameters that act only when CQLConfig.lagrange is on (experiments refuse them otherwise).
+LAGRANGE_ONLY_HPARAMS = ("target_action_gap", "alpha_prime_lr", "init_alpha_prime")
+
+
 class CQLConfig(NamedTuple):
     hidden_sizes: Sequence[int] = (256, 256, 256)
     num_critics: int = 2

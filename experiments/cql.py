@@ -24,7 +24,7 @@ import numpy as np
 import envs
 from agents import sac
 from agents.bc import BCConfig, BCHparams, make_bc
-from agents.cql import CQLConfig, CQLHparams, make_cql
+from agents.cql import LAGRANGE_ONLY_HPARAMS, CQLConfig, CQLHparams, make_cql
 from agents.cql import sac_config as cql_sac_config
 from agents.iql import IQLConfig, IQLHparams, make_iql
 from agents.iql import critic_network as iql_critic_network
@@ -122,13 +122,15 @@ def parse(argv=None):
             "--target-entropy-scale": ("cql", "sac"), "--no-importance-sampling": ("cql",),
             "--next-action-scoring": ("cql",), "--lagrange": ("cql",), "--target-action-gap": ("cql",),
             "--alpha-prime-lr": ("cql",)}
+    def given(flag):  # not at the parser's default; --no-importance-sampling stores importance_sampling
+        name = flag[2:].removeprefix("no-").replace("-", "_")
+        return getattr(args, name) != p.get_default(name)
+
     for flag, algos in only.items():
-        name = flag[2:].removeprefix("no-").replace("-", "_")  # --no-importance-sampling stores importance_sampling
-        if getattr(args, name) != p.get_default(name) and args.algo not in algos:
+        if given(flag) and args.algo not in algos:
             p.error(f"{flag} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
-    for flag in ("--target-action-gap", "--alpha-prime-lr"):
-        name = flag[2:].replace("-", "_")
-        if getattr(args, name) != p.get_default(name) and not args.lagrange:
+    for flag in ("--" + h.replace("_", "-") for h in LAGRANGE_ONLY_HPARAMS if hasattr(args, h)):
+        if given(flag) and not args.lagrange:
             p.error(f"{flag} acts in Lagrange mode only: add --lagrange, or drop {flag} for fixed --cql-alpha")
     if args.actor_lr_schedule is None:
         args.actor_lr_schedule = "cosine" if args.algo == "iql" else "constant"

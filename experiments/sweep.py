@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 import envs
+from agents.cql import LAGRANGE_ONLY_HPARAMS
 from experiments import cql as cql_cmd
 from rl_core import driver, sweep
 from rl_core import hparams as hp_lib
@@ -58,7 +59,7 @@ def main(argv=None) -> dict:
     if "--log-dir" not in rest:
         args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{args.dataset}")
     grid = parse_grid(grid_specs)
-    lagrange_only = sorted(set(grid) & {"target_action_gap", "alpha_prime_lr", "init_alpha_prime"})
+    lagrange_only = sorted(set(grid) & set(LAGRANGE_ONLY_HPARAMS))
     if lagrange_only and not (args.algo == "cql" and args.lagrange):
         raise SystemExit(f"--grid {', '.join(lagrange_only)} acts in cql's Lagrange mode only: add --lagrange")
     configs = sweep.grid(**grid)
