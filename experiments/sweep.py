@@ -93,6 +93,7 @@ def main(argv=None) -> dict:
         return done
     last = result.history[-1]
     metric = "normalized_score" if "eval/cfg0/normalized_score_mean" in last else "return"
+    training = last_chunk_training(result.run_history, n_cfg, args.seeds)
     rows = []
     for i, cfg in enumerate(configs):
         row = dict(cfg)
@@ -102,6 +103,9 @@ def main(argv=None) -> dict:
                 row[k] = last[f"eval/cfg{i}/{k}"]
         if inner.last_per_run is not None:  # the last evaluation, one value per seed
             row["per_seed"] = {k: np.asarray(v)[i].tolist() for k, v in inner.last_per_run.items()}
+        if training is not None:
+            row["training"] = {k: {"mean": float(np.mean(v[i])), "per_seed": v[i].tolist()}
+                               for k, v in training.items()}
         rows.append(row)
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "configs": rows, "runs": len(index), "compiled_step_traces": result.trace_count,
@@ -110,21 +114,36 @@ def main(argv=None) -> dict:
     return summary
 
 
+def last_chunk_training(run_history, n_cfg: int, seeds: int) -> dict[str, np.ndarray] | None:
+    """The step's metrics over the last chunk (its mean; the last value of a "*_total" counter), one
+    value per run, as [configuration, seed] arrays: e.g. each configuration's own `alpha_prime` and
+    `cql_gap`, which the logged CSV row averages over all runs of the program."""
+    if not run_history:
+        return None
+    last = run_history[-1]
+    return {k: np.reshape(np.asarray(v, np.float64), (n_cfg, seeds)) for k, v in last.items()
+            if k != "iteration" and not k.startswith("eval/") and np.size(v) == n_cfg * seeds}
+
+
 def write(args, rows, metric, summary):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    reported = ("q_s0", "mc_discounted_return", "per_seed")
+    reported = ("q_s0", "mc_discounted_return", "per_seed", "training")
     names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in reported]
     labels = [", ".join(f"{n}={r[n]:g}" for n in names) for r in rows]
-    header = names + [f"{metric} (mean ± std)", "Q(s0,π(s0))", "MC return"]
+    # the training metrics that differ between a sweep's configurations and explain its scores
+    shown = [k for k in ("cql_gap", "alpha_prime") if k in rows[0].get("training", {})
+             and (k != "alpha_prime" or args.lagrange)]
+    header = names + [f"{metric} (mean ± std)", "Q(s0,π(s0))", "MC return"] + [f"{k} (last chunk)" for k in shown]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
         lines.append("| " + " | ".join([f"{r[n]:g}" for n in names]
                                        + [f"{r[metric + '_mean']:.1f} ± {r[metric + '_std']:.1f}",
                                           f"{r['q_s0']:.2f}" if "q_s0" in r else "n/a",
-                                          f"{r['mc_discounted_return']:.2f}"]) + " |")
+                                          f"{r['mc_discounted_return']:.2f}"]
+                                       + [f"{r['training'][k]['mean']:.3g}" for k in shown]) + " |")
     text = "\n".join(lines)
     print(f"{summary['runs']} runs ({len(rows)} configurations x {args.seeds} seeds) in one program:\n" + text)
     fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(rows)), 3.5))

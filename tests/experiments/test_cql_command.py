@@ -96,6 +96,16 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
         np.testing.assert_allclose(np.mean(r["per_seed"]["normalized_score"]), r["normalized_score_mean"], rtol=1e-5)
     # the penalty makes the critic more conservative at the start states
     assert summary["configs"][1]["q_s0"] < summary["configs"][0]["q_s0"]
+    # each configuration's own training metrics; the logged CSV row is their mean over all runs
+    import csv
+    last = list(csv.DictReader(open(tmp_path / "metrics.csv")))[-1]
+    for name in ("cql_gap", "alpha_prime", "critic_loss"):
+        per_cfg = [r["training"][name] for r in summary["configs"]]
+        assert all(len(t["per_seed"]) == 2 and t["mean"] == pytest.approx(np.mean(t["per_seed"])) for t in per_cfg)
+        assert np.mean([t["mean"] for t in per_cfg]) == pytest.approx(float(last[name]), rel=1e-4, abs=1e-6)
+    gaps = [r["training"]["cql_gap"]["mean"] for r in summary["configs"]]
+    assert gaps[1] < gaps[0]  # the penalty shrinks the gap it penalises
+    assert "cql_gap (last chunk)" in (tmp_path / "sweep.md").read_text()
     assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
     with pytest.raises(ValueError, match="cql_alpha"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])
