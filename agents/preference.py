@@ -232,6 +232,17 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
                        preference_probs=preference_probs, fit_normalizer=fit_normalizer, config=config)
 
 
+def true_order_accuracy(model: RewardModel, state: PreferenceState, a: Segment, b: Segment,
+                        mask: jax.Array | None = None) -> jax.Array:
+    """How often the ensemble-mean predicted segment return orders a pair as the hidden true rewards
+    (`a.reward`, `b.reward`, summed) do: the oracle teacher's accuracy. Pairs whose true returns are
+    equal, and pairs where `mask` is 0, are left out."""
+    ra, rb = model.segment_returns(state, a).mean(0), model.segment_returns(state, b).mean(0)
+    ta, tb = a.reward.sum(-1), b.reward.sum(-1)
+    decided = ta != tb if mask is None else jnp.logical_and(mask > 0, ta != tb)
+    return jnp.sum(((ra > rb) == (ta > tb)) * decided) / jnp.maximum(decided.sum(), 1)
+
+
 def rankings_to_pairs(batch: RankingBatch) -> PreferenceBatch:
     """Expand each ranking of k segments into its k(k-1)/2 pairs (winner as `a`, label 1)."""
     k = batch.order.shape[-1]

@@ -17,6 +17,9 @@ in reward units, so the same α is a much weaker penalty on a unit-std reward th
 true reward (std 0.13). `--standardise-true-reward` trains the baseline on the true reward
 standardised the same way, so that the two runs differ only in which reward they see; the scores
 are always the environment's true normalised return.
+On hopper (CPU, reduced scale, benchmark notes of 2026-12-20) CQL's default α = 5 on the standardised
+rewards scored 180.5 on the true reward and α = 15, the value the reward's scale alone would match to
+α = 5 on the raw reward, fell to BC's level: keep α = 5 unless a sweep says otherwise.
 
 `--reward-shift` adds a constant per step to the standardised learned reward (and to the
 standardised true reward of `--standardise-true-reward`). Bradley-Terry cannot learn the reward's
@@ -35,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model
+from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model, true_order_accuracy
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
 from experiments import preferences as preferences_cmd
@@ -92,6 +95,14 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
     return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
 
 
+def heldout_accuracy(rm, state, ds: datasets.OfflineDataset, num_pairs: int, length: int, key) -> float:
+    """Accuracy of the ensemble's mean segment return on `num_pairs` fresh segment pairs of the dataset,
+    labelled by the oracle teacher from the true rewards (pairs with equal true returns left out).
+    The pairs are new draws, never trained on; their segments may overlap the training pairs'."""
+    held = synthesise_preferences(ds, num_pairs, length, teachers_lib.TeacherParams(), key)
+    return float(true_order_accuracy(rm, state, held.a, held.b))
+
+
 def relabel(ds: datasets.OfflineDataset, rm, state, chunk: int = 65536) -> datasets.OfflineDataset:
     obs, act, nobs = ds.observations, np.asarray(ds.actions, np.float32), ds.next_observations
     # fit the standardisation on the dataset itself, then relabel every transition in chunks
@@ -128,6 +139,9 @@ def main(argv=None) -> dict:
     p.add_argument("--queries", type=int, default=2000)
     p.add_argument("--segment-length", type=int, default=25)
     p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS))
+    p.add_argument("--heldout-queries", type=int, default=1000,
+                   help="fresh segment pairs of the dataset, labelled by the oracle, on which the reward model's "
+                        "accuracy is reported")
     p.add_argument("--reward-updates", type=int, default=3000)
     p.add_argument("--reward-batch", type=int, default=128)
     p.add_argument("--algo", default="iql", choices=("cql", "iql"))
@@ -145,6 +159,9 @@ def main(argv=None) -> dict:
                    help="constant added per step to the standardised learned reward; default +1 on tasks that "
                         "end only on failure (envs.registry.ENDS_ON_FAILURE), 0 elsewhere")
     args, extra = p.parse_known_args(argv)
+    for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     shift = (args.reward_shift if args.reward_shift is not None
              else preferences_cmd.default_reward_shift(args.env))
     if not np.isfinite(shift):
@@ -177,12 +194,15 @@ def main(argv=None) -> dict:
     rm, rm_state, rm_metrics = train_reward_model(prefs, env1.spec.observation_size, env1.spec.action_size,
                                                   args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7),
                                                   reward_shift=shift)
+    held_acc = heldout_accuracy(rm, rm_state, ds, args.heldout_queries, args.segment_length,
+                                jax.random.fold_in(key, 11))
     relabelled = relabel(ds, rm, rm_state)
     corr = float(np.corrcoef(relabelled.rewards, ds.rewards)[0, 1])
     rel_path = os.path.join(log_dir, "relabelled.h5")
     datasets.save(rel_path, relabelled)
     print(f"reward model: {prefs.label.shape[0]} labelled pairs from {source}, train accuracy "
-          f"{rm_metrics['preference_accuracy']:.3f}; correlation with the true reward {corr:.3f}", flush=True)
+          f"{rm_metrics['preference_accuracy']:.3f}, held-out oracle accuracy {held_acc:.3f} "
+          f"({args.heldout_queries} fresh pairs); correlation with the true reward {corr:.3f}", flush=True)
     learned = cql_cmd.main(["--dataset-path", rel_path, "--log-dir", os.path.join(log_dir, "learned-reward")] + common)
     if args.standardise_true_reward:
         std_path = os.path.join(log_dir, "true-standardised.h5")
@@ -194,7 +214,8 @@ def main(argv=None) -> dict:
     score = lambda s: (s["final"].get("normalized_score_mean", float("nan")),  # noqa: E731
                        s["final"].get("normalized_score_std", float("nan")))
     summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": int(prefs.label.shape[0]),
-               "teacher": args.teacher if not args.preferences else "file", "reward_model": rm_metrics,
+               "teacher": args.teacher if not args.preferences else "file",
+               "reward_model": {**rm_metrics, "heldout_accuracy": held_acc},
                "reward_correlation": corr, "reward_shift": shift,
                "true_reward_baseline": "standardised" if args.standardise_true_reward else "raw",
                "score_learned_reward": score(learned), "score_true_reward": score(true),

@@ -49,7 +49,7 @@ from flax import struct
 import envs
 import envs.registry
 from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
-                               select_queries, select_rankings, take)
+                               select_queries, select_rankings, take, true_order_accuracy)
 from envs.collection import same_start_rollouts
 from agents.sac import SACConfig, SACHparams, make_sac
 from envs import teachers as teachers_lib
@@ -257,10 +257,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         rm_state = rm.fit_normalizer(rm_state, sample.obs, sample.action, sample.next_obs)
 
         held = sample_pairs(buf, k_held, config.heldout_pairs)  # fresh pairs, never trained on
-        held_lab, _ = teachers_lib.teacher_label(k_held, teachers_lib.TeacherParams(), held.a.reward, held.b.reward)
-        ra, rb = rm.segment_returns(rm_state, held.a).mean(0), rm.segment_returns(rm_state, held.b).mean(0)
-        decided = jnp.logical_and(held.weight > 0, held.a.reward.sum(-1) != held.b.reward.sum(-1))
-        held_acc = jnp.sum(((ra > rb) == (held_lab > 0.5)) * decided) / jnp.maximum(decided.sum(), 1)
+        held_acc = true_order_accuracy(rm, rm_state, held.a, held.b, held.weight)
         learned = rm.reward(rm_state, sample.obs, sample.action, sample.next_obs)
         corr = jnp.corrcoef(learned, sample.reward)[0, 1]
         shown = jnp.logical_and(asked.weight > 0, answered).astype(jnp.float32)

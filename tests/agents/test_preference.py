@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
-                               select_queries)
+                               select_queries, true_order_accuracy)
 from rl_core import hparams as hp_lib
 from rl_core.losses import bradley_terry_loss, plackett_luce_loss, ranking_to_pairs
 from rl_core.types import PreferenceBatch, RankingBatch, Segment
@@ -81,8 +81,15 @@ def test_reward_model_recovers_a_linear_reward_from_oracle_preferences():
         return jax.lax.scan(one, state, jax.random.split(jax.random.PRNGKey(3), 1500))
     state, m = fit(state)
     ra, rb = rm.segment_returns(state, held.a).mean(0), rm.segment_returns(state, held.b).mean(0)
-    acc = float(((ra > rb) == (held.label > 0.5)).mean())
+    correct = (ra > rb) == (held.label > 0.5)
+    acc = float(correct.mean())
     assert acc >= 0.95, acc
+    # the shared held-out metric: the same number, masked pairs and true-return ties left out
+    assert float(true_order_accuracy(rm, state, held.a, held.b)) == pytest.approx(acc)
+    assert float(true_order_accuracy(rm, state, held.a, held.b, jnp.arange(1000) < 500)) == pytest.approx(
+        float(correct[:500].mean()))
+    tied_b = held.b.replace(reward=held.b.reward.at[:100].set(held.a.reward[:100]))
+    assert float(true_order_accuracy(rm, state, held.a, tied_b)) == pytest.approx(float(correct[100:].mean()))
     assert float(m["preference_loss"][-100:].mean()) < float(m["preference_loss"][:100].mean())
 
 

@@ -44,6 +44,7 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     assert summary["pairs"] == 200  # the oracle answers every query
     assert np.isfinite(summary["score_learned_reward"][0]) and np.isfinite(summary["score_true_reward"][0])
     assert summary["reward_correlation"] > 0.3  # a reward model from 200 oracle pairs tracks the true reward
+    assert summary["reward_model"]["heldout_accuracy"] > 0.7  # on 1,000 fresh oracle-labelled pairs
     assert summary["reward_shift"] == 0.0  # point_mass does not end on failure: no shift by default
     prefs, meta = preference_data.load(os.path.join(log, "preferences.h5"))
     assert meta["teacher"] == "oracle" and prefs.a.obs.shape[1] == 4
@@ -79,7 +80,11 @@ def test_reward_shift_adds_a_constant_to_both_standardised_rewards(dataset):
     assert "+ 1 per step" in op.relabel(ds, rm, state).metadata["rewards"]
 
 
-def test_offline_preferences_rejects_a_non_finite_shift(dataset):
+def test_offline_preferences_rejects_a_non_finite_shift_and_empty_sizes(dataset, capsys):
     path, _ = dataset
     with pytest.raises(ValueError, match="--reward-shift"):
         op.main(["--env", "point_mass", "--dataset-path", path, "--reward-shift", "nan", "--no-progress"])
+    for flag in ("--queries", "--heldout-queries", "--segment-length"):
+        with pytest.raises(SystemExit):
+            op.main(["--env", "point_mass", "--dataset-path", path, flag, "0", "--no-progress"])
+        assert f"{flag} must be at least 1, got 0" in capsys.readouterr().err
