@@ -3,6 +3,7 @@
     rm = make_reward_model(PreferenceConfig(inputs="sa"))
     state = rm.init(key, obs_dim, action_dim, PreferenceHparams())
     state, metrics = rm.update(state, pairs)          # pairs: PreferenceBatch of two Segment sets
+    metrics = rm.evaluate(state, val_pairs)           # loss and accuracy without a step (validation)
     state, metrics = rm.update_rankings(state, ranks) # or: Plackett-Luce over full rankings of k
     r = rm.reward(state, obs, action, next_obs)       # normalised ensemble mean, any batch shape
 
@@ -107,6 +108,7 @@ class PreferenceState:
 class RewardModel(NamedTuple):
     init: callable
     update: callable
+    evaluate: callable
     update_rankings: callable
     reward: callable
     member_rewards: callable
@@ -209,6 +211,18 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
             return per_member, acc
         return _step(state, loss_fn)
 
+    def evaluate(state: PreferenceState, batch: PreferenceBatch):
+        """The Bradley-Terry NLL (members' mean, weighted by `batch.weight`, no bootstrap and no label
+        smoothing) and the ensemble-mean accuracy on decided pairs, without a gradient step: the
+        validation metrics of pairs held out of training."""
+        ra, rb = segment_returns(state, batch.a), segment_returns(state, batch.b)  # [M, B]
+        nll = bradley_terry_loss(ra, rb, batch.label[None], 0.0).mean(0)
+        w = batch.weight
+        decided = jnp.logical_and(w > 0, batch.label != 0.5)
+        pred = (ra.mean(0) > rb.mean(0)) == (batch.label > 0.5)
+        return {"preference_loss": jnp.sum(w * nll) / jnp.maximum(w.sum(), 1e-8),
+                "preference_accuracy": jnp.sum(pred * decided) / jnp.maximum(decided.sum(), 1)}
+
     def update_rankings(state: PreferenceState, batch: RankingBatch):
         """One gradient step of the Plackett-Luce NLL over full rankings of k segments."""
         def loss_fn(params, k_boot):
@@ -227,7 +241,7 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
         r = member_rewards(state, obs, action, next_obs).mean(0)
         return state.replace(reward_mean=r.mean(), reward_std=jnp.maximum(r.std(), 1e-6))
 
-    return RewardModel(init=init, update=update, update_rankings=update_rankings, reward=reward,
+    return RewardModel(init=init, update=update, evaluate=evaluate, update_rankings=update_rankings, reward=reward,
                        member_rewards=member_rewards, segment_returns=segment_returns,
                        preference_probs=preference_probs, fit_normalizer=fit_normalizer, config=config)
 

@@ -7,7 +7,12 @@
    labelling session), or synthesised here: `--queries` pairs of length-H segments drawn from the
    dataset's episodes (never across an episode boundary), labelled by a B-Pref teacher from the
    hidden rewards, and written to <log-dir>/preferences.h5 so they can be reused.
-3. A Bradley-Terry reward-model ensemble is trained on them (one compiled scan).
+3. A Bradley-Terry reward-model ensemble is trained on them (one compiled scan). `--reward-val-fraction`
+   (default 0.1) of the labelled pairs (whole rankings, for a ranking file) are held out: their loss is
+   computed every `--reward-eval-every` updates and the parameters with the lowest one are kept. This
+   needs no true reward, so it works for human labels too; `--heldout-queries` fresh pairs labelled by
+   the oracle from the dataset's rewards measure the model against the truth where there is one.
+   `--reward-only` stops here.
 4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
 5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
    true-reward dataset, same seeds and settings; the report gives both normalised scores.
@@ -38,7 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model, true_order_accuracy
+from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
+                               true_order_accuracy)
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
 from experiments import preferences as preferences_cmd
@@ -77,22 +83,85 @@ def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length
     return PreferenceBatch(a=a, b=b, label=label, weight=answered.astype(jnp.float32))
 
 
+def split_holdout(prefs, val_fraction: float, key):
+    """(train, val): a random `val_fraction` of the labelled items held out for validation (val is None
+    at 0). Items are pairs, or whole rankings of k when `prefs` is a RankingBatch, so that no two pairs
+    of one ranking fall on both sides."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"--reward-val-fraction must be in [0, 1), got {val_fraction}")
+    n = int(prefs.weight.shape[0])
+    n_val = int(round(n * val_fraction))
+    if val_fraction == 0.0:
+        return prefs, None
+    if n_val < 1 or n - n_val < 1:
+        raise ValueError(f"--reward-val-fraction {val_fraction} of {n} labelled items leaves {n_val} for validation "
+                         f"and {n - n_val} for training; each needs at least 1")
+    perm = np.asarray(jax.random.permutation(key, n))
+    take = lambda idx: jax.tree.map(lambda x: x[idx], prefs)  # noqa: E731
+    return take(perm[n_val:]), take(perm[:n_val])
+
+
 def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
-                       hidden=(256, 256, 256), reward_shift: float = 0.0):
+                       hidden=(256, 256, 256), reward_shift: float = 0.0, val: PreferenceBatch | None = None,
+                       eval_every: int = 100):
+    """Fit a Bradley-Terry ensemble to `prefs` with `updates` steps of `batch` random pairs, in one compiled
+    program. With `val` (held-out pairs), the validation loss is computed every `eval_every` updates and
+    the parameters with the lowest one are returned (early stopping by best checkpoint); without it, the
+    last parameters. Returns (model, state, metrics)."""
     rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden)))
     state = rm.init(key, obs_dim, action_dim, PreferenceHparams(reward_shift=reward_shift))
     n = prefs.label.shape[0]
     if n == 0:
         raise ValueError("the preference set is empty (every query was skipped?)")
+    if eval_every < 1:
+        raise ValueError(f"--reward-eval-every must be at least 1, got {eval_every}")
+    keys = jax.random.split(jax.random.fold_in(key, 1), updates)
+
+    def one(s, k):
+        i = jax.random.randint(k, (batch,), 0, n)
+        return rm.update(s, jax.tree.map(lambda x: x[i], prefs))
+
+    if val is None:
+        state, metrics = jax.jit(lambda s: jax.lax.scan(one, s, keys))(state)
+        return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
+
+    # chunks of eval_every updates (and a shorter last one when eval_every does not divide updates), each
+    # followed by a validation pass; the best state so far rides in the carry
+    n_full, rem = divmod(updates, eval_every)
+
+    def chunk(carry, ks):
+        state, best = carry
+        state, m = jax.lax.scan(one, state, ks)
+        v = rm.evaluate(state, val)["preference_loss"]
+        better = v < best[1]
+        best = (jax.tree.map(lambda a, b: jnp.where(better, a, b), state, best[0]), jnp.where(better, v, best[1]),
+                jnp.where(better, state.step, best[2]))
+        return (state, best), (m, v)
 
     @jax.jit
     def fit(state):
-        def one(s, k):
-            i = jax.random.randint(k, (batch,), 0, n)
-            return rm.update(s, jax.tree.map(lambda x: x[i], prefs))
-        return jax.lax.scan(one, state, jax.random.split(jax.random.fold_in(key, 1), updates))
-    state, metrics = fit(state)
-    return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
+        carry = (state, (state, jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((), jnp.int32)))
+        out = []
+        if n_full:
+            full = keys[:n_full * eval_every].reshape((n_full, eval_every) + keys.shape[1:])
+            carry, (m, v) = jax.lax.scan(chunk, carry, full)
+            out.append((jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), m), v))
+        if rem:
+            carry, (m, v) = chunk(carry, keys[n_full * eval_every:])
+            out.append((m, v[None]))
+        metrics = jax.tree.map(lambda *x: jnp.concatenate(x), *[o[0] for o in out])
+        return carry[1], metrics, jnp.concatenate([o[1] for o in out])
+
+    bounds = [eval_every * (i + 1) for i in range(n_full)] + ([updates] if rem else [])
+    (best_state, best_loss, best_step), metrics, val_curve = fit(state)
+    val_m = rm.evaluate(best_state, val)
+    train_m = rm.evaluate(best_state, prefs)
+    return rm, best_state, {**{k: float(v[-100:].mean()) for k, v in metrics.items()},
+                            "val_loss": float(best_loss), "val_accuracy": float(val_m["preference_accuracy"]),
+                            "train_loss_at_best": float(train_m["preference_loss"]),
+                            "train_accuracy_at_best": float(train_m["preference_accuracy"]),
+                            "best_update": int(best_step), "val_pairs": int(val.label.shape[0]),
+                            "val_curve": {"updates": bounds, "loss": np.asarray(val_curve).tolist()}}
 
 
 def heldout_accuracy(rm, state, ds: datasets.OfflineDataset, num_pairs: int, length: int, key) -> float:
@@ -144,6 +213,14 @@ def main(argv=None) -> dict:
                         "accuracy is reported")
     p.add_argument("--reward-updates", type=int, default=3000)
     p.add_argument("--reward-batch", type=int, default=128)
+    p.add_argument("--reward-val-fraction", type=float, default=0.1,
+                   help="fraction of the labelled pairs (or rankings) held out of the reward model's training; its "
+                        "parameters at the lowest validation loss are kept (early stopping). 0: train on all, keep "
+                        "the last parameters")
+    p.add_argument("--reward-only", action="store_true",
+                   help="stop after the reward model: write the preferences, the relabelled dataset and the reward "
+                        "model's metrics (summary.json), train no offline learner")
+    p.add_argument("--reward-eval-every", type=int, default=100, help="reward-model updates between validations")
     p.add_argument("--algo", default="iql", choices=("cql", "iql"))
     p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--seeds", type=int, default=3)
@@ -159,7 +236,10 @@ def main(argv=None) -> dict:
                    help="constant added per step to the standardised learned reward; default +1 on tasks that "
                         "end only on failure (envs.registry.ENDS_ON_FAILURE), 0 elsewhere")
     args, extra = p.parse_known_args(argv)
-    for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch"):
+    if not 0.0 <= args.reward_val_fraction < 1.0:
+        p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch",
+                 "reward_eval_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     shift = (args.reward_shift if args.reward_shift is not None
@@ -180,9 +260,6 @@ def main(argv=None) -> dict:
     key = jax.random.PRNGKey(args.seed)
     if args.preferences:
         prefs, meta = preference_data.load(args.preferences, env1.spec.observation_size, env1.spec.action_size)
-        if not isinstance(prefs, PreferenceBatch):
-            from agents.preference import rankings_to_pairs
-            prefs = rankings_to_pairs(prefs)
         source = args.preferences
     else:
         teacher = teachers_lib.make_teacher(args.teacher)  # skip/equal: relative to the batch's returns
@@ -191,18 +268,33 @@ def main(argv=None) -> dict:
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
                                                    "segment_length": args.segment_length})
         prefs, _ = preference_data.load(source)  # train on exactly what was written (answered pairs only)
-    rm, rm_state, rm_metrics = train_reward_model(prefs, env1.spec.observation_size, env1.spec.action_size,
+    train_prefs, val_prefs = split_holdout(prefs, args.reward_val_fraction, jax.random.fold_in(key, 13))
+    if not isinstance(prefs, PreferenceBatch):  # rankings of k: split whole rankings, then expand to pairs
+        train_prefs = rankings_to_pairs(train_prefs)
+        val_prefs = None if val_prefs is None else rankings_to_pairs(val_prefs)
+    n_pairs = int(train_prefs.label.shape[0]) + (0 if val_prefs is None else int(val_prefs.label.shape[0]))
+    rm, rm_state, rm_metrics = train_reward_model(train_prefs, env1.spec.observation_size, env1.spec.action_size,
                                                   args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7),
-                                                  reward_shift=shift)
+                                                  reward_shift=shift, val=val_prefs, eval_every=args.reward_eval_every)
     held_acc = heldout_accuracy(rm, rm_state, ds, args.heldout_queries, args.segment_length,
                                 jax.random.fold_in(key, 11))
     relabelled = relabel(ds, rm, rm_state)
     corr = float(np.corrcoef(relabelled.rewards, ds.rewards)[0, 1])
     rel_path = os.path.join(log_dir, "relabelled.h5")
     datasets.save(rel_path, relabelled)
-    print(f"reward model: {prefs.label.shape[0]} labelled pairs from {source}, train accuracy "
-          f"{rm_metrics['preference_accuracy']:.3f}, held-out oracle accuracy {held_acc:.3f} "
+    val_text = ("" if val_prefs is None else f", validation accuracy {rm_metrics['val_accuracy']:.3f} on "
+                f"{rm_metrics['val_pairs']} held-out labelled pairs (kept the parameters of update "
+                f"{rm_metrics['best_update']} of {args.reward_updates})")
+    print(f"reward model: {n_pairs} labelled pairs from {source}, train accuracy (last 100 updates) "
+          f"{rm_metrics['preference_accuracy']:.3f}{val_text}, held-out oracle accuracy {held_acc:.3f} "
           f"({args.heldout_queries} fresh pairs); correlation with the true reward {corr:.3f}", flush=True)
+    summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": n_pairs,
+               "teacher": args.teacher if not args.preferences else "file",
+               "reward_model": {**rm_metrics, "heldout_accuracy": held_acc},
+               "reward_correlation": corr, "reward_shift": shift, "device": jax.devices()[0].device_kind}
+    if args.reward_only:
+        write_json(os.path.join(log_dir, "summary.json"), summary)
+        return summary
     learned = cql_cmd.main(["--dataset-path", rel_path, "--log-dir", os.path.join(log_dir, "learned-reward")] + common)
     if args.standardise_true_reward:
         std_path = os.path.join(log_dir, "true-standardised.h5")
@@ -213,13 +305,8 @@ def main(argv=None) -> dict:
     true = cql_cmd.main(true_source + ["--log-dir", os.path.join(log_dir, "true-reward")] + common)
     score = lambda s: (s["final"].get("normalized_score_mean", float("nan")),  # noqa: E731
                        s["final"].get("normalized_score_std", float("nan")))
-    summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": int(prefs.label.shape[0]),
-               "teacher": args.teacher if not args.preferences else "file",
-               "reward_model": {**rm_metrics, "heldout_accuracy": held_acc},
-               "reward_correlation": corr, "reward_shift": shift,
-               "true_reward_baseline": "standardised" if args.standardise_true_reward else "raw",
-               "score_learned_reward": score(learned), "score_true_reward": score(true),
-               "device": jax.devices()[0].device_kind}
+    summary.update({"true_reward_baseline": "standardised" if args.standardise_true_reward else "raw",
+                    "score_learned_reward": score(learned), "score_true_reward": score(true)})
     write_json(os.path.join(log_dir, "summary.json"), summary)
     (lm, ls), (tm, ts) = summary["score_learned_reward"], summary["score_true_reward"]
     print(f"{args.algo} on {args.env}-{args.dataset}: normalised score {lm:.1f} ± {ls:.1f} with the learned reward "

@@ -113,6 +113,23 @@ def test_disagreement_selection_picks_largest_ensemble_spread():
         select_queries(rm, state, jax.random.PRNGKey(5), cand, 65, "uniform")
 
 
+def test_evaluate_is_the_weighted_member_mean_nll_and_takes_no_step():
+    rm = make_reward_model(PreferenceConfig(hidden_sizes=(16,), ensemble_size=3))
+    state = rm.init(jax.random.PRNGKey(0), 3, 2, PreferenceHparams(label_smoothing=0.2))
+    batch = _linear_pairs(jax.random.PRNGKey(4), 32, jnp.ones(5), h=4, obs_dim=3, act_dim=2)
+    batch = batch.replace(label=batch.label.at[:4].set(0.5), weight=batch.weight.at[4:8].set(0.0))
+    m = rm.evaluate(state, batch)
+    d = np.asarray(rm.segment_returns(state, batch.a) - rm.segment_returns(state, batch.b), np.float64)  # [M, B]
+    y, w = np.asarray(batch.label, np.float64), np.asarray(batch.weight, np.float64)
+    log_sig = lambda x: -np.logaddexp(0.0, -x)  # noqa: E731
+    nll = -(y * log_sig(d) + (1 - y) * log_sig(-d)).mean(0)  # no smoothing: a validation loss
+    assert float(m["preference_loss"]) == pytest.approx((w * nll).sum() / w.sum(), rel=1e-5)
+    mean_d = d.mean(0)
+    decided = (w > 0) & (y != 0.5)
+    assert float(m["preference_accuracy"]) == pytest.approx(((mean_d > 0) == (y > 0.5))[decided].mean())
+    assert int(state.step) == 0 and jax.jit(rm.evaluate)(state, batch)["preference_loss"].shape == ()
+
+
 def test_plackett_luce_update_learns_rankings():
     w_true = jnp.array([1.0, -1.0, 0.5, 0.0, 0.3])
     segs = _segments(jax.random.PRNGKey(8), (512, 3), h=4, obs_dim=3, act_dim=2)

@@ -88,3 +88,60 @@ def test_offline_preferences_rejects_a_non_finite_shift_and_empty_sizes(dataset,
         with pytest.raises(SystemExit):
             op.main(["--env", "point_mass", "--dataset-path", path, flag, "0", "--no-progress"])
         assert f"{flag} must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_holdout_split_is_a_partition_and_keeps_rankings_whole(dataset):
+    _, ds = dataset
+    prefs = op.synthesise_preferences(ds, 50, 4, teachers_lib.make_teacher("oracle"), jax.random.PRNGKey(1))
+    tagged = dataclasses.replace(prefs, weight=np.arange(50.0))  # each pair's index rides in its weight
+    train, val = op.split_holdout(tagged, 0.2, jax.random.PRNGKey(0))
+    assert train.label.shape[0] == 40 and val.label.shape[0] == 10
+    ids_train, ids_val = set(np.asarray(train.weight).tolist()), set(np.asarray(val.weight).tolist())
+    assert ids_train.isdisjoint(ids_val) and ids_train | ids_val == set(range(50))
+    i = int(val.weight[0])  # every field travels with its pair
+    np.testing.assert_array_equal(val.a.obs[0], prefs.a.obs[i])
+    np.testing.assert_array_equal(val.b.reward[0], prefs.b.reward[i])
+    whole, none = op.split_holdout(prefs, 0.0, jax.random.PRNGKey(0))
+    assert whole is prefs and none is None
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="reward-val-fraction"):
+            op.split_holdout(prefs, bad, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="leaves 0 for validation"):
+        op.split_holdout(prefs, 0.001, jax.random.PRNGKey(0))
+    # rankings are split before they are expanded into pairs: an item is a whole ranking of k
+    from rl_core.types import RankingBatch, Segment
+    seg = Segment(obs=np.zeros((10, 3, 4, 4)), action=np.zeros((10, 3, 4, 2)), next_obs=np.zeros((10, 3, 4, 4)),
+                  reward=np.zeros((10, 3, 4)))
+    ranks = RankingBatch(segments=seg, order=np.tile(np.arange(3), (10, 1)), weight=np.ones(10))
+    train_r, val_r = op.split_holdout(ranks, 0.3, jax.random.PRNGKey(0))
+    assert train_r.order.shape == (7, 3) and val_r.segments.obs.shape == (3, 3, 4, 4)
+
+
+def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(dataset):
+    _, ds = dataset
+    # 20 noisy pairs (the mistake teacher) and many updates: the validation loss turns up, the best is kept
+    prefs = op.synthesise_preferences(ds, 40, 4, teachers_lib.make_teacher("mistake"), jax.random.PRNGKey(1))
+    train, val = op.split_holdout(prefs, 0.5, jax.random.PRNGKey(0))
+    rm, state, m = op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 610, 16,
+                                         jax.random.PRNGKey(2), hidden=(64, 64), val=val, eval_every=40)
+    curve = m["val_curve"]
+    assert curve["updates"] == list(range(40, 601, 40)) + [610]  # the last chunk is the remainder
+    best = int(np.argmin(curve["loss"]))
+    assert m["best_update"] == curve["updates"][best] == int(state.step)
+    assert m["val_loss"] == pytest.approx(min(curve["loss"]))
+    assert float(rm.evaluate(state, val)["preference_loss"]) == pytest.approx(m["val_loss"], rel=1e-5)
+    assert m["best_update"] < 610 and curve["loss"][-1] > m["val_loss"] + 0.05  # stopped before the overfit end
+    with pytest.raises(ValueError, match="reward-eval-every"):
+        op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2), hidden=(8,), val=val, eval_every=0)
+
+
+def test_reward_only_stops_after_the_reward_model(dataset, tmp_path):
+    path, _ = dataset
+    log = str(tmp_path / "rm")
+    summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--queries", "100",
+                       "--segment-length", "4", "--reward-updates", "60", "--reward-batch", "16", "--reward-eval-every",
+                       "20", "--heldout-queries", "200", "--reward-only", "--no-progress", "--log-dir", log])
+    assert "score_learned_reward" not in summary and summary["pairs"] == 100
+    assert summary["reward_model"]["val_pairs"] == 10 and summary["reward_model"]["val_curve"]["updates"] == [20, 40, 60]
+    assert json.load(open(os.path.join(log, "summary.json")))["reward_model"]["best_update"] in (20, 40, 60)
+    assert os.path.exists(os.path.join(log, "relabelled.h5")) and not os.path.exists(os.path.join(log, "learned-reward"))
