@@ -25,6 +25,9 @@ are always the environment's true normalised return.
 On hopper (CPU, reduced scale, benchmark notes of 2026-12-20) CQL's default α = 5 on the standardised
 rewards scored 180.5 on the true reward and α = 15, the value the reward's scale alone would match to
 α = 5 on the raw reward, fell to BC's level: keep α = 5 unless a sweep says otherwise.
+IQL at its defaults (β = 3) fails on hopper medium on the standardised scale, on the true reward as on
+the learned one (about 3 times the raw reward, so exp(β A) acts as β = 9; benchmark notes of the
+thirty-seventh session): set its temperature for the scale before comparing.
 
 `--reward-shift` adds a constant per step to the standardised learned reward (and to the
 standardised true reward of `--standardise-true-reward`). Bradley-Terry cannot learn the reward's
