@@ -157,6 +157,9 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
 
     bounds = [eval_every * (i + 1) for i in range(n_full)] + ([updates] if rem else [])
     (best_state, best_loss, best_step), metrics, val_curve = fit(state)
+    if not np.isfinite(float(best_loss)):  # never improved on inf: every validation loss was NaN or inf
+        raise FloatingPointError(f"the reward model's validation loss was never finite ({np.asarray(val_curve)[:5]} "
+                                 "...): check the preference data for NaNs, or lower the learning rate")
     val_m = rm.evaluate(best_state, val)
     train_m = rm.evaluate(best_state, prefs)
     return rm, best_state, {**{k: float(v[-100:].mean()) for k, v in metrics.items()},

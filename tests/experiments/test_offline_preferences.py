@@ -131,6 +131,10 @@ def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(datas
     assert m["val_loss"] == pytest.approx(min(curve["loss"]))
     assert float(rm.evaluate(state, val)["preference_loss"]) == pytest.approx(m["val_loss"], rel=1e-5)
     assert m["best_update"] < 610 and curve["loss"][-1] > m["val_loss"] + 0.05  # stopped before the overfit end
+    bad = dataclasses.replace(val, a=val.a.replace(obs=val.a.obs.at[0, 0, 0].set(np.nan)))
+    with pytest.raises(FloatingPointError, match="validation loss was never finite"):
+        op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 20, 16, jax.random.PRNGKey(2),
+                              hidden=(8,), val=bad, eval_every=10)
     with pytest.raises(ValueError, match="reward-eval-every"):
         op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2), hidden=(8,), val=val, eval_every=0)
 
