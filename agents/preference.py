@@ -198,6 +198,13 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
         counts = jax.random.poisson(key, 1.0, (config.ensemble_size,) + base.shape).astype(jnp.float32)
         return counts * base
 
+    def _label_accuracy(ra, rb, batch: PreferenceBatch):
+        """How often the ensemble-mean returns ([M, B] each) order a pair as its label does; ties and
+        zero-weight pairs left out."""
+        decided = jnp.logical_and(batch.weight > 0, batch.label != 0.5)
+        pred = (ra.mean(0) > rb.mean(0)) == (batch.label > 0.5)
+        return jnp.sum(pred * decided) / jnp.maximum(decided.sum(), 1)
+
     def update(state: PreferenceState, batch: PreferenceBatch):
         """One gradient step of the Bradley-Terry NLL on `batch` (every member)."""
         def loss_fn(params, k_boot):
@@ -205,10 +212,7 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
             nll = bradley_terry_loss(ra, rb, batch.label[None], state.hparams.label_smoothing)
             w = _weights(k_boot, batch.weight)
             per_member = (w * nll).sum(-1) / jnp.maximum(w.sum(-1), 1.0)
-            decided = jnp.logical_and(batch.weight > 0, batch.label != 0.5)
-            pred = (ra.mean(0) > rb.mean(0)) == (batch.label > 0.5)
-            acc = jnp.sum(pred * decided) / jnp.maximum(decided.sum(), 1)
-            return per_member, acc
+            return per_member, _label_accuracy(ra, rb, batch)
         return _step(state, loss_fn)
 
     def evaluate(state: PreferenceState, batch: PreferenceBatch):
@@ -218,10 +222,8 @@ def make_reward_model(config: PreferenceConfig = PreferenceConfig()) -> RewardMo
         ra, rb = segment_returns(state, batch.a), segment_returns(state, batch.b)  # [M, B]
         nll = bradley_terry_loss(ra, rb, batch.label[None], 0.0).mean(0)
         w = batch.weight
-        decided = jnp.logical_and(w > 0, batch.label != 0.5)
-        pred = (ra.mean(0) > rb.mean(0)) == (batch.label > 0.5)
         return {"preference_loss": jnp.sum(w * nll) / jnp.maximum(w.sum(), 1e-8),
-                "preference_accuracy": jnp.sum(pred * decided) / jnp.maximum(decided.sum(), 1)}
+                "preference_accuracy": _label_accuracy(ra, rb, batch)}
 
     def update_rankings(state: PreferenceState, batch: RankingBatch):
         """One gradient step of the Plackett-Luce NLL over full rankings of k segments."""
