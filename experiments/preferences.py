@@ -20,6 +20,11 @@ Every iteration (one `lax.scan` step) does, in order:
 Metrics: true return and learned-reward return of finished episodes, reward-model accuracy on
 fresh oracle-labelled pairs (never trained on), the Pearson correlation of learned and true
 per-step rewards on a buffer sample, and queries used. Host work happens only between chunks.
+`--reward-val-fraction f` (default 0) holds every 1/f-th answered query (every 1/f-th ranking) out of
+the reward model's training and logs the Bradley-Terry loss and accuracy on them each round: a
+measure against the teacher's own labels, which needs no true reward (a person's labels). The
+training minibatches are drawn from the whole store and the held-out rows get weight 0, so a
+minibatch carries about (1 - f) of `reward_batch` pairs.
 
 With `--ranking-k k` (k >= 2) a query is instead a ranking of k rollouts of the current policy,
 `segment_length` steps each, reset from one shared key (so from the same initial state) and made
@@ -84,6 +89,7 @@ class PrefLoopConfig(NamedTuple):
     reward_inputs: str = "sa"
     reward_output: str = "tanh"  # per-step output of the reward model: "tanh" (bounded, PEBBLE) or "linear"
     heldout_pairs: int = 256
+    val_fraction: float = 0.0  # share of the answered queries kept out of training, to validate on (no true reward)
     teacher: str = "oracle"
     ranking_k: int = 0  # 0: pairs of buffer segments; k >= 2: rankings of k rollouts from one start state
     ranking_noise: float = 0.5  # rollout j of a ranking adds Gaussian action noise of std j/(k-1) * this
@@ -97,6 +103,7 @@ class PrefCarry:
     env: object
     buffer: object
     store: PreferenceBatch  # [budget] answered queries; weight 0 past `stored`
+    store_val: jax.Array  # [budget] bool: the row is a validation query (never trained on)
     stored: jax.Array  # [] rows written
     queries_used: jax.Array  # [] queries asked (answered or skipped)
     key: jax.Array
@@ -145,6 +152,8 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
     if config.queries_per_round > config.budget:
         raise ValueError(f"queries_per_round ({config.queries_per_round}) exceeds budget ({config.budget})")
+    if not 0.0 <= config.val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {config.val_fraction}")
     if config.segment_length > config.buffer_rows:
         raise ValueError(f"segment_length ({config.segment_length}) exceeds buffer_rows ({config.buffer_rows})")
     teacher = teacher if teacher is not None else teachers_lib.TeacherParams()
@@ -170,10 +179,12 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
             raise ValueError(f"queries_per_round ({config.queries_per_round}) is smaller than the "
                              f"{pairs_per_ranking} pairs one ranking of {config.ranking_k} gives")
         q = groups * pairs_per_ranking  # pairs per round: every ranking counts as its k(k-1)/2 pairs
+        unit = pairs_per_ranking  # a ranking's pairs go to training or validation together
         fns = envs.registry.make_fns(config.env, config.backend)
         noise = config.ranking_noise * jnp.arange(config.ranking_k) / (config.ranking_k - 1)
     else:
         q = config.queries_per_round
+        unit = 1
     rounds = -(-config.budget // q)
     human = config.teacher == "human" and not config.true_reward
     if human:
@@ -201,9 +212,13 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         feedback = {"reward_loss": jnp.float32(0.0), "reward_train_accuracy": jnp.float32(0.0),
                     "heldout_accuracy": jnp.float32(0.5), "labeller_agreement": jnp.float32(1.0),
                     "reward_correlation": jnp.float32(0.0), "answered_fraction": jnp.float32(0.0)}
+        if config.val_fraction > 0:  # chance level until the first validation query is stored
+            feedback.update(reward_val_loss=jnp.float32(np.log(2.0)), reward_val_accuracy=jnp.float32(0.5),
+                            val_labels_total=jnp.float32(0.0))
         return PrefCarry(sac=sac.init(k_sac, spec, sac_hp), rm=rm.init(k_rm, spec.observation_size, spec.action_size,
                                                                         rm_hp),
                          env=env_state, buffer=buffer.init(example), store=empty_store(),
+                         store_val=jnp.zeros((config.budget,), bool),
                          stored=jnp.zeros((), jnp.int32), queries_used=jnp.zeros((), jnp.int32), key=key,
                          iteration=jnp.zeros((), jnp.int32), last_return=zeros, learned_return=zeros,
                          last_learned_return=zeros, feedback=feedback,
@@ -232,8 +247,19 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         idx = select_queries(rm, c.rm, k_sel, pool, q, config.selection)
         return take(pool, idx), take(rows_a, idx), take(rows_b, idx)
 
+    def validation_queries(c: PrefCarry, n: int) -> jax.Array:
+        """[n] bool: which of a round's n asked pairs are validation queries. Query number i of the
+        run (counted in rankings for ranking queries, so that a ranking's pairs stay together) is one
+        when floor((i + 1) f) > floor(i f): every 1/f-th query, spread evenly over rounds and over the
+        selection order, `val_fraction` of them in all."""
+        if config.val_fraction == 0:
+            return jnp.zeros((n,), bool)
+        i = (c.queries_used // unit + jnp.arange(n) // unit).astype(jnp.float32)
+        return jnp.floor((i + 1) * config.val_fraction) > jnp.floor(i * config.val_fraction)
+
     def learn_from(c: PrefCarry, buf, key, asked: PreferenceBatch, lab, answered):
-        """Store the answered queries of one round and retrain the reward model on the store."""
+        """Store the answered queries of one round and retrain the reward model on the store's
+        training rows (every row but the `val_fraction` held out as validation queries)."""
         k_upd, k_held, k_norm = jax.random.split(key, 3)
         oracle_lab, _ = teachers_lib.teacher_label(k_held, teachers_lib.TeacherParams(), asked.a.reward,
                                                    asked.b.reward)
@@ -243,6 +269,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         slot = jnp.where(keep, c.stored + jnp.cumsum(keep) - 1, config.budget)  # out of range = dropped
         new = asked.replace(label=lab, weight=jnp.ones(n))
         store = jax.tree.map(lambda s, x: s.at[slot].set(x, mode="drop"), c.store, new)
+        store_val = c.store_val.at[slot].set(validation_queries(c, n), mode="drop")
         stored = c.stored + keep.sum()
         used = c.queries_used + jnp.sum(room & (asked.weight > 0))  # pairs shown to the teacher (skips count)
 
@@ -250,7 +277,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
             k_i, k_u = jax.random.split(k)
             i = jax.random.randint(k_i, (config.reward_batch,), 0, jnp.maximum(stored, 1))
             batch = take(store, i)
-            batch = batch.replace(weight=(i < stored).astype(jnp.float32))
+            batch = batch.replace(weight=jnp.logical_and(i < stored, ~store_val[i]).astype(jnp.float32))
             return rm.update(state, batch)
         rm_state, m = jax.lax.scan(one, c.rm, jax.random.split(k_upd, config.reward_updates))
         sample = buffer.sample(buf, k_norm, 4096)
@@ -264,7 +291,14 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         metrics = {"reward_loss": m["preference_loss"].mean(), "reward_train_accuracy": m["preference_accuracy"][-1],
                    "heldout_accuracy": held_acc, "labeller_agreement": teachers_lib.agreement(lab, oracle_lab, shown),
                    "reward_correlation": jnp.nan_to_num(corr), "answered_fraction": keep.mean()}
-        return rm_state, store, stored, used, metrics
+        if config.val_fraction > 0:  # the teacher's own held-out labels: a measure that needs no true reward
+            is_val = jnp.logical_and(jnp.arange(config.budget) < stored, store_val)
+            ev = rm.evaluate(rm_state, store.replace(weight=is_val.astype(jnp.float32)))
+            any_val = is_val.any()
+            metrics.update(reward_val_loss=jnp.where(any_val, ev["preference_loss"], np.log(2.0)).astype(jnp.float32),
+                           reward_val_accuracy=jnp.where(any_val, ev["preference_accuracy"], 0.5).astype(jnp.float32),
+                           val_labels_total=is_val.sum().astype(jnp.float32))
+        return rm_state, store, store_val, stored, used, metrics
 
     def select_ranked(c: PrefCarry, key, with_render=False):
         """`groups` ranking queries (RankingBatch, order unset) chosen from a pool of fresh same-start
@@ -310,10 +344,10 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         """Learn from round r's answers: `shown` holds the pairs put to the person (weight 1; padding
         rows 0) with their labels, `answered` [q] is False for unanswered and "can't tell" ones.
         Rankings come in as their k(k-1)/2 pairs each (`agents.preference.rankings_to_pairs`)."""
-        rm_state, store, stored, used, fb = learn_from(c, c.buffer, round_key(c, r, 2), shown, shown.label,
-                                                       jnp.logical_and(answered, shown.weight > 0))
-        return c.replace(rm=rm_state, store=store, stored=stored, queries_used=used, feedback=fb,
-                         rounds_done=c.rounds_done + 1)
+        rm_state, store, store_val, stored, used, fb = learn_from(c, c.buffer, round_key(c, r, 2), shown, shown.label,
+                                                                  jnp.logical_and(answered, shown.weight > 0))
+        return c.replace(rm=rm_state, store=store, store_val=store_val, stored=stored, queries_used=used, feedback=fb,
+                         rounds_done=None if c.rounds_done is None else c.rounds_done + 1)
 
     def step(c: PrefCarry):
         key, k_act, k_rand, k_fb, k_upd = jax.random.split(c.key, 5)
@@ -333,9 +367,9 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                               since // config.feedback_every < rounds)
         if config.true_reward or human:  # a person's rounds run between chunks (propose / ingest)
             due = jnp.zeros((), bool)
-        rm_state, store, stored, used, fb = jax.lax.cond(
+        rm_state, store, store_val, stored, used, fb = jax.lax.cond(
             due, lambda: feedback_round(c, buf, k_fb),
-            lambda: (c.rm, c.store, c.stored, c.queries_used, c.feedback))
+            lambda: (c.rm, c.store, c.store_val, c.stored, c.queries_used, c.feedback))
 
         def learn(sac_state):
             def one(s, k):
@@ -356,7 +390,8 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                    "critic_loss": critic_loss, "queries_used_total": used.astype(jnp.float32),
                    "labels_stored_total": stored.astype(jnp.float32),
                    "env_steps_total": ((c.iteration + 1) * config.num_envs).astype(jnp.float32), **fb}
-        return PrefCarry(sac=sac_state, rm=rm_state, env=env_state, buffer=buf, store=store, stored=stored,
+        return PrefCarry(sac=sac_state, rm=rm_state, env=env_state, buffer=buf, store=store, store_val=store_val,
+                         stored=stored,
                          queries_used=used, key=key, iteration=c.iteration + 1, last_return=last_return,
                          learned_return=jnp.where(info.done, 0.0, ep_learned), last_learned_return=last_learned,
                          feedback=fb, render=render, rounds_done=c.rounds_done), metrics
@@ -522,8 +557,10 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
         shown, answered = answers_as_pairs(queries, answers, loop.pairs_per_round)
         carry = ingest(carry, r, shown, answered)
         print(f"round {r}: learned from {int(answered.sum())} answered pairs of {len(queries)} queries "
-              f"(held-out accuracy against the true reward {float(carry.feedback['heldout_accuracy']):.2f})",
-              flush=True)
+              f"(held-out accuracy against the true reward {float(carry.feedback['heldout_accuracy']):.2f}"
+              + (f", on your own {int(carry.feedback['val_labels_total'])} validation labels "
+                 f"{float(carry.feedback['reward_val_accuracy']):.2f}" if "reward_val_accuracy" in carry.feedback
+                 else "") + ")", flush=True)
     if it < iterations:
         carry, h = run_to(carry, iterations, start=it)
         history = history + h
@@ -571,6 +608,10 @@ def main(argv=None) -> dict:
                         "preferences cannot set it, and it decides whether ending an episode early pays. "
                         "Default: 1 where episodes end only on failure (hopper, walker2d, ...), else 0")
     p.add_argument("--reward-updates", type=int, default=100)
+    p.add_argument("--reward-val-fraction", type=float, default=0.0,
+                   help="share of the answered queries (whole rankings, with --ranking-k) kept out of the reward "
+                        "model's training; its loss and accuracy on them are logged every round (reward_val_loss, "
+                        "reward_val_accuracy). Needs no true reward, so it measures a model trained on human labels")
     p.add_argument("--reward-output", default="tanh", choices=("tanh", "linear"),
                    help="the reward model's per-step output: tanh-bounded (PEBBLE's choice) or unbounded")
     p.add_argument("--warmup", type=int, default=None, help="vector steps of random actions (default 5k env steps)")
@@ -581,6 +622,8 @@ def main(argv=None) -> dict:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if not 0.0 <= args.reward_val_fraction < 1.0:
+        p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
     if args.reward_shift is None:
         args.reward_shift = default_reward_shift(args.env)
     iterations = max(1, args.steps // args.num_envs)
@@ -595,7 +638,8 @@ def main(argv=None) -> dict:
                             warmup_steps=warmup, updates_per_step=args.updates_per_step, sac_hidden=tuple(args.hidden),
                             segment_length=args.segment_length, feedback_every=feedback_every,
                             queries_per_round=args.queries_per_round, budget=args.budget, selection=args.selection,
-                            reward_updates=args.reward_updates, reward_output=args.reward_output, teacher=args.teacher,
+                            reward_updates=args.reward_updates, reward_output=args.reward_output,
+                            val_fraction=args.reward_val_fraction, teacher=args.teacher,
                             true_reward=args.true_reward, ranking_k=args.ranking_k, ranking_noise=args.ranking_noise)
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)
@@ -623,7 +667,9 @@ def main(argv=None) -> dict:
     write_json(os.path.join(log_dir, "summary.json"), summary)
     print(f"{args.env} preferences ({args.teacher}, {args.selection}, {int(final['queries_used_total'])} queries): "
           f"true return {final['true_return']:.1f}, held-out accuracy {final['heldout_accuracy']:.2f}, "
-          f"reward correlation {final['reward_correlation']:.2f}")
+          f"reward correlation {final['reward_correlation']:.2f}"
+          + (f", validation accuracy {final['reward_val_accuracy']:.2f} on {int(final['val_labels_total'])} "
+             "held-out labels" if "reward_val_accuracy" in final else ""))
     return summary
 
 

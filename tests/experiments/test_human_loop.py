@@ -49,8 +49,9 @@ def test_round_trip_through_query_file_and_answers(tmp_path):
 
 
 def test_ranking_round_for_a_person(tmp_path):
-    # 2 rankings of k = 3 rollouts from one start each; the person orders them by true return
-    args = ARGS + ["--ranking-k", "3", "--log-dir", str(tmp_path)]
+    # 2 rankings of k = 3 rollouts from one start each; the person orders them by true return. The
+    # second ranking (every 2nd) is held out for validation, its 3 pairs together
+    args = ARGS + ["--ranking-k", "3", "--reward-val-fraction", "0.5", "--log-dir", str(tmp_path)]
     first = preferences.main(args)
     assert first["status"] == "waiting_for_labels"
     paths = preferences.round_paths(str(tmp_path), 0)
@@ -67,3 +68,4 @@ def test_ranking_round_for_a_person(tmp_path):
     done = preferences.main(args)
     assert done["status"] == "finished"
     assert done["final"]["labels_stored_total"] == 6 and done["final"]["labeller_agreement"] == 1.0
+    assert done["final"]["val_labels_total"] == 3 and np.isfinite(done["final"]["reward_val_loss"])

@@ -2,7 +2,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.preferences import PrefLoopConfig, make_preference_rl
+from experiments.preferences import PrefLoopConfig, make_preference_loop, make_preference_rl
 from rl_core import driver
 
 SMALL = dict(env="point_mass", num_envs=8, buffer_rows=300, warmup_steps=30, segment_length=10, feedback_every=20,
@@ -40,6 +40,44 @@ def test_bad_loop_settings_fail_clearly():
         make_preference_rl(PrefLoopConfig(**{**SMALL, "segment_length": 0}))
     with pytest.raises(ValueError, match="reward_output"):
         make_preference_rl(PrefLoopConfig(**{**SMALL, "reward_output": "relu"}))
+    with pytest.raises(ValueError, match="val_fraction"):
+        make_preference_rl(PrefLoopConfig(**{**SMALL, "val_fraction": 1.0}))
+
+
+def test_validation_queries_are_measured_and_never_trained_on():
+    config = PrefLoopConfig(**{**SMALL, "backend": "jax", "budget": 100, "val_fraction": 0.25})
+    loop = make_preference_loop(config)
+    carry = jax.jit(loop.init)(jax.random.PRNGKey(2))
+    res = driver.run(loop.step, carry, driver.DriverConfig(num_iterations=60, chunk_size=60, progress=False))
+    assert res.trace_count == 1
+    c, last = res.carry, res.history[-1]
+    # rounds at iterations 30 and 50 ask queries 0..15; every 4th (3, 7, 11, 15) is a validation query
+    n = int(c.stored)
+    val = np.asarray(c.store_val)[:n]
+    assert int(c.queries_used) == 16 and last["val_labels_total"] == val.sum() == 4 and n == 16
+    assert 0.0 <= last["reward_val_accuracy"] <= 1.0 and np.isfinite(last["reward_val_loss"])
+
+    # one more round of 8 answered queries (16..23: 19 and 23 are validation queries). Flipping the
+    # validation answers leaves the trained reward model bit for bit the same and changes only the
+    # validation loss; flipping a training answer changes the model.
+    asked, _, _ = jax.jit(loop.propose, static_argnums=1)(c, 2)
+    answered = asked.weight > 0
+    assert bool(answered.all())
+    is_val = np.isin(np.arange(16, 24), [19, 23])
+    labels = np.ones(8, np.float32)
+    ingest = jax.jit(loop.ingest, static_argnums=1)
+
+    def learn(lab):
+        return ingest(c, 2, asked.replace(label=jax.numpy.asarray(lab), weight=jax.numpy.ones(8)), answered)
+    base, val_flipped, train_flipped = learn(labels), learn(np.where(is_val, 0.0, labels)), learn(
+        np.where(np.arange(8) == 0, 0.0, labels))
+    np.testing.assert_array_equal(np.asarray(base.store_val)[16:24], is_val)
+    same = jax.tree.map(lambda x, y: bool((np.asarray(x) == np.asarray(y)).all()), base.rm.params, val_flipped.rm.params)
+    assert all(jax.tree.leaves(same))
+    assert float(base.feedback["reward_val_loss"]) != float(val_flipped.feedback["reward_val_loss"])
+    diff = jax.tree.map(lambda x, y: bool((np.asarray(x) != np.asarray(y)).any()), base.rm.params,
+                        train_flipped.rm.params)
+    assert any(jax.tree.leaves(diff))
 
 
 def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
