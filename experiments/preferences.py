@@ -420,7 +420,7 @@ def train_ai_labeller(config: PrefLoopConfig, args) -> tuple[teachers_lib.Labell
     (5x the ensemble, queries spread over the whole run); its reward model labels the real run."""
     iterations = config.buffer_rows
     rounds = -(-args.ai_labels // config.queries_per_round)
-    ai_config = config._replace(budget=args.ai_labels, ensemble_size=5,
+    ai_config = config._replace(budget=args.ai_labels, ensemble_size=5, val_fraction=0.0,  # trains on every label
                                 feedback_every=max(1, (iterations - config.warmup_steps) // rounds))
     init, step, _, rm = make_preference_rl(ai_config, teachers_lib.TeacherParams())
     carry = jax.jit(init)(jax.random.PRNGKey(args.seed + 1000))
