@@ -25,9 +25,15 @@ are always the environment's true normalised return.
 On hopper (CPU, reduced scale, benchmark notes of 2026-12-20) CQL's default α = 5 on the standardised
 rewards scored 180.5 on the true reward and α = 15, the value the reward's scale alone would match to
 α = 5 on the raw reward, fell to BC's level: keep α = 5 unless a sweep says otherwise.
-IQL at its defaults (β = 3) fails on hopper medium on the standardised scale, on the true reward as on
-the learned one (about 3 times the raw reward, so exp(β A) acts as β = 9; benchmark notes of the
-thirty-seventh session): set its temperature for the scale before comparing.
+IQL on hopper medium fails at the default shift of +1, on the standardised true reward as on the learned
+one (score -16, the hopper falls at once), even with `--normalize-reward` (passed through to
+`experiments.cql`), which makes IQL's temperature see the same return spread whatever the reward's
+scale; at a shift of +3 the standardised true reward scores as the raw one does (62.2 against 62.8) and
+the learned one 46.7 (benchmark notes, thirty-eighth session). A unit-std reward shifted by 1 is
+negative on 15 to 19% of hopper medium's steps, and IQL's advantage-weighted policy takes falling
+early from that; the raw reward there (alive bonus 1, std 0.33) is positive on every step. So it is
+the offset against the spread, not IQL's β, that has to suit the task: on tasks that end on
+failure, try `--reward-shift 3` with IQL.
 
 `--reward-shift` adds a constant per step to the standardised learned reward (and to the
 standardised true reward of `--standardise-true-reward`). Bradley-Terry cannot learn the reward's
