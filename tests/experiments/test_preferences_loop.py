@@ -72,7 +72,8 @@ def test_validation_queries_are_measured_and_never_trained_on():
     base, val_flipped, train_flipped = learn(labels), learn(np.where(is_val, 0.0, labels)), learn(
         np.where(np.arange(8) == 0, 0.0, labels))
     np.testing.assert_array_equal(np.asarray(base.store_val)[16:24], is_val)
-    same = jax.tree.map(lambda x, y: bool((np.asarray(x) == np.asarray(y)).all()), base.rm.params, val_flipped.rm.params)
+    same = jax.tree.map(lambda x, y: bool((np.asarray(x) == np.asarray(y)).all()), base.rm.params,
+                        val_flipped.rm.params)
     assert all(jax.tree.leaves(same))
     assert float(base.feedback["reward_val_loss"]) != float(val_flipped.feedback["reward_val_loss"])
     diff = jax.tree.map(lambda x, y: bool((np.asarray(x) != np.asarray(y)).any()), base.rm.params,
