@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -129,6 +130,9 @@ def parse(argv=None):
     for flag, algos in only.items():
         if given(flag) and args.algo not in algos:
             p.error(f"{flag} is implemented for --algo {' and '.join(algos)} only, not {args.algo}")
+    for flag in ("--cql-alpha", "--num-sampled-actions"):  # shared command lines pass them to every algo
+        if given(flag) and args.algo != "cql":
+            print(f"note: {flag} acts in --algo cql only; {args.algo} ignores it", file=sys.stderr, flush=True)
     for flag in ("--" + h.replace("_", "-") for h in LAGRANGE_ONLY_HPARAMS if hasattr(args, h)):
         if given(flag) and not args.lagrange:
             p.error(f"{flag} acts in Lagrange mode only: add --lagrange, or drop {flag} for fixed --cql-alpha")

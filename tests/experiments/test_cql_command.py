@@ -232,3 +232,6 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
         err = capsys.readouterr().err
         named = "--num-critics must be at least 1" if bad[0] == "--num-critics" else f"{bad[2]} is implemented for --algo"
         assert named in err, err
+    capsys.readouterr()
+    cql_cmd.parse(TINY + ["--algo", "iql", "--cql-alpha", "3"])  # runs, but says the flag does nothing there
+    assert "--cql-alpha acts in --algo cql only; iql ignores it" in capsys.readouterr().err
