@@ -22,24 +22,28 @@ in reward units, so the same α is a much weaker penalty on a unit-std reward th
 true reward (std 0.13). `--standardise-true-reward` trains the baseline on the true reward
 standardised the same way, so that the two runs differ only in which reward they see; the scores
 are always the environment's true normalised return.
-On hopper (CPU, reduced scale, benchmark notes of 2026-12-20) CQL's default α = 5 on the standardised
-rewards scored 180.5 on the true reward and α = 15, the value the reward's scale alone would match to
+On hopper (CPU, reduced scale, benchmark notes of 2026-12-20, shift +1) CQL's default α = 5 on the
+standardised rewards scored 180.5 on the true reward and α = 15, the value the reward's scale alone would match to
 α = 5 on the raw reward, fell to BC's level: keep α = 5 unless a sweep says otherwise.
-IQL on hopper medium fails at the default shift of +1, on the standardised true reward as on the learned
-one (score -16, the hopper falls at once), even with `--normalize-reward` (passed through to
-`experiments.cql`), which makes IQL's temperature see the same return spread whatever the reward's
-scale; at a shift of +3 the standardised true reward scores as the raw one does (62.2 against 62.8) and
-the learned one 46.7 (benchmark notes, thirty-eighth session). A unit-std reward shifted by 1 is
+IQL on hopper medium fails at a shift of +1 (the default before the thirty-eighth session), on the
+standardised true reward as on the learned one (score -16, the hopper falls at once), even with
+`--normalize-reward` (passed through to `experiments.cql`), which makes IQL's temperature see the
+same return spread whatever the reward's scale; at a shift of +3 the standardised true reward
+scores as the raw one does (62.2 against 62.8) and the learned one 46.7 (benchmark notes,
+thirty-eighth session). A unit-std reward shifted by 1 is
 negative on 15 to 19% of hopper medium's steps, and IQL's advantage-weighted policy takes falling
 early from that; the raw reward there (alive bonus 1, std 0.33) is positive on every step. So it is
-the offset against the spread, not IQL's β, that has to suit the task: on tasks that end on
-failure, try `--reward-shift 3` with IQL.
+the offset against the spread, not IQL's β, that has to suit the task.
 
 `--reward-shift` adds a constant per step to the standardised learned reward (and to the
 standardised true reward of `--standardise-true-reward`). Bradley-Terry cannot learn the reward's
 constant, and with a mean-0 reward a terminal transition (a fall, on hopper) costs nothing. The
-default is the online loop's: +1 on tasks whose episodes end only on failure
-(`envs.registry.ENDS_ON_FAILURE`), 0 elsewhere. It is prior knowledge about the task class.
+default is +3 on tasks whose episodes end only on failure (`envs.registry.ENDS_ON_FAILURE`), 0
+elsewhere: prior knowledge about the task class, as the online loop's +1 is. Offline, on hopper
+(CPU, 2x64, 40k updates, 3 seeds, thirty-eighth session), +3 against +1 took CQL on the learned
+reward from 114.3 to 218.0 on medium and from 55.8 to 127.5 on medium-replay (the standardised true
+reward: 180.5 to 218.3, 115.6 to 140.6), and IQL (with `--normalize-reward`) on medium from -16.3
+to 46.7.
 """
 from __future__ import annotations
 
@@ -52,14 +56,24 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+import envs.registry
 from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
                                true_order_accuracy)
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
-from experiments import preferences as preferences_cmd
 from rl_core import datasets, preference_data
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
+
+
+OFFLINE_SHIFT_ON_FAILURE = 3.0  # per step, in std of the standardised reward (module docstring)
+
+
+def default_reward_shift(env: str) -> float:
+    """`OFFLINE_SHIFT_ON_FAILURE` where episodes end only on failure, 0 elsewhere. Larger than the
+    online loop's +1 (`experiments.preferences.default_reward_shift`): a unit-std reward plus 1 is
+    negative on 15 to 19% of hopper medium's steps, and the offline learners then learned to fall."""
+    return OFFLINE_SHIFT_ON_FAILURE if envs.registry.ends_on_failure(env) else 0.0
 
 
 def segment_starts(ds: datasets.OfflineDataset, length: int) -> np.ndarray:
@@ -245,7 +259,7 @@ def main(argv=None) -> dict:
                    help="train the true-reward baseline on (r - mean) / std of the dataset's rewards, the scale "
                         "the learned reward has (plus the same --reward-shift)")
     p.add_argument("--reward-shift", type=float, default=None,
-                   help="constant added per step to the standardised learned reward; default +1 on tasks that "
+                   help="constant added per step to the standardised learned reward; default +3 on tasks that "
                         "end only on failure (envs.registry.ENDS_ON_FAILURE), 0 elsewhere")
     args, extra = p.parse_known_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
@@ -254,8 +268,7 @@ def main(argv=None) -> dict:
                  "reward_eval_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    shift = (args.reward_shift if args.reward_shift is not None
-             else preferences_cmd.default_reward_shift(args.env))
+    shift = args.reward_shift if args.reward_shift is not None else default_reward_shift(args.env)
     if not np.isfinite(shift):
         raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")

@@ -46,6 +46,9 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     assert summary["reward_correlation"] > 0.3  # a reward model from 200 oracle pairs tracks the true reward
     assert summary["reward_model"]["heldout_accuracy"] > 0.7  # on 1,000 fresh oracle-labelled pairs
     assert summary["reward_shift"] == 0.0  # point_mass does not end on failure: no shift by default
+    # where episodes end on a fall the offline default is +3, above the online loop's +1
+    assert op.default_reward_shift("hopper") == op.default_reward_shift("walker2d") == 3.0
+    assert op.default_reward_shift("halfcheetah") == op.default_reward_shift("point_mass") == 0.0
     prefs, meta = preference_data.load(os.path.join(log, "preferences.h5"))
     assert meta["teacher"] == "oracle" and prefs.a.obs.shape[1] == 4
     relabelled = datasets.load(os.path.join(log, "relabelled.h5"))
