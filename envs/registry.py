@@ -10,7 +10,7 @@ LOCAL_ENVS = ("point_mass", "notifications")
 BACKENDS = BRAX_BACKENDS + ("jax",)
 # environments whose episodes end early only on failure (falling over, the pole dropping); every
 # other one here ends only at its time limit. A learned reward whose constant preferences cannot
-# fix should then make staying in the episode pay (experiments.preferences.default_reward_shift)
+# fix should then make staying in the episode pay (`failure_reward_shift`)
 ENDS_ON_FAILURE = frozenset({"inverted_pendulum", "inverted_double_pendulum", "hopper", "walker2d", "ant",
                              "humanoid"})
 
@@ -25,6 +25,13 @@ def ends_on_failure(name: str) -> bool:
     if name not in available():
         raise ValueError(f"unknown environment {name!r}; available: {', '.join(available())}")
     return name in ENDS_ON_FAILURE
+
+
+def failure_reward_shift(name: str, shift: float) -> float:
+    """`shift` where `name`'s episodes end only on failure, 0 elsewhere: the constant a learned,
+    standardised reward gets per step so that staying in the episode pays. The online preference
+    loop passes +1, the offline one +3 (experiments.preferences / experiments.offline_preferences)."""
+    return float(shift) if ends_on_failure(name) else 0.0
 
 
 def make_fns(name: str, backend: str = "mjx") -> EnvFns:

@@ -73,7 +73,7 @@ def default_reward_shift(env: str) -> float:
     """`OFFLINE_SHIFT_ON_FAILURE` where episodes end only on failure, 0 elsewhere. Larger than the
     online loop's +1 (`experiments.preferences.default_reward_shift`): a unit-std reward plus 1 is
     negative on 15 to 19% of hopper medium's steps, and the offline learners then learned to fall."""
-    return OFFLINE_SHIFT_ON_FAILURE if envs.registry.ends_on_failure(env) else 0.0
+    return envs.registry.failure_reward_shift(env, OFFLINE_SHIFT_ON_FAILURE)
 
 
 def segment_starts(ds: datasets.OfflineDataset, length: int) -> np.ndarray:

@@ -64,6 +64,9 @@ from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, RankingBatch, Segment
 
 TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "human")
+ONLINE_SHIFT_ON_FAILURE = 1.0  # per step, in std of the learned reward (`default_reward_shift`)
+# a preference model at chance, the metrics' value before there is anything to measure them on
+CHANCE_LOSS, CHANCE_ACCURACY = float(np.log(2.0)), 0.5
 
 
 class PrefLoopConfig(NamedTuple):
@@ -210,10 +213,10 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         example = jax.tree.map(lambda x: x[0], env.step(env_state, jnp.zeros((config.num_envs, spec.action_size)))[1])
         zeros = jnp.zeros(config.num_envs)
         feedback = {"reward_loss": jnp.float32(0.0), "reward_train_accuracy": jnp.float32(0.0),
-                    "heldout_accuracy": jnp.float32(0.5), "labeller_agreement": jnp.float32(1.0),
+                    "heldout_accuracy": jnp.float32(CHANCE_ACCURACY), "labeller_agreement": jnp.float32(1.0),
                     "reward_correlation": jnp.float32(0.0), "answered_fraction": jnp.float32(0.0)}
         if config.val_fraction > 0:  # chance level until the first validation query is stored
-            feedback.update(reward_val_loss=jnp.float32(np.log(2.0)), reward_val_accuracy=jnp.float32(0.5),
+            feedback.update(reward_val_loss=jnp.float32(CHANCE_LOSS), reward_val_accuracy=jnp.float32(CHANCE_ACCURACY),
                             val_labels_total=jnp.float32(0.0))
         return PrefCarry(sac=sac.init(k_sac, spec, sac_hp), rm=rm.init(k_rm, spec.observation_size, spec.action_size,
                                                                         rm_hp),
@@ -295,8 +298,10 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
             is_val = jnp.logical_and(jnp.arange(config.budget) < stored, store_val)
             ev = rm.evaluate(rm_state, store.replace(weight=is_val.astype(jnp.float32)))
             any_val = is_val.any()
-            metrics.update(reward_val_loss=jnp.where(any_val, ev["preference_loss"], np.log(2.0)).astype(jnp.float32),
-                           reward_val_accuracy=jnp.where(any_val, ev["preference_accuracy"], 0.5).astype(jnp.float32),
+            val_loss = jnp.where(any_val, ev["preference_loss"], CHANCE_LOSS)
+            val_acc = jnp.where(any_val, ev["preference_accuracy"], CHANCE_ACCURACY)
+            metrics.update(reward_val_loss=val_loss.astype(jnp.float32),
+                           reward_val_accuracy=val_acc.astype(jnp.float32),
                            val_labels_total=is_val.sum().astype(jnp.float32))
         return rm_state, store, store_val, stored, used, metrics
 
@@ -403,7 +408,7 @@ def default_reward_shift(env: str) -> float:
     """+1 (one standard deviation of the learned reward per step) where episodes end only on failure,
     0 elsewhere. On hopper the loop's 1,000-query run went from 0.30 to 1.25 of the true-reward
     return with it (H100, 2026-12-15, experiments/bench/NOTES.md)."""
-    return 1.0 if envs.registry.ends_on_failure(env) else 0.0
+    return envs.registry.failure_reward_shift(env, ONLINE_SHIFT_ON_FAILURE)
 
 
 def make_teacher(name: str, typical_segment_return: float | None = None) -> teachers_lib.TeacherParams:
