@@ -13,6 +13,11 @@
    needs no true reward, so it works for human labels too; `--heldout-queries` fresh pairs labelled by
    the oracle from the dataset's rewards measure the model against the truth where there is one.
    `--reward-only` stops here.
+   `--teacher ai` is RLAIF: the queries are labelled not from the hidden rewards but by an AI labeller,
+   a 5-member reward-model ensemble trained first on `--ai-labels` oracle-labelled pairs drawn
+   independently from the same dataset, or from another one of the task (`--ai-dataset`, e.g. a
+   labeller trained on medium labelling medium-replay's queries). Its agreement with the oracle on
+   the queries it labelled is reported (summary.json's `ai_labeller`).
 4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
 5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
    true-reward dataset, same seeds and settings; the report gives both normalised scores.
@@ -88,7 +93,11 @@ def segment_starts(ds: datasets.OfflineDataset, length: int) -> np.ndarray:
     return starts[episode[starts] == episode[starts + length - 1]]
 
 
-def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length: int, teacher, key) -> PreferenceBatch:
+def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length: int, teacher, key,
+                           labeller: teachers_lib.Labeller | None = None) -> PreferenceBatch:
+    """`num_queries` pairs of length-`length` segments of `ds`, each inside one episode, labelled by the
+    B-Pref `teacher` from the hidden rewards, or by `labeller` (an AI labeller: model predictions only)
+    when given. The segments keep their true rewards either way."""
     starts = segment_starts(ds, length)
     if starts.size == 0:
         raise ValueError(f"the dataset has no episode of at least {length} steps; lower --segment-length")
@@ -102,7 +111,10 @@ def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length
         return Segment(obs=jnp.asarray(ds.observations[rows]), action=jnp.asarray(ds.actions[rows], jnp.float32),
                        next_obs=jnp.asarray(ds.next_observations[rows]), reward=jnp.asarray(ds.rewards[rows]))
     a, b = seg(ia), seg(ib)
-    label, answered = teachers_lib.teacher_label(k_lab, teacher, a.reward, b.reward)
+    if labeller is not None:
+        label, answered = labeller.label(k_lab, a, b)
+    else:
+        label, answered = teachers_lib.teacher_label(k_lab, teacher, a.reward, b.reward)
     return PreferenceBatch(a=a, b=b, label=label, weight=answered.astype(jnp.float32))
 
 
@@ -126,12 +138,12 @@ def split_holdout(prefs, val_fraction: float, key):
 
 def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
                        hidden=(256, 256, 256), reward_shift: float = 0.0, val: PreferenceBatch | None = None,
-                       eval_every: int = 100):
+                       eval_every: int = 100, ensemble_size: int = 3):
     """Fit a Bradley-Terry ensemble to `prefs` with `updates` steps of `batch` random pairs, in one compiled
     program. With `val` (held-out pairs), the validation loss is computed every `eval_every` updates and
     the parameters with the lowest one are returned (early stopping by best checkpoint); without it, the
     last parameters. Returns (model, state, metrics)."""
-    rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden)))
+    rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden), ensemble_size=ensemble_size))
     state = rm.init(key, obs_dim, action_dim, PreferenceHparams(reward_shift=reward_shift))
     n = prefs.label.shape[0]
     if n == 0:
@@ -190,6 +202,38 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
                             "val_curve": {"updates": bounds, "loss": np.asarray(val_curve).tolist()}}
 
 
+AI_LABELLER_ENSEMBLE = 5  # as the online loop's labeller (experiments.preferences.train_ai_labeller)
+
+
+def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: int, updates: int, batch: int, key,
+                      hidden=(256, 256, 256), val_fraction: float = 0.1, eval_every: int = 100):
+    """RLAIF offline: the "stronger model" is a reward-model ensemble of `AI_LABELLER_ENSEMBLE` members
+    trained (with the same early stopping) on `num_labels` oracle-labelled segment pairs of `source`,
+    drawn independently of the queries it will label. `source` may be another dataset of the same
+    task than the one whose queries it labels (`--ai-dataset`), which tests the labeller off its own
+    data. Returns (labeller, summary)."""
+    k_pairs, k_split, k_fit, k_held = jax.random.split(key, 4)
+    prefs = synthesise_preferences(source, num_labels, length, teachers_lib.TeacherParams(), k_pairs)
+    train, val = split_holdout(prefs, val_fraction, k_split)
+    rm, state, metrics = train_reward_model(train, source.observations.shape[1], source.actions.shape[1], updates,
+                                            batch, k_fit, hidden=hidden, val=val, eval_every=eval_every,
+                                            ensemble_size=AI_LABELLER_ENSEMBLE)
+    summary = {"oracle_labels": num_labels, "heldout_accuracy_on_source": heldout_accuracy(rm, state, source, 1000,
+                                                                                           length, k_held),
+               **{k: metrics[k] for k in ("val_accuracy", "best_update") if k in metrics}}
+    return teachers_lib.reward_model_labeller(rm, state), summary
+
+
+def labeller_agreement(prefs: PreferenceBatch, key) -> dict:
+    """How the labels of `prefs` (e.g. an AI labeller's) compare with the oracle's on the same pairs,
+    from the segments' true rewards: agreement over every pair, and over the pairs whose true returns
+    differ (where the oracle gives no tie)."""
+    oracle, _ = teachers_lib.teacher_label(key, teachers_lib.TeacherParams(), prefs.a.reward, prefs.b.reward)
+    strict = (jnp.abs(prefs.a.reward.sum(-1) - prefs.b.reward.sum(-1)) > 0).astype(jnp.float32)
+    return {"agreement": float(teachers_lib.agreement(prefs.label, oracle)),
+            "agreement_untied": float(teachers_lib.agreement(prefs.label, oracle, strict))}
+
+
 def heldout_accuracy(rm, state, ds: datasets.OfflineDataset, num_pairs: int, length: int, key) -> float:
     """Accuracy of the ensemble's mean segment return on `num_pairs` fresh segment pairs of the dataset,
     labelled by the oracle teacher from the true rewards (pairs with equal true returns left out).
@@ -233,7 +277,14 @@ def main(argv=None) -> dict:
     p.add_argument("--preferences", default=None, help="a preference file; default: synthesise --queries pairs")
     p.add_argument("--queries", type=int, default=2000)
     p.add_argument("--segment-length", type=int, default=25)
-    p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS))
+    p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS) + ["ai"],
+                   help="a B-Pref teacher, or 'ai': RLAIF, the queries labelled by a reward model trained first on "
+                        "--ai-labels oracle labels of --ai-dataset")
+    p.add_argument("--ai-labels", type=int, default=10_000, help="oracle-labelled pairs the AI labeller is trained on")
+    p.add_argument("--ai-dataset", default=None,
+                   help="the dataset (name in --data-dir) the AI labeller's oracle labels come from; default: the "
+                        "dataset whose queries it labels")
+    p.add_argument("--ai-dataset-path", default=None, help="a dataset file for the AI labeller instead of --ai-dataset")
     p.add_argument("--heldout-queries", type=int, default=1000,
                    help="fresh segment pairs of the dataset, labelled by the oracle, on which the reward model's "
                         "accuracy is reported")
@@ -264,8 +315,12 @@ def main(argv=None) -> dict:
     args, extra = p.parse_known_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    if args.teacher != "ai" and (args.ai_dataset or args.ai_dataset_path):
+        p.error("--ai-dataset and --ai-dataset-path need --teacher ai")
+    if args.teacher == "ai" and args.preferences:
+        p.error("--teacher ai labels synthesised queries; a --preferences file is already labelled")
     for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch",
-                 "reward_eval_every"):
+                 "reward_eval_every", "ai_labels"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     shift = args.reward_shift if args.reward_shift is not None else default_reward_shift(args.env)
@@ -283,12 +338,33 @@ def main(argv=None) -> dict:
     ds = cql_cmd.load_or_generate(ds_args, env1.spec)
     cql_cmd.check_backend(ds_args, ds)  # before the reward model trains, not in the first CQL call after it
     key = jax.random.PRNGKey(args.seed)
+    ai_summary = None  # --teacher ai only
     if args.preferences:
         prefs, meta = preference_data.load(args.preferences, env1.spec.observation_size, env1.spec.action_size)
         source = args.preferences
     else:
-        teacher = teachers_lib.make_teacher(args.teacher)  # skip/equal: relative to the batch's returns
-        prefs = synthesise_preferences(ds, args.queries, args.segment_length, teacher, key)
+        labeller = None
+        if args.teacher == "ai":
+            ai_ds = ds
+            if args.ai_dataset or args.ai_dataset_path:
+                ai_args = cql_cmd.parse((["--dataset-path", args.ai_dataset_path] if args.ai_dataset_path
+                                         else ["--dataset", args.ai_dataset]) + common)
+                ai_ds = cql_cmd.load_or_generate(ai_args, env1.spec)
+                cql_cmd.check_backend(ai_args, ai_ds)
+            labeller, ai_summary = train_ai_labeller(
+                ai_ds, args.ai_labels, args.segment_length, args.reward_updates, args.reward_batch,
+                jax.random.fold_in(key, 17), val_fraction=args.reward_val_fraction,
+                eval_every=args.reward_eval_every)
+            ai_summary["source"] = args.ai_dataset_path or args.ai_dataset or args.dataset
+        # skip/equal: thresholds relative to the batch's returns
+        teacher = None if labeller is not None else teachers_lib.make_teacher(args.teacher)
+        prefs = synthesise_preferences(ds, args.queries, args.segment_length, teacher, key, labeller)
+        if labeller is not None:
+            ai_summary.update(labeller_agreement(prefs, jax.random.fold_in(key, 19)))
+            print(f"AI labeller ({ai_summary['oracle_labels']} oracle labels of {ai_summary['source']}): held-out "
+                  f"accuracy on its source {ai_summary['heldout_accuracy_on_source']:.3f}; agrees with the oracle on "
+                  f"{ai_summary['agreement']:.3f} of the {args.queries} queries "
+                  f"({ai_summary['agreement_untied']:.3f} where the true returns differ)", flush=True)
         source = os.path.join(log_dir, "preferences.h5")
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
                                                    "segment_length": args.segment_length})
@@ -317,6 +393,8 @@ def main(argv=None) -> dict:
                "teacher": args.teacher if not args.preferences else "file",
                "reward_model": {**rm_metrics, "heldout_accuracy": held_acc},
                "reward_correlation": corr, "reward_shift": shift, "device": jax.devices()[0].device_kind}
+    if ai_summary is not None:
+        summary["ai_labeller"] = ai_summary
     if args.reward_only:
         write_json(os.path.join(log_dir, "summary.json"), summary)
         return summary

@@ -152,3 +152,42 @@ def test_reward_only_stops_after_the_reward_model(dataset, tmp_path):
     assert summary["reward_model"]["val_pairs"] == 10 and summary["reward_model"]["val_curve"]["updates"] == [20, 40, 60]
     assert json.load(open(os.path.join(log, "summary.json")))["reward_model"]["best_update"] in (20, 40, 60)
     assert os.path.exists(os.path.join(log, "relabelled.h5")) and not os.path.exists(os.path.join(log, "learned-reward"))
+
+
+def test_an_ai_labeller_labels_the_queries_and_its_agreement_with_the_oracle_is_measured(dataset):
+    _, ds = dataset
+    key = jax.random.PRNGKey(3)
+    # a labeller that scores segments by minus their true return disagrees with the oracle on every untied pair
+    contrary = teachers_lib.returns_labeller(lambda seg: -seg.reward.sum(-1))
+    prefs = op.synthesise_preferences(ds, 200, 4, None, key, contrary)
+    oracle = op.synthesise_preferences(ds, 200, 4, teachers_lib.TeacherParams(), key)
+    np.testing.assert_array_equal(np.asarray(prefs.a.obs), np.asarray(oracle.a.obs))  # same pairs, other labels
+    agree = op.labeller_agreement(prefs, key)
+    assert agree["agreement_untied"] == 0.0
+    assert op.labeller_agreement(oracle, key)["agreement"] == 1.0
+
+
+def test_offline_preferences_with_an_ai_teacher(dataset, tmp_path):
+    path, _ = dataset
+    log = str(tmp_path / "ai")
+    summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "ai",
+                       "--ai-labels", "400", "--ai-dataset-path", path, "--queries", "100", "--segment-length", "4",
+                       "--reward-updates", "150", "--reward-batch", "32", "--reward-eval-every", "50",
+                       "--heldout-queries", "200", "--reward-only", "--no-progress", "--log-dir", log])
+    ai = summary["ai_labeller"]
+    assert ai["oracle_labels"] == 400 and ai["source"] == path
+    # a labeller from 400 oracle pairs of the dense -distance reward mostly agrees with the oracle, and the
+    # reward model it teaches ranks fresh oracle-labelled pairs well above chance
+    assert ai["heldout_accuracy_on_source"] > 0.7 and ai["agreement_untied"] > 0.7
+    assert summary["reward_model"]["heldout_accuracy"] > 0.65
+    prefs, meta = preference_data.load(os.path.join(log, "preferences.h5"))
+    assert meta["teacher"] == "ai" and prefs.label.shape[0] == 100
+    with pytest.raises(SystemExit):
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--ai-dataset", "medium",
+                 "--reward-only", "--log-dir", log])  # --ai-dataset without --teacher ai
+    with pytest.raises(SystemExit):
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "ai",
+                 "--preferences", os.path.join(log, "preferences.h5"), "--reward-only", "--log-dir", log])
+    with pytest.raises(SystemExit):
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "ai",
+                 "--ai-labels", "0", "--reward-only", "--log-dir", log])

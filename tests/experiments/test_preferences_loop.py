@@ -176,6 +176,11 @@ def test_the_default_reward_shift_follows_how_episodes_end():
             assert registry.ends_on_failure(name), name
     with pytest.raises(ValueError, match="unknown environment 'cartpole'"):
         registry.ends_on_failure("cartpole")
+    # the one rule behind the online (+1) and offline (+3) defaults, for any shift
+    assert registry.failure_reward_shift("walker2d", 2.5) == 2.5 and registry.failure_reward_shift("ant", -1) == -1.0
+    assert registry.failure_reward_shift("halfcheetah", 2.5) == registry.failure_reward_shift("reacher", 2.5) == 0.0
+    with pytest.raises(ValueError, match="unknown environment 'cartpole'"):
+        registry.failure_reward_shift("cartpole", 1.0)
     # the loop's own init takes the same default when no reward-model hyperparameters are given
     cfg = PrefLoopConfig(**{**SMALL, "env": "inverted_pendulum", "segment_length": 5})
     init, _, _, _ = make_preference_rl(cfg._replace(backend="positional"))
