@@ -206,20 +206,22 @@ AI_LABELLER_ENSEMBLE = 5  # as the online loop's labeller (experiments.preferenc
 
 
 def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: int, updates: int, batch: int, key,
-                      hidden=(256, 256, 256), val_fraction: float = 0.1, eval_every: int = 100):
+                      hidden=(256, 256, 256), val_fraction: float = 0.1, eval_every: int = 100,
+                      heldout_pairs: int = 1000):
     """RLAIF offline: the "stronger model" is a reward-model ensemble of `AI_LABELLER_ENSEMBLE` members
     trained (with the same early stopping) on `num_labels` oracle-labelled segment pairs of `source`,
     drawn independently of the queries it will label. `source` may be another dataset of the same
     task than the one whose queries it labels (`--ai-dataset`), which tests the labeller off its own
-    data. Returns (labeller, summary)."""
+    data. Its accuracy on `heldout_pairs` fresh oracle-labelled pairs of `source` is in the summary.
+    Returns (labeller, summary)."""
     k_pairs, k_split, k_fit, k_held = jax.random.split(key, 4)
     prefs = synthesise_preferences(source, num_labels, length, teachers_lib.TeacherParams(), k_pairs)
     train, val = split_holdout(prefs, val_fraction, k_split)
     rm, state, metrics = train_reward_model(train, source.observations.shape[1], source.actions.shape[1], updates,
                                             batch, k_fit, hidden=hidden, val=val, eval_every=eval_every,
                                             ensemble_size=AI_LABELLER_ENSEMBLE)
-    summary = {"oracle_labels": num_labels, "heldout_accuracy_on_source": heldout_accuracy(rm, state, source, 1000,
-                                                                                           length, k_held),
+    summary = {"oracle_labels": num_labels,
+               "heldout_accuracy_on_source": heldout_accuracy(rm, state, source, heldout_pairs, length, k_held),
                **{k: metrics[k] for k in ("val_accuracy", "best_update") if k in metrics}}
     return teachers_lib.reward_model_labeller(rm, state), summary
 
@@ -287,7 +289,7 @@ def main(argv=None) -> dict:
     p.add_argument("--ai-dataset-path", default=None, help="a dataset file for the AI labeller instead of --ai-dataset")
     p.add_argument("--heldout-queries", type=int, default=1000,
                    help="fresh segment pairs of the dataset, labelled by the oracle, on which the reward model's "
-                        "accuracy is reported")
+                        "accuracy is reported (and, with --teacher ai, as many of the labeller's source)")
     p.add_argument("--reward-updates", type=int, default=3000)
     p.add_argument("--reward-batch", type=int, default=128)
     p.add_argument("--reward-val-fraction", type=float, default=0.1,
@@ -354,7 +356,7 @@ def main(argv=None) -> dict:
             labeller, ai_summary = train_ai_labeller(
                 ai_ds, args.ai_labels, args.segment_length, args.reward_updates, args.reward_batch,
                 jax.random.fold_in(key, 17), val_fraction=args.reward_val_fraction,
-                eval_every=args.reward_eval_every)
+                eval_every=args.reward_eval_every, heldout_pairs=args.heldout_queries)
             ai_summary["source"] = args.ai_dataset_path or args.ai_dataset or args.dataset
         # skip/equal: thresholds relative to the batch's returns
         teacher = None if labeller is not None else teachers_lib.make_teacher(args.teacher)
