@@ -100,6 +100,11 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
               "with several processes", flush=True)
     ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir and not multi_host else None
     start = 0
+    if ckpt is not None and not config.resume and not start_iteration and ckpt.latest_step() is not None:
+        # a fresh run would collide with (and then replace) an earlier run's checkpoints, and it would
+        # find out only at its first save, after a chunk of work
+        raise ValueError(f"{ckpt.directory} already holds a checkpoint (iteration {ckpt.latest_step()}) of an "
+                         "earlier run: pass --resume to continue it, or choose another --log-dir")
     if config.resume and ckpt is not None and ckpt.latest_step() is not None:
         start, carry = ckpt.restore(carry)
     elif start_iteration:

@@ -88,6 +88,12 @@ def test_resume_from_checkpoint_is_bit_identical_to_uninterrupted(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with open(tmp_path / "b" / "metrics.csv") as f:
         assert [int(r["step"]) for r in csv.DictReader(f)] == [10, 20, 30, 40]
+    # a fresh run into the folder of an earlier one is refused before it works, and the checkpoint stays
+    with pytest.raises(ValueError, match="already holds a checkpoint .iteration 40. of an earlier run: pass --resume"):
+        driver.run(step, carry, driver.DriverConfig(num_iterations=40, log_dir=str(tmp_path / "b"), **cfg))
+    again = driver.run(step, carry, driver.DriverConfig(num_iterations=40, log_dir=str(tmp_path / "b"), resume=True,
+                                                        **cfg))
+    assert again.start_iteration == 40
 
 
 def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
