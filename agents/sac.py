@@ -179,3 +179,66 @@ def make_sac(config: SACConfig = SACConfig()) -> Agent:
                              deterministic)
 
     return Agent(init=init, update=update, act=act)
+
+
+# --- a trained agent as a file, and its critic as functions (the RLAIF critic labeller reads both) ---
+
+AGENT_FILE_KIND = "sac-agent"
+
+
+def save_agent(path: str, config: SACConfig, state: SACState, extra_meta: dict | None = None) -> None:
+    """Write the actor, critics, target critics and log α of one (unbatched) `state` to `path`
+    (rl_core.params_io: msgpack, atomic), with the config and the env's sizes in the header."""
+    from rl_core import params_io
+    meta = {"kind": AGENT_FILE_KIND, "env": state.spec.name, "observation_size": state.spec.observation_size,
+            "action_size": state.spec.action_size, "action_low": state.spec.action_low,
+            "action_high": state.spec.action_high, "hidden_sizes": list(config.hidden_sizes),
+            "num_critics": config.num_critics, "layer_norm": config.layer_norm, "orthogonal": config.orthogonal,
+            "discount": float(state.hparams.discount), **(extra_meta or {})}
+    params = {"actor": state.actor_params, "critic": state.critic_params,
+              "target_critic": state.target_critic_params, "log_alpha": state.log_alpha}
+    params_io.save_params(path, params, meta)
+
+
+def load_agent(path: str, spec: EnvSpec) -> tuple[SACConfig, SACState, dict]:
+    """(config, state, meta) of an agent saved by `save_agent`, for an env of `spec`'s sizes; a file of
+    another kind, env size or shape fails with a ValueError naming the field. The optimiser states are
+    fresh (a loaded agent is for acting and scoring, not for resuming training)."""
+    from rl_core import params_io
+    meta = params_io.read_meta(path)
+    expect = {"kind": AGENT_FILE_KIND, "observation_size": spec.observation_size, "action_size": spec.action_size}
+    for field in ("hidden_sizes", "num_critics", "layer_norm", "orthogonal", "discount"):
+        if field not in meta:
+            raise ValueError(f"{path}: metadata has no field '{field}'")
+    config = SACConfig(hidden_sizes=tuple(int(h) for h in meta["hidden_sizes"]), num_critics=int(meta["num_critics"]),
+                       layer_norm=bool(meta["layer_norm"]), orthogonal=bool(meta["orthogonal"]))
+    template = make_sac(config).init(jax.random.PRNGKey(0), spec, SACHparams(discount=float(meta["discount"])))
+    tree = {"actor": template.actor_params, "critic": template.critic_params,
+            "target_critic": template.target_critic_params, "log_alpha": template.log_alpha}
+    params, meta = params_io.load_params(path, tree, expect)
+    state = template.replace(actor_params=params["actor"], critic_params=params["critic"],
+                             target_critic_params=params["target_critic"],
+                             log_alpha=jnp.asarray(params["log_alpha"], jnp.float32))
+    return config, state, meta
+
+
+def critic_functions(config: SACConfig, state: SACState, key: jax.Array, num_action_samples: int = 8):
+    """(q_fn, v_fn) of a trained agent, over leading batch axes:
+        q_fn(obs, action) = mean_i Q_i(s, a)                               (the critics' estimate)
+        v_fn(obs) = mean_k [min_i Q_i(s, a_k) - α log π(a_k|s)],  a_k ~ π(·|s)  (the soft value of its backup)
+    v_fn draws the same `num_action_samples` noise for every call (a fixed `key`), so it is a
+    deterministic function of obs. With these, Q(s,a) - γ V(s') estimates the reward the critic
+    was trained on (the soft Bellman equation read backwards)."""
+    nets = make_networks(config, state.spec.action_size)
+
+    def q_fn(obs, action):
+        return nets.critic.apply(state.critic_params, obs, action).mean(axis=0)
+
+    def v_fn(obs):
+        keys = jax.random.split(key, num_action_samples)
+
+        def one(k):
+            a, logp = sample_actions(nets, state.actor_params, obs, k, state.spec)
+            return nets.critic.apply(state.critic_params, obs, a).min(axis=0) - jnp.exp(state.log_alpha) * logp
+        return jax.vmap(one)(keys).mean(axis=0)
+    return q_fn, v_fn

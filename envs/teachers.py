@@ -24,8 +24,9 @@ Rankings: `teacher_rank` orders k segments by Boltzmann-perturbed returns (Gumbe
 1/β, which samples the Plackett-Luce model), best first; β = inf is the exact sort.
 
 AI labellers: `reward_model_labeller` labels from a learned reward model's predicted returns (for
-example one trained on many oracle labels), `critic_labeller` from an expert's critic summed over
-the segment. Neither reads the hidden reward; `agreement` measures how often they match the oracle.
+example one trained on many oracle labels), `critic_labeller` from an expert's critic (the reward
+or the advantage it implies, summed over the segment). Neither reads the hidden reward; `agreement`
+measures how often they match the oracle.
 """
 from __future__ import annotations
 
@@ -142,7 +143,9 @@ def agreement(label: jax.Array, oracle_label: jax.Array, mask: jax.Array | None 
 
 
 class Labeller(NamedTuple):
-    """An AI labeller: `label(key, seg_a, seg_b) -> (label, answered)` from model predictions only."""
+    """An AI labeller: `label(key, seg_a, seg_b, terminal_a=None, terminal_b=None) -> (label, answered)`
+    from model predictions only. `terminal_*` [B, H] mark steps that end their episode in a termination,
+    where the caller knows them (offline datasets do); labellers that score steps alone ignore them."""
 
     label: Callable
 
@@ -151,7 +154,8 @@ def returns_labeller(segment_return: Callable, beta: float = float("inf")) -> La
     """A labeller from any function of a segment (no hidden reward), e.g. a model's predicted return."""
     params = TeacherParams(beta=beta)
 
-    def label(key, seg_a, seg_b):
+    def label(key, seg_a, seg_b, terminal_a=None, terminal_b=None):
+        del terminal_a, terminal_b  # a per-step score needs no episode ends
         return label_from_returns(key, params, segment_return(seg_a), segment_return(seg_b))
     return Labeller(label)
 
@@ -161,11 +165,30 @@ def reward_model_labeller(model, state, beta: float = float("inf")) -> Labeller:
     return returns_labeller(lambda seg: model.segment_returns(state, seg).mean(0), beta)
 
 
-def critic_labeller(q_fn: Callable, policy_fn: Callable, beta: float = float("inf")) -> Labeller:
-    """RLAIF from an expert: score a segment by Σ_t [Q(s_t, a_t) - Q(s_t, π(s_t))], the expert critic's
-    advantage of the segment's actions (a segment whose actions the expert rates highly wins)."""
-    def score(seg):
-        q = q_fn(seg.obs, seg.action)
-        v = q_fn(seg.obs, policy_fn(seg.obs))
-        return jnp.sum(q - v, axis=-1)
-    return returns_labeller(score, beta)
+CRITIC_SCORES = ("reward", "advantage")
+
+
+def critic_labeller(q_fn: Callable, v_fn: Callable, discount: float = 0.99, score: str = "reward",
+                    beta: float = float("inf")) -> Labeller:
+    """RLAIF from an expert's critic (q_fn(obs, action), v_fn(obs) over leading axes; e.g.
+    `agents.sac.critic_functions`). A segment is scored by
+      score="reward":    Σ_t [Q(s_t, a_t) - γ (1 - d_t) V(s_{t+1})], the reward the critic implies (the
+                         Bellman equation read backwards), so the labeller estimates the segments' returns;
+      score="advantage": Σ_t [Q(s_t, a_t) - V(s_t)], how much better than the expert's own the segment's
+                         actions are judged (it ignores how good the states are).
+    `label(key, a, b, terminal_a=None, terminal_b=None)`: d_t = terminal_t [B, H] where the caller knows the
+    segment ends in a termination (the critic was never fitted beyond one); None means no step does."""
+    if score not in CRITIC_SCORES:
+        raise ValueError(f"critic labeller score must be one of {CRITIC_SCORES}, got {score!r}")
+    params = TeacherParams(beta=beta)
+
+    def segment_score(seg, terminal):
+        q = q_fn(seg.obs, seg.action)  # [B, H]
+        if score == "advantage":
+            return jnp.sum(q - v_fn(seg.obs), axis=-1)
+        not_done = 1.0 if terminal is None else 1.0 - terminal.astype(q.dtype)
+        return jnp.sum(q - discount * not_done * v_fn(seg.next_obs), axis=-1)
+
+    def label(key, seg_a, seg_b, terminal_a=None, terminal_b=None):
+        return label_from_returns(key, params, segment_score(seg_a, terminal_a), segment_score(seg_b, terminal_b))
+    return Labeller(label)

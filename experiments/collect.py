@@ -8,6 +8,8 @@ Writes <out>/<env>-{random,medium,expert,medium-replay,medium-expert}.h5 (format
 - medium-replay: everything the replay buffer held up to the medium snapshot, random warm-up included.
 - random: uniform actions; its mean episode return is ref_min_score.
 - medium-expert: medium followed by expert.
+Also <out>/<env>-expert-sac.msgpack: the final SAC agent (actor, critics, log α; `agents.sac.save_agent`),
+whose critic `experiments.offline_preferences --teacher critic` labels preferences with (RLAIF).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import jax
 import numpy as np
 
 import envs
-from agents.sac import SACConfig, SACHparams, make_sac
+from agents.sac import SACConfig, SACHparams, make_sac, save_agent
 from envs.collection import collect_dataset, flatten_time_major, uniform_policy, versions
 from rl_core import datasets, driver
 from rl_core.evaluation import evaluate
@@ -60,7 +62,8 @@ def main(argv=None) -> dict:
     upd = args.updates_per_step or args.num_envs
     warmup = args.warmup if args.warmup is not None else max(1, 10_000 // args.num_envs)
     chunk = args.chunk or max(1, iterations // 50)
-    agent = make_sac(SACConfig(hidden_sizes=tuple(args.hidden)))
+    sac_config = SACConfig(hidden_sizes=tuple(args.hidden))
+    agent = make_sac(sac_config)
     init, step = make_online_step(env, agent, OnlineConfig(batch_size=args.batch_size, buffer_rows=iterations,
                                                            warmup_steps=warmup, updates_per_step=upd))
     carry = init(jax.random.PRNGKey(args.seed), SACHparams(actor_lr=args.lr, critic_lr=args.lr, alpha_lr=args.lr))
@@ -125,6 +128,10 @@ def main(argv=None) -> dict:
         datasets.save(path, ds)
         summary["files"][kind] = {"path": path, "transitions": ds.size,
                                   "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
+    agent_path = os.path.join(args.out, f"{args.env}-expert-sac.msgpack")
+    save_agent(agent_path, sac_config, jax.device_get(final.agent),
+               {"backend": args.backend, "policy_eval_return": r_expert, "sac_env_steps": iterations * args.num_envs})
+    summary["files"]["expert-sac"] = {"path": agent_path}
     summary["seconds"] = time.time() - t_start
     summary["device"] = jax.devices()[0].device_kind
     write_json(os.path.join(args.out, f"{args.env}-summary.json"), summary)

@@ -17,7 +17,10 @@
    a 5-member reward-model ensemble trained first on `--ai-labels` oracle-labelled pairs drawn
    independently from the same dataset, or from another one of the task (`--ai-dataset`, e.g. a
    labeller trained on medium labelling medium-replay's queries). Its agreement with the oracle on
-   the queries it labelled is reported (summary.json's `ai_labeller`).
+   the queries it labelled is reported (summary.json's `ai_labeller`). `--teacher critic` is RLAIF from
+   the expert SAC agent that `experiments.collect` saves beside its datasets: a segment is scored by
+   the reward its critic implies, Σ_t [Q(s_t, a_t) - γ V(s_{t+1})] (`--critic-score advantage`: the
+   advantage of its actions, Σ_t [Q(s_t, a_t) - V(s_t)]); no oracle label is used at all.
 4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
 5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
    true-reward dataset, same seeds and settings; the report gives both normalised scores.
@@ -62,11 +65,12 @@ import numpy as np
 
 import envs
 import envs.registry
+from agents import sac as sac_agent
 from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
                                true_order_accuracy)
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
-from rl_core import datasets, preference_data
+from rl_core import datasets, params_io, preference_data
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
 
@@ -110,9 +114,12 @@ def synthesise_preferences(ds: datasets.OfflineDataset, num_queries: int, length
         rows = i[:, None] + idx[None]
         return Segment(obs=jnp.asarray(ds.observations[rows]), action=jnp.asarray(ds.actions[rows], jnp.float32),
                        next_obs=jnp.asarray(ds.next_observations[rows]), reward=jnp.asarray(ds.rewards[rows]))
+
+    def terminal(i):
+        return jnp.asarray(ds.terminals[i[:, None] + idx[None]], jnp.float32)
     a, b = seg(ia), seg(ib)
     if labeller is not None:
-        label, answered = labeller.label(k_lab, a, b)
+        label, answered = labeller.label(k_lab, a, b, terminal(ia), terminal(ib))
     else:
         label, answered = teachers_lib.teacher_label(k_lab, teacher, a.reward, b.reward)
     return PreferenceBatch(a=a, b=b, label=label, weight=answered.astype(jnp.float32))
@@ -226,6 +233,21 @@ def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: 
     return teachers_lib.reward_model_labeller(rm, state), summary
 
 
+def critic_labeller_from_file(path: str, spec, env_name: str, score: str, key):
+    """RLAIF offline from an expert's critic: the SAC agent `experiments.collect` saves beside its
+    datasets (`<env>-expert-sac.msgpack`), scoring segments by the reward its critic implies (or the
+    advantage, `score`; envs.teachers.critic_labeller). Returns (labeller, summary)."""
+    file_env = params_io.read_meta(path).get("env")
+    if file_env != env_name:
+        raise ValueError(f"{path}: the critic is of env {file_env!r}, not --env {env_name!r}")
+    config, state, meta = sac_agent.load_agent(path, spec)
+    q_fn, v_fn = sac_agent.critic_functions(config, state, key)
+    labeller = teachers_lib.critic_labeller(q_fn, v_fn, discount=float(meta["discount"]), score=score)
+    summary = {"kind": "critic", "critic": path, "score": score, "discount": float(meta["discount"]),
+               "expert_eval_return": meta.get("policy_eval_return")}
+    return labeller, summary
+
+
 def labeller_agreement(prefs: PreferenceBatch, key) -> dict:
     """How the labels of `prefs` (e.g. an AI labeller's) compare with the oracle's on the same pairs,
     from the segments' true rewards: agreement over every pair, and over the pairs whose true returns
@@ -279,9 +301,16 @@ def main(argv=None) -> dict:
     p.add_argument("--preferences", default=None, help="a preference file; default: synthesise --queries pairs")
     p.add_argument("--queries", type=int, default=2000)
     p.add_argument("--segment-length", type=int, default=25)
-    p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS) + ["ai"],
-                   help="a B-Pref teacher, or 'ai': RLAIF, the queries labelled by a reward model trained first on "
-                        "--ai-labels oracle labels of --ai-dataset")
+    p.add_argument("--teacher", default="oracle", choices=list(teachers_lib.TEACHERS) + ["ai", "critic"],
+                   help="a B-Pref teacher; 'ai': RLAIF, the queries labelled by a reward model trained first on "
+                        "--ai-labels oracle labels of --ai-dataset; 'critic': RLAIF from the expert SAC agent's "
+                        "critic (--critic-path)")
+    p.add_argument("--critic-path", default=None,
+                   help="with --teacher critic: the SAC agent file (experiments.collect writes "
+                        "<env>-expert-sac.msgpack beside the datasets); default: that file in the dataset's folder")
+    p.add_argument("--critic-score", default=None, choices=teachers_lib.CRITIC_SCORES,
+                   help="with --teacher critic: score a segment by the reward the critic implies, "
+                        "sum Q(s,a) - gamma V(s') (default), or by the advantage of its actions, sum Q(s,a) - V(s)")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle-labelled pairs the AI labeller is trained on")
     p.add_argument("--ai-dataset", default=None,
                    help="the dataset (name in --data-dir) the AI labeller's oracle labels come from; default: the "
@@ -319,8 +348,10 @@ def main(argv=None) -> dict:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
     if args.teacher != "ai" and (args.ai_dataset or args.ai_dataset_path):
         p.error("--ai-dataset and --ai-dataset-path need --teacher ai")
-    if args.teacher == "ai" and args.preferences:
-        p.error("--teacher ai labels synthesised queries; a --preferences file is already labelled")
+    if args.teacher != "critic" and (args.critic_path or args.critic_score):
+        p.error("--critic-path and --critic-score need --teacher critic")
+    if args.teacher in ("ai", "critic") and args.preferences:
+        p.error(f"--teacher {args.teacher} labels synthesised queries; a --preferences file is already labelled")
     for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch",
                  "reward_eval_every", "ai_labels"):
         if getattr(args, name) < 1:
@@ -358,14 +389,20 @@ def main(argv=None) -> dict:
                 jax.random.fold_in(key, 17), val_fraction=args.reward_val_fraction,
                 eval_every=args.reward_eval_every, heldout_pairs=args.heldout_queries)
             ai_summary["source"] = args.ai_dataset_path or args.ai_dataset or args.dataset
+        elif args.teacher == "critic":
+            folder = os.path.dirname(args.dataset_path) if args.dataset_path else args.data_dir
+            labeller, ai_summary = critic_labeller_from_file(
+                args.critic_path or os.path.join(folder, f"{args.env}-expert-sac.msgpack"), env1.spec, args.env,
+                args.critic_score or "reward", jax.random.fold_in(key, 23))
         # skip/equal: thresholds relative to the batch's returns
         teacher = None if labeller is not None else teachers_lib.make_teacher(args.teacher)
         prefs = synthesise_preferences(ds, args.queries, args.segment_length, teacher, key, labeller)
         if labeller is not None:
             ai_summary.update(labeller_agreement(prefs, jax.random.fold_in(key, 19)))
-            print(f"AI labeller ({ai_summary['oracle_labels']} oracle labels of {ai_summary['source']}): held-out "
-                  f"accuracy on its source {ai_summary['heldout_accuracy_on_source']:.3f}; agrees with the oracle on "
-                  f"{ai_summary['agreement']:.3f} of the {args.queries} queries "
+            what = (f"AI labeller ({ai_summary['oracle_labels']} oracle labels of {ai_summary['source']}): held-out "
+                    f"accuracy on its source {ai_summary['heldout_accuracy_on_source']:.3f}" if args.teacher == "ai"
+                    else f"critic labeller ({ai_summary['score']}, {ai_summary['critic']})")
+            print(f"{what}; agrees with the oracle on {ai_summary['agreement']:.3f} of the {args.queries} queries "
                   f"({ai_summary['agreement_untied']:.3f} where the true returns differ)", flush=True)
         source = os.path.join(log_dir, "preferences.h5")
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,

@@ -36,7 +36,10 @@ ranking is stored as its k(k-1)/2 pairs. The budget counts pairs.
 
 Teachers come from `envs.teachers` (oracle, stochastic, myopic, mistake, skip, equal), or are an
 AI labeller (`--teacher ai`: a reward model first trained on `--ai-labels` oracle labels, i.e.
-RLAIF, whose agreement with the oracle is logged), or a person (`--teacher human`: see `run_human`
+RLAIF, whose agreement with the oracle is logged), or an expert's critic (`--teacher critic
+--critic-path FILE`: the SAC agent `experiments.collect` saves, scoring a segment by the reward its
+critic implies, as `experiments.offline_preferences --teacher critic` does; online the buffer's
+termination flags are not passed to it, so d_t = 0 on every step), or a person (`--teacher human`: see `run_human`
 and the README). Deliberately left out: PEBBLE's unsupervised
 exploration pre-training.
 """
@@ -63,7 +66,7 @@ from rl_core.buffer import make_trajectory_buffer
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, RankingBatch, Segment
 
-TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "human")
+TEACHER_NAMES = tuple(teachers_lib.TEACHERS) + ("ai", "critic", "human")
 ONLINE_SHIFT_ON_FAILURE = 1.0  # per step, in std of the learned reward (`default_reward_shift`)
 # a preference model at chance, the metrics' value before there is anything to measure them on
 CHANCE_LOSS, CHANCE_ACCURACY = float(np.log(2.0)), 0.5
@@ -598,6 +601,11 @@ def main(argv=None) -> dict:
     p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
                    help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
+    p.add_argument("--critic-path", default=None,
+                   help="--teacher critic: a SAC agent file (experiments.collect's <env>-expert-sac.msgpack)")
+    p.add_argument("--critic-score", default="reward", choices=teachers_lib.CRITIC_SCORES,
+                   help="--teacher critic: the implied reward sum Q(s,a) - gamma V(s') or the advantage "
+                        "sum Q(s,a) - V(s)")
     p.add_argument("--wait-for-labels", action="store_true",
                    help="--teacher human: wait for the round's answers instead of exiting after writing its queries")
     p.add_argument("--accept-partial", action="store_true",
@@ -629,6 +637,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    if (args.teacher == "critic") != (args.critic_path is not None):
+        p.error("--teacher critic needs --critic-path (and --critic-path needs --teacher critic)")
     if args.reward_shift is None:
         args.reward_shift = default_reward_shift(args.env)
     iterations = max(1, args.steps // args.num_envs)
@@ -649,8 +659,16 @@ def main(argv=None) -> dict:
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)
     labeller, ai_summary = None, None
-    if args.teacher == "ai" and not args.true_reward:
+    if args.true_reward:
+        teacher = teachers_lib.TeacherParams()  # no query is asked
+    elif args.teacher == "ai":
         labeller, ai_summary = train_ai_labeller(config, args)
+        teacher = None
+    elif args.teacher == "critic":
+        from experiments.offline_preferences import critic_labeller_from_file
+        spec = envs.make(args.env, 1, backend=args.backend).spec
+        labeller, ai_summary = critic_labeller_from_file(args.critic_path, spec, args.env, args.critic_score,
+                                                         jax.random.PRNGKey(args.seed + 2000))
         teacher = None
     else:
         teacher = make_teacher(args.teacher, args.typical_segment_return)

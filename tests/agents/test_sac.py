@@ -76,3 +76,33 @@ def test_sac_learns_inverted_pendulum_in_one_compiled_loop(tmp_path):
     act = jax.jit(lambda o: agent.act(carry.agent, o[None], jax.random.PRNGKey(0), deterministic=True)[0])
     gym_returns = evaluate_in_gymnasium(act, "InvertedPendulum-v5", episodes=3)
     assert gym_returns.mean() >= 900.0, gym_returns
+
+
+def test_a_saved_agent_loads_with_the_same_critic_and_other_sizes_are_refused(tmp_path):
+    from agents.sac import critic_functions, load_agent, save_agent
+    config = SACConfig(hidden_sizes=(16, 8), num_critics=3)
+    agent = make_sac(config)
+    state = agent.init(jax.random.PRNGKey(0), SPEC, SACHparams(discount=0.97))
+    state, _ = agent.update(state, _batch(jax.random.PRNGKey(1)))
+    path = str(tmp_path / "toy-expert-sac.msgpack")
+    save_agent(path, config, state, {"policy_eval_return": 12.5})
+    config2, loaded, meta = load_agent(path, SPEC)
+    assert config2.hidden_sizes == (16, 8) and config2.num_critics == 3
+    assert meta["discount"] == pytest.approx(0.97) and meta["policy_eval_return"] == 12.5
+    obs, act = jax.random.normal(jax.random.PRNGKey(2), (5, 4, 3)), jnp.zeros((5, 4, 2))
+    key = jax.random.PRNGKey(3)
+    (q1, v1), (q2, v2) = critic_functions(config, state, key), critic_functions(config2, loaded, key)
+    np.testing.assert_allclose(q1(obs, act), q2(obs, act), rtol=1e-6)
+    np.testing.assert_allclose(v1(obs), v2(obs), rtol=1e-6)
+    assert q1(obs, act).shape == v1(obs).shape == (5, 4)
+    # q_fn averages the critics; v_fn is the soft value mean_k [min_i Q_i(s, a_k) - α log π(a_k|s)], by hand:
+    from agents.sac import make_networks, sample_actions
+    nets = make_networks(config, SPEC.action_size)
+    np.testing.assert_allclose(q1(obs, act), nets.critic.apply(state.critic_params, obs, act).mean(0), rtol=1e-6)
+    soft = []
+    for k in jax.random.split(key, 8):
+        a, logp = sample_actions(nets, state.actor_params, obs, k, SPEC)
+        soft.append(nets.critic.apply(state.critic_params, obs, a).min(0) - jnp.exp(state.log_alpha) * logp)
+    np.testing.assert_allclose(v1(obs), np.mean(soft, axis=0), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="'observation_size' is 3, expected 4"):
+        load_agent(path, EnvSpec("toy", observation_size=4, action_size=2))

@@ -127,3 +127,36 @@ def test_ai_labeller_reads_only_model_predictions_and_agreement_counts():
     assert float(T.agreement(jnp.array([1.0, 0.0, 0.5]), jnp.array([1.0, 1.0, 0.5]))) == pytest.approx(2 / 3)
     with pytest.raises(ValueError, match="unknown teacher"):
         T.make_teacher("psychic")
+
+
+def test_critic_labeller_scores_the_implied_reward_or_the_advantage_by_hand():
+    from rl_core.types import Segment
+    # Q(s, a) = s0 + a0 and V(s) = 2 s0: implied reward r_t = s0_t + a0_t - γ (1 - d_t) 2 s0_{t+1}
+    q_fn = lambda o, a: o[..., 0] + a[..., 0]  # noqa: E731
+    v_fn = lambda o: 2.0 * o[..., 0]  # noqa: E731
+    obs = jnp.array([[[1.0], [2.0]], [[0.0], [1.0]]])  # [B=2, H=2, 1]
+    nxt = jnp.array([[[2.0], [3.0]], [[1.0], [5.0]]])
+    act = jnp.array([[[0.5], [0.0]], [[3.0], [1.0]]])
+    seg = Segment(obs=obs, action=act, next_obs=nxt, reward=jnp.full((2, 2), jnp.nan))  # hidden reward unread
+    # reward: pair 0: (1.5 - 0.5*4) + (2 - 0.5*6) = -1.5; pair 1: (3 - 0.5*2) + (2 - 0.5*10) = -1.0
+    # with the second step of pair 1 terminal: (3 - 1) + 2 = 4.0
+    zero = seg.replace(obs=jnp.zeros_like(obs), action=jnp.full_like(act, -1.25), next_obs=jnp.zeros_like(nxt))
+    lab = T.critic_labeller(q_fn, v_fn, discount=0.5)
+    got, answered = lab.label(jax.random.PRNGKey(0), seg, zero)  # the zero segments score 2 * -1.25 = -2.5
+    np.testing.assert_array_equal(got, [1.0, 1.0])
+    np.testing.assert_array_equal(answered, [True, True])
+    # pair scores against a reference segment scoring exactly -1.25 per step (-2.5): -1.5 and -1.0 both
+    # win; against one scoring -0.6 each (-1.2): pair 0 loses, pair 1 wins, unless pair 1 ends in a
+    # termination, which lifts it to 4.0 (and pair 0 stays lost)
+    ref = zero.replace(action=jnp.full_like(act, -0.6))
+    np.testing.assert_array_equal(lab.label(jax.random.PRNGKey(0), seg, ref)[0], [0.0, 1.0])
+    term = jnp.array([[0.0, 0.0], [0.0, 1.0]])
+    ref4 = zero.replace(action=jnp.full_like(act, 1.9))  # 3.8
+    np.testing.assert_array_equal(lab.label(jax.random.PRNGKey(0), seg, ref4)[0], [0.0, 0.0])
+    np.testing.assert_array_equal(lab.label(jax.random.PRNGKey(0), seg, ref4, term, None)[0], [0.0, 1.0])
+    # advantage: Σ_t [Q(s_t, a_t) - V(s_t)]: pair 0: (1.5 - 2) + (2 - 4) = -2.5; pair 1: (3 - 0) + (2 - 2) = 3
+    adv = T.critic_labeller(q_fn, v_fn, score="advantage")
+    ref0 = zero.replace(action=jnp.zeros_like(act))  # 0
+    np.testing.assert_array_equal(adv.label(jax.random.PRNGKey(0), seg, ref0)[0], [0.0, 1.0])
+    with pytest.raises(ValueError, match="score must be one of"):
+        T.critic_labeller(q_fn, v_fn, score="value")

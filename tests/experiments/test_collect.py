@@ -1,7 +1,9 @@
 import json
 import os
 
+import jax
 import numpy as np
+import pytest
 
 import envs
 from experiments import collect
@@ -35,3 +37,20 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     for ds in loaded.values():
         assert ds.terminals[-1] or ds.timeouts[-1]
     assert json.load(open(os.path.join(out, "point_mass-summary.json")))["env"] == "point_mass"
+    # the expert SAC agent is saved beside the datasets, and its critic is an AI labeller (RLAIF): on
+    # medium-replay the reward it implies, sum Q(s,a) - γ V(s'), agrees with the oracle on 0.889 of 2,000
+    # pairs of 10-step segments (seed 0; the advantage score: 0.774), well above chance (0.5)
+    from experiments import offline_preferences as op
+    assert summary["files"]["expert-sac"]["path"] == os.path.join(out, "point_mass-expert-sac.msgpack")
+    log = str(tmp_path / "critic")
+    pref = op.main(["--env", "point_mass", "--backend", "jax", "--data-dir", out, "--dataset", "medium-replay",
+                    "--teacher", "critic", "--queries", "600", "--segment-length", "10", "--reward-updates", "100",
+                    "--reward-batch", "32", "--reward-eval-every", "50", "--heldout-queries", "300", "--reward-only",
+                    "--no-progress", "--log-dir", log])
+    critic = pref["ai_labeller"]
+    assert critic["kind"] == "critic" and critic["score"] == "reward"
+    assert critic["expert_eval_return"] == summary["R_expert_eval"]
+    assert critic["agreement_untied"] > 0.75
+    with pytest.raises(ValueError, match="the critic is of env 'point_mass', not --env 'reacher'"):
+        op.critic_labeller_from_file(critic["critic"], envs.make("reacher", 1, backend="positional").spec,
+                                     "reacher", "reward", jax.random.PRNGKey(0))

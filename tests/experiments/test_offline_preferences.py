@@ -191,3 +191,18 @@ def test_offline_preferences_with_an_ai_teacher(dataset, tmp_path):
     with pytest.raises(SystemExit):
         op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "ai",
                  "--ai-labels", "0", "--reward-only", "--log-dir", log])
+
+
+def test_critic_teacher_flags_are_checked(dataset, tmp_path, capsys):
+    # the end-to-end run of --teacher critic is in tests/experiments/test_collect.py, on collect's own agent
+    path, _ = dataset
+    base = ["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--reward-only",
+            "--log-dir", str(tmp_path)]
+    with pytest.raises(SystemExit):
+        op.main(base + ["--critic-score", "advantage"])
+    assert "--critic-path and --critic-score need --teacher critic" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        op.main(base + ["--teacher", "critic", "--preferences", path])
+    assert "--teacher critic labels synthesised queries" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="point_mass-expert-sac.msgpack: cannot read the parameter file"):
+        op.main(base + ["--teacher", "critic"])  # no agent beside a dataset that was not collected here

@@ -185,3 +185,32 @@ def test_the_default_reward_shift_follows_how_episodes_end():
     cfg = PrefLoopConfig(**{**SMALL, "env": "inverted_pendulum", "segment_length": 5})
     init, _, _, _ = make_preference_rl(cfg._replace(backend="positional"))
     assert float(jax.jit(init)(jax.random.PRNGKey(0)).rm.hparams.reward_shift) == 1.0
+
+
+def test_an_expert_critic_labels_the_loop_queries(tmp_path, capsys):
+    # RLAIF from a saved SAC agent (here an untrained one: the plumbing is under test; collect's own
+    # agent agrees with the oracle on 0.87 of point_mass's pairs, tests/experiments/test_collect.py)
+    from agents.sac import SACConfig, SACHparams, make_sac, save_agent
+    from experiments import preferences as pref_cmd
+    from experiments.offline_preferences import critic_labeller_from_file
+    import envs
+    spec = envs.make("point_mass", 1, backend="jax").spec
+    sac_config = SACConfig(hidden_sizes=(16, 16))
+    path = str(tmp_path / "point_mass-expert-sac.msgpack")
+    save_agent(path, sac_config, make_sac(sac_config).init(jax.random.PRNGKey(5), spec, SACHparams()))
+    labeller, summary = critic_labeller_from_file(path, spec, "point_mass", "reward", jax.random.PRNGKey(1))
+    assert summary["kind"] == "critic" and summary["discount"] == pytest.approx(0.99)
+    config = PrefLoopConfig(**{**SMALL, "teacher": "critic", "buffer_rows": 160, "backend": "jax"})
+    init, step, _, _ = make_preference_rl(config, None, labeller)
+    res = driver.run(step, jax.jit(init)(jax.random.PRNGKey(0)),
+                     driver.DriverConfig(num_iterations=160, chunk_size=80, progress=False))
+    c = res.carry
+    n = int(c.stored)
+    assert res.trace_count == 1 and n > 0
+    a, b = (jax.tree.map(lambda x: x[:n], s) for s in (c.store.a, c.store.b))
+    model_label = labeller.label(jax.random.PRNGKey(9), a, b)[0]  # deterministic (beta = inf)
+    np.testing.assert_array_equal(np.asarray(c.store.label)[:n], np.asarray(model_label))
+    for flags in (["--teacher", "critic"], ["--critic-path", path]):
+        with pytest.raises(SystemExit):
+            pref_cmd.main(["--env", "point_mass", "--backend", "jax", *flags])
+        assert "--teacher critic needs --critic-path" in capsys.readouterr().err
