@@ -58,7 +58,7 @@ case $part in
       filter < "$OUT/sac_$env.raw.log" > "$OUT/sac_$env.log"; rm -f "$OUT/sac_$env.raw.log"; tail -3 "$OUT/sac_$env.log"
       cp /tmp/sac_$env/$env/metrics.csv "$OUT/sac_${env}_metrics.csv" 2>/dev/null
       cp /tmp/sac_$env/sac_learning.json "$OUT/sac_$env.json" 2>/dev/null
-      cp /tmp/sac_$env/policy_$env.msgpack "$OUT/" 2>/dev/null  # for a Gymnasium check on the CPU
+      cp /tmp/sac_$env/sac_$env.msgpack "$OUT/" 2>/dev/null  # for a Gymnasium check on the CPU, and a critic labeller
     done ;;
   scaling)  # needs a kind with several GPUs (issue #8); NCCL's NVLink multicast stays off
     NCCL_NVLS_ENABLE=0 timeout 570 python -m experiments.bench.sweep_scaling --runs 64 --devices 1 2 4 8 \

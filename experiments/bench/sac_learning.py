@@ -6,10 +6,11 @@ Each run is `experiments.train_sac` (one compiled loop: N vectorised envs, devic
 with the settings below. Reports the deterministic evaluation return, wall-clock including
 compilation, and env steps / gradient updates per second, with the device name.
 
-The final actor is saved as `<out>/policy_<env>.msgpack` (flax serialisation of the parameters; no
-pickle), so the Gymnasium cross-check can also run later on another machine:
+The final agent (actor, critics, log α) is saved as `<out>/sac_<env>.msgpack` (`agents.sac.save_agent`:
+msgpack with a checked header, no pickle), so the Gymnasium cross-check can also run later on another
+machine, and its critic can label preferences (`experiments.preferences --teacher critic --critic-path`):
 
-    python -m experiments.bench.sac_learning --check-policy runs/bench_sac/policy_hopper.msgpack --envs hopper
+    python -m experiments.bench.sac_learning --check-policy runs/bench_sac/sac_hopper.msgpack --envs hopper
 """
 from __future__ import annotations
 
@@ -20,12 +21,11 @@ import time
 
 import jax
 import numpy as np
-from flax import serialization
 
-from agents.sac import SACConfig, make_sac
+from agents.sac import SACConfig, load_agent, make_sac, save_agent
 from envs.gym_adapter import GYMNASIUM_IDS, evaluate_in_gymnasium
 from experiments import train_sac
-from rl_core.logging import atomic_path, write_json
+from rl_core.logging import write_json
 from rl_core.types import EnvSpec
 
 HIDDEN = (256, 256)
@@ -38,15 +38,9 @@ def _spec(name: str) -> EnvSpec:
     return EnvSpec(name, int(env.observation_space.shape[0]), int(env.action_space.shape[0]))
 
 
-def save_policy(path: str, actor_params) -> None:
-    """Write the actor's parameters atomically (flax msgpack)."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(serialization.to_bytes(jax.device_get(actor_params)))
-
-
-def gym_check(name: str, actor_params, episodes: int = 5) -> dict:
+def gym_check(name: str, actor_params, episodes: int = 5, config: SACConfig = SACConfig(hidden_sizes=HIDDEN)) -> dict:
     """Returns of the deterministic policy in Gymnasium's own MuJoCo version of `name`."""
-    agent = make_sac(SACConfig(hidden_sizes=HIDDEN))
+    agent = make_sac(config)
     state = agent.init(jax.random.PRNGKey(0), _spec(name))
     state = state.replace(actor_params=actor_params)
     act = jax.jit(lambda o: agent.act(state, o[None], jax.random.PRNGKey(0), deterministic=True)[0])
@@ -56,19 +50,9 @@ def gym_check(name: str, actor_params, episodes: int = 5) -> dict:
 
 
 def load_policy(path: str, name: str):
-    """Actor parameters saved by `save_policy` for env `name`; shapes are checked against the env."""
-    agent = make_sac(SACConfig(hidden_sizes=HIDDEN))
-    target = agent.init(jax.random.PRNGKey(0), _spec(name)).actor_params
-    with open(path, "rb") as f:
-        raw = f.read()
-    try:
-        params = serialization.from_bytes(target, raw)
-    except Exception as e:  # noqa: BLE001 - msgpack/structure errors, reported with the file
-        raise ValueError(f"{path}: not a saved {name} SAC actor ({HIDDEN} hidden): {e}") from e
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(target)):
-        if np.shape(a) != np.shape(b):
-            raise ValueError(f"{path}: parameter shape {np.shape(a)} does not match {np.shape(b)} for env {name}")
-    return params
+    """(config, actor parameters) of an agent saved by `save_agent` for env `name` (sizes checked)."""
+    config, state, _ = load_agent(path, _spec(name))
+    return config, state.actor_params
 
 
 def main(argv=None):
@@ -84,14 +68,15 @@ def main(argv=None):
     p.add_argument("--no-gym-check", dest="gym_check", action="store_false",
                    help="skip evaluating the final policy in Gymnasium's own MuJoCo env")
     p.add_argument("--check-policy", default=None,
-                   help="only run the Gymnasium check of a saved policy_<env>.msgpack (for the single env in --envs)")
+                   help="only run the Gymnasium check of a saved sac_<env>.msgpack (for the single env in --envs)")
     p.add_argument("--gym-episodes", type=int, default=5)
     args = p.parse_args(argv)
     if args.check_policy:
         if len(args.envs) != 1 or args.envs[0] not in GYMNASIUM_IDS:
             raise SystemExit(f"--check-policy needs exactly one --envs among {sorted(GYMNASIUM_IDS)}")
+        config, actor_params = load_policy(args.check_policy, args.envs[0])
         row = {"env": args.envs[0], "policy": args.check_policy,
-               **gym_check(args.envs[0], load_policy(args.check_policy, args.envs[0]), args.gym_episodes)}
+               **gym_check(args.envs[0], actor_params, args.gym_episodes, config)}
         print(json.dumps(row), flush=True)
         return [row]
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
@@ -110,7 +95,9 @@ def main(argv=None):
                "updates_per_s": updates / wall, "device": device, "jax": jax.__version__,
                "num_envs": args.num_envs, "updates_per_step": args.updates_per_step, "batch": args.batch_size}
         os.makedirs(args.out, exist_ok=True)
-        save_policy(os.path.join(args.out, f"policy_{name}.msgpack"), carry.agent.actor_params)
+        save_agent(os.path.join(args.out, f"sac_{name}.msgpack"), SACConfig(hidden_sizes=HIDDEN),
+                   jax.device_get(carry.agent), {"policy_eval_return": final["return"], "backend": args.backend,
+                                                 "sac_env_steps": final["env_steps"]})
         if args.gym_check and name in GYMNASIUM_IDS:
             try:
                 row.update(gym_check(name, carry.agent.actor_params, args.gym_episodes))

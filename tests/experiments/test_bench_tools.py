@@ -3,23 +3,24 @@ import jax
 import numpy as np
 import pytest
 
-from agents.sac import SACConfig, make_sac
+from agents.sac import SACConfig, make_sac, save_agent
 from experiments.bench import gpu_profile, sac_learning
 
 
-def test_saved_sac_policy_round_trips_and_bad_files_are_named(tmp_path):
-    agent = make_sac(SACConfig(hidden_sizes=sac_learning.HIDDEN))
-    state = agent.init(jax.random.PRNGKey(3), sac_learning._spec("hopper"))
-    path = str(tmp_path / "policy_hopper.msgpack")
-    sac_learning.save_policy(path, state.actor_params)
-    loaded = sac_learning.load_policy(path, "hopper")
+def test_saved_sac_agent_round_trips_and_bad_files_are_named(tmp_path):
+    config = SACConfig(hidden_sizes=sac_learning.HIDDEN)
+    state = make_sac(config).init(jax.random.PRNGKey(3), sac_learning._spec("hopper"))
+    path = str(tmp_path / "sac_hopper.msgpack")
+    save_agent(path, config, state)
+    loaded_config, loaded = sac_learning.load_policy(path, "hopper")
+    assert loaded_config.hidden_sizes == sac_learning.HIDDEN
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(state.actor_params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     bad = tmp_path / "bad.msgpack"
     bad.write_bytes(b"not msgpack")
     with pytest.raises(ValueError, match="bad.msgpack"):
         sac_learning.load_policy(str(bad), "hopper")
-    with pytest.raises(ValueError, match="does not match"):
+    with pytest.raises(ValueError, match="'observation_size' is 11, expected"):
         sac_learning.load_policy(path, "ant")  # ant has another observation and action size
 
 
