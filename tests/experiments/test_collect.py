@@ -51,6 +51,14 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     assert critic["kind"] == "critic" and critic["score"] == "reward"
     assert critic["expert_eval_return"] == summary["R_expert_eval"]
     assert critic["agreement_untied"] > 0.75
+    # the benchmark that compares the critic's scores draws the same pairs; per step, the implied reward
+    # of point_mass's well-fitted critic follows the true one (correlation 0.83, seed 0)
+    from experiments.bench import critic_labeller
+    bench = critic_labeller.main(["--env", "point_mass", "--backend", "jax", "--data-dir", out, "--datasets",
+                                  "medium-replay", "--queries", "600", "--segment-length", "10",
+                                  "--out", str(tmp_path / "bench")])["datasets"]["medium-replay"]
+    assert bench["reward"]["agreement"] == pytest.approx(critic["agreement"])
+    assert bench["per_step"]["correlation"] > 0.6
     with pytest.raises(ValueError, match="the critic is of env 'point_mass', not --env 'reacher'"):
         op.critic_labeller_from_file(critic["critic"], envs.make("reacher", 1, backend="positional").spec,
                                      "reacher", "reward", jax.random.PRNGKey(0))
