@@ -20,7 +20,9 @@
    the queries it labelled is reported (summary.json's `ai_labeller`). `--teacher critic` is RLAIF from
    the expert SAC agent that `experiments.collect` saves beside its datasets: a segment is scored by
    the reward its critic implies, Σ_t [Q(s_t, a_t) - γ V(s_{t+1})] (`--critic-score advantage`: the
-   advantage of its actions, Σ_t [Q(s_t, a_t) - V(s_t)]); no oracle label is used at all.
+   advantage of its actions, Σ_t [Q(s_t, a_t) - V(s_t)]); no oracle label is used at all. On hopper
+   (CPU, forty-first session) the 200k-step expert's critic agreed with the oracle on only 0.67 of
+   medium-replay's queries: its Q errors swamp the per-step reward (`experiments.bench.critic_labeller`).
 4. The dataset's rewards are replaced by the model's normalised reward (<log-dir>/relabelled.h5).
 5. The chosen algorithm is trained twice with `experiments.cql`, on the relabelled and on the
    true-reward dataset, same seeds and settings; the report gives both normalised scores.

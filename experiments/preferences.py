@@ -39,8 +39,8 @@ AI labeller (`--teacher ai`: a reward model first trained on `--ai-labels` oracl
 RLAIF, whose agreement with the oracle is logged), or an expert's critic (`--teacher critic
 --critic-path FILE`: the SAC agent `experiments.collect` saves, scoring a segment by the reward its
 critic implies, as `experiments.offline_preferences --teacher critic` does; online the buffer's
-termination flags are not passed to it, so d_t = 0 on every step), or a person (`--teacher human`: see `run_human`
-and the README). Deliberately left out: PEBBLE's unsupervised
+termination flags are not passed to it, so d_t = 0 on every step), or a person (`--teacher human`:
+see `run_human` and the README). Deliberately left out: PEBBLE's unsupervised
 exploration pre-training.
 """
 from __future__ import annotations
@@ -599,7 +599,8 @@ def main(argv=None) -> dict:
                         "from one start state (with growing action noise), giving k(k-1)/2 pairs")
     p.add_argument("--ranking-noise", type=float, default=0.5, help="largest extra action-noise std in a ranking")
     p.add_argument("--teacher", default="oracle", choices=TEACHER_NAMES,
-                   help="a B-Pref teacher, or 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels")
+                   help="a B-Pref teacher; 'ai': RLAIF with a labeller trained first on --ai-labels oracle labels; "
+                        "'critic': RLAIF from a saved SAC agent's critic (--critic-path)")
     p.add_argument("--ai-labels", type=int, default=10_000, help="oracle labels the AI labeller is trained on")
     p.add_argument("--critic-path", default=None,
                    help="--teacher critic: a SAC agent file (experiments.collect's <env>-expert-sac.msgpack)")
