@@ -82,8 +82,7 @@ def test_a_saved_agent_loads_with_the_same_critic_and_other_sizes_are_refused(tm
     from agents.sac import critic_functions, load_agent, save_agent
     config = SACConfig(hidden_sizes=(16, 8), num_critics=3)
     agent = make_sac(config)
-    state = agent.init(jax.random.PRNGKey(0), SPEC, SACHparams(discount=0.97))
-    state, _ = agent.update(state, _batch(jax.random.PRNGKey(1)))
+    state = agent.init(jax.random.PRNGKey(0), SPEC, SACHparams(discount=0.97, init_alpha=0.3))
     path = str(tmp_path / "toy-expert-sac.msgpack")
     save_agent(path, config, state, {"policy_eval_return": 12.5})
     config2, loaded, meta = load_agent(path, SPEC)
@@ -91,7 +90,8 @@ def test_a_saved_agent_loads_with_the_same_critic_and_other_sizes_are_refused(tm
     assert meta["discount"] == pytest.approx(0.97) and meta["policy_eval_return"] == 12.5
     obs, act = jax.random.normal(jax.random.PRNGKey(2), (5, 4, 3)), jnp.zeros((5, 4, 2))
     key = jax.random.PRNGKey(3)
-    (q1, v1), (q2, v2) = critic_functions(config, state, key), critic_functions(config2, loaded, key)
+    (q1, v1), (q2, v2) = (jax.tree.map(jax.jit, critic_functions(c, st, key)) for c, st in
+                          ((config, state), (config2, loaded)))
     np.testing.assert_allclose(q1(obs, act), q2(obs, act), rtol=1e-6)
     np.testing.assert_allclose(v1(obs), v2(obs), rtol=1e-6)
     assert q1(obs, act).shape == v1(obs).shape == (5, 4)
@@ -99,10 +99,11 @@ def test_a_saved_agent_loads_with_the_same_critic_and_other_sizes_are_refused(tm
     from agents.sac import make_networks, sample_actions
     nets = make_networks(config, SPEC.action_size)
     np.testing.assert_allclose(q1(obs, act), nets.critic.apply(state.critic_params, obs, act).mean(0), rtol=1e-6)
-    soft = []
-    for k in jax.random.split(key, 8):
+    @jax.jit
+    def soft_value(k):
         a, logp = sample_actions(nets, state.actor_params, obs, k, SPEC)
-        soft.append(nets.critic.apply(state.critic_params, obs, a).min(0) - jnp.exp(state.log_alpha) * logp)
+        return nets.critic.apply(state.critic_params, obs, a).min(0) - jnp.exp(state.log_alpha) * logp
+    soft = [soft_value(k) for k in jax.random.split(key, 8)]
     np.testing.assert_allclose(v1(obs), np.mean(soft, axis=0), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="'observation_size' is 3, expected 4"):
         load_agent(path, EnvSpec("toy", observation_size=4, action_size=2))
