@@ -242,3 +242,17 @@ def critic_functions(config: SACConfig, state: SACState, key: jax.Array, num_act
             return nets.critic.apply(state.critic_params, obs, a).min(axis=0) - jnp.exp(state.log_alpha) * logp
         return jax.vmap(one)(keys).mean(axis=0)
     return q_fn, v_fn
+
+
+def load_critic(path: str, spec: EnvSpec, env_name: str, key: jax.Array):
+    """(q_fn, v_fn, info) of the agent saved at `path` (`critic_functions` of `load_agent`'s result),
+    refusing a file saved for another env than `env_name`. `info` names the file, the discount the
+    critic was trained with and the agent's recorded evaluation return, for a run's summary."""
+    from rl_core import params_io
+    file_env = params_io.read_meta(path).get("env")
+    if file_env != env_name:
+        raise ValueError(f"{path}: the critic is of env {file_env!r}, not --env {env_name!r}")
+    config, state, meta = load_agent(path, spec)
+    q_fn, v_fn = critic_functions(config, state, key)
+    return q_fn, v_fn, {"critic": path, "discount": float(meta["discount"]),
+                        "expert_eval_return": meta.get("policy_eval_return")}

@@ -168,6 +168,14 @@ def reward_model_labeller(model, state, beta: float = float("inf")) -> Labeller:
 CRITIC_SCORES = ("reward", "advantage")
 
 
+def implied_reward(q_fn: Callable, v_fn: Callable, obs, action, next_obs, discount: float, terminal=None):
+    """Q(s, a) - γ (1 - d) V(s'): the per-step reward a critic implies (its Bellman equation read
+    backwards), over leading axes; `terminal` None means no step ends in a termination."""
+    q = q_fn(obs, action)
+    not_done = 1.0 if terminal is None else 1.0 - jnp.asarray(terminal).astype(q.dtype)
+    return q - discount * not_done * v_fn(next_obs)
+
+
 def critic_labeller(q_fn: Callable, v_fn: Callable, discount: float = 0.99, score: str = "reward",
                     beta: float = float("inf")) -> Labeller:
     """RLAIF from an expert's critic (q_fn(obs, action), v_fn(obs) over leading axes; e.g.
@@ -183,11 +191,9 @@ def critic_labeller(q_fn: Callable, v_fn: Callable, discount: float = 0.99, scor
     params = TeacherParams(beta=beta)
 
     def segment_score(seg, terminal):
-        q = q_fn(seg.obs, seg.action)  # [B, H]
         if score == "advantage":
-            return jnp.sum(q - v_fn(seg.obs), axis=-1)
-        not_done = 1.0 if terminal is None else 1.0 - terminal.astype(q.dtype)
-        return jnp.sum(q - discount * not_done * v_fn(seg.next_obs), axis=-1)
+            return jnp.sum(q_fn(seg.obs, seg.action) - v_fn(seg.obs), axis=-1)
+        return jnp.sum(implied_reward(q_fn, v_fn, seg.obs, seg.action, seg.next_obs, discount, terminal), axis=-1)
 
     def label(key, seg_a, seg_b, terminal_a=None, terminal_b=None):
         return label_from_returns(key, params, segment_score(seg_a, terminal_a), segment_score(seg_b, terminal_b))

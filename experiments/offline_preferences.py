@@ -72,7 +72,7 @@ from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_
                                true_order_accuracy)
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
-from rl_core import datasets, params_io, preference_data
+from rl_core import datasets, preference_data
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
 
@@ -236,18 +236,12 @@ def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: 
 
 
 def critic_labeller_from_file(path: str, spec, env_name: str, score: str, key):
-    """RLAIF offline from an expert's critic: the SAC agent `experiments.collect` saves beside its
-    datasets (`<env>-expert-sac.msgpack`), scoring segments by the reward its critic implies (or the
-    advantage, `score`; envs.teachers.critic_labeller). Returns (labeller, summary)."""
-    file_env = params_io.read_meta(path).get("env")
-    if file_env != env_name:
-        raise ValueError(f"{path}: the critic is of env {file_env!r}, not --env {env_name!r}")
-    config, state, meta = sac_agent.load_agent(path, spec)
-    q_fn, v_fn = sac_agent.critic_functions(config, state, key)
-    labeller = teachers_lib.critic_labeller(q_fn, v_fn, discount=float(meta["discount"]), score=score)
-    summary = {"kind": "critic", "critic": path, "score": score, "discount": float(meta["discount"]),
-               "expert_eval_return": meta.get("policy_eval_return")}
-    return labeller, summary
+    """RLAIF from an expert's critic: the SAC agent `experiments.collect` saves beside its datasets
+    (`<env>-expert-sac.msgpack`, or any `agents.sac.save_agent` file), scoring segments by the reward its
+    critic implies (or the advantage, `score`; envs.teachers.critic_labeller). Returns (labeller, summary)."""
+    q_fn, v_fn, info = sac_agent.load_critic(path, spec, env_name, key)
+    return teachers_lib.critic_labeller(q_fn, v_fn, discount=info["discount"], score=score), \
+        {"kind": "critic", "score": score, **info}
 
 
 def labeller_agreement(prefs: PreferenceBatch, key) -> dict:

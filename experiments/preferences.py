@@ -59,7 +59,7 @@ import envs.registry
 from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
                                select_queries, select_rankings, take, true_order_accuracy)
 from envs.collection import same_start_rollouts
-from agents.sac import SACConfig, SACHparams, make_sac
+from agents.sac import SACConfig, SACHparams, load_critic, make_sac
 from envs import teachers as teachers_lib
 from rl_core import driver
 from rl_core.buffer import make_trajectory_buffer
@@ -666,10 +666,10 @@ def main(argv=None) -> dict:
         labeller, ai_summary = train_ai_labeller(config, args)
         teacher = None
     elif args.teacher == "critic":
-        from experiments.offline_preferences import critic_labeller_from_file
         spec = envs.make(args.env, 1, backend=args.backend).spec
-        labeller, ai_summary = critic_labeller_from_file(args.critic_path, spec, args.env, args.critic_score,
-                                                         jax.random.PRNGKey(args.seed + 2000))
+        q_fn, v_fn, info = load_critic(args.critic_path, spec, args.env, jax.random.PRNGKey(args.seed + 2000))
+        labeller = teachers_lib.critic_labeller(q_fn, v_fn, discount=info["discount"], score=args.critic_score)
+        ai_summary = {"kind": "critic", "score": args.critic_score, **info}
         teacher = None
     else:
         teacher = make_teacher(args.teacher, args.typical_segment_return)

@@ -140,6 +140,10 @@ def test_critic_labeller_scores_the_implied_reward_or_the_advantage_by_hand():
     seg = Segment(obs=obs, action=act, next_obs=nxt, reward=jnp.full((2, 2), jnp.nan))  # hidden reward unread
     # reward: pair 0: (1.5 - 0.5*4) + (2 - 0.5*6) = -1.5; pair 1: (3 - 0.5*2) + (2 - 0.5*10) = -1.0
     # with the second step of pair 1 terminal: (3 - 1) + 2 = 4.0
+    # per step: pair 0: 1.5 - 0.5*4 = -0.5, 2 - 0.5*6 = -1; pair 1: 3 - 0.5*2 = 2, 2 - 0.5*10 = -3 (2 if terminal)
+    np.testing.assert_allclose(T.implied_reward(q_fn, v_fn, obs, act, nxt, 0.5), [[-0.5, -1.0], [2.0, -3.0]])
+    np.testing.assert_allclose(T.implied_reward(q_fn, v_fn, obs, act, nxt, 0.5, jnp.array([[0, 0], [0, 1]])),
+                               [[-0.5, -1.0], [2.0, 2.0]])
     zero = seg.replace(obs=jnp.zeros_like(obs), action=jnp.full_like(act, -1.25), next_obs=jnp.zeros_like(nxt))
     lab = T.critic_labeller(q_fn, v_fn, discount=0.5)
     got, answered = lab.label(jax.random.PRNGKey(0), seg, zero)  # the zero segments score 2 * -1.25 = -2.5

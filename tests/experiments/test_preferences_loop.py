@@ -190,16 +190,19 @@ def test_the_default_reward_shift_follows_how_episodes_end():
 def test_an_expert_critic_labels_the_loop_queries(tmp_path, capsys):
     # RLAIF from a saved SAC agent (here an untrained one: the plumbing is under test; collect's own
     # agent agrees with the oracle on 0.87 of point_mass's pairs, tests/experiments/test_collect.py)
-    from agents.sac import SACConfig, SACHparams, make_sac, save_agent
+    from agents.sac import SACConfig, SACHparams, load_critic, make_sac, save_agent
+    from envs import teachers as teachers_lib
     from experiments import preferences as pref_cmd
-    from experiments.offline_preferences import critic_labeller_from_file
     import envs
     spec = envs.make("point_mass", 1, backend="jax").spec
     sac_config = SACConfig(hidden_sizes=(16, 16))
     path = str(tmp_path / "point_mass-expert-sac.msgpack")
     save_agent(path, sac_config, make_sac(sac_config).init(jax.random.PRNGKey(5), spec, SACHparams()))
-    labeller, summary = critic_labeller_from_file(path, spec, "point_mass", "reward", jax.random.PRNGKey(1))
-    assert summary["kind"] == "critic" and summary["discount"] == pytest.approx(0.99)
+    q_fn, v_fn, info = load_critic(path, spec, "point_mass", jax.random.PRNGKey(1))
+    assert info["critic"] == path and info["discount"] == pytest.approx(0.99)
+    labeller = teachers_lib.critic_labeller(q_fn, v_fn, discount=info["discount"])
+    with pytest.raises(ValueError, match="not --env 'reacher'"):
+        load_critic(path, spec, "reacher", jax.random.PRNGKey(1))
     config = PrefLoopConfig(**{**SMALL, "teacher": "critic", "buffer_rows": 160, "backend": "jax"})
     init, step, _, _ = make_preference_rl(config, None, labeller)
     res = driver.run(step, jax.jit(init)(jax.random.PRNGKey(0)),
