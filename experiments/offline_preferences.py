@@ -424,7 +424,8 @@ def main(argv=None) -> dict:
     print(f"reward model: {n_pairs} labelled pairs from {source}, train accuracy (last 100 updates) "
           f"{rm_metrics['preference_accuracy']:.3f}{val_text}, held-out oracle accuracy {held_acc:.3f} "
           f"({args.heldout_queries} fresh pairs); correlation with the true reward {corr:.3f}", flush=True)
-    summary = {"env": args.env, "dataset": args.dataset, "algo": args.algo, "pairs": n_pairs,
+    summary = {"env": args.env, "dataset": args.dataset, "algo": None if args.reward_only else args.algo,
+               "pairs": n_pairs,
                "teacher": args.teacher if not args.preferences else "file",
                "reward_model": {**rm_metrics, "heldout_accuracy": held_acc},
                "reward_correlation": corr, "reward_shift": shift, "device": jax.devices()[0].device_kind}

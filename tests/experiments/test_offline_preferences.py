@@ -149,6 +149,7 @@ def test_reward_only_stops_after_the_reward_model(dataset, tmp_path):
                        "--segment-length", "4", "--reward-updates", "60", "--reward-batch", "16", "--reward-eval-every",
                        "20", "--heldout-queries", "200", "--reward-only", "--no-progress", "--log-dir", log])
     assert "score_learned_reward" not in summary and summary["pairs"] == 100
+    assert summary["algo"] is None  # no learner ran
     assert summary["reward_model"]["val_pairs"] == 10 and summary["reward_model"]["val_curve"]["updates"] == [20, 40, 60]
     assert json.load(open(os.path.join(log, "summary.json")))["reward_model"]["best_update"] in (20, 40, 60)
     assert os.path.exists(os.path.join(log, "relabelled.h5")) and not os.path.exists(os.path.join(log, "learned-reward"))
