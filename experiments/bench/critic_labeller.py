@@ -21,17 +21,16 @@ import numpy as np
 import envs
 from agents import sac as sac_agent
 from envs import teachers as teachers_lib
-from experiments.offline_preferences import critic_labeller_from_file, labeller_agreement, synthesise_preferences
+from experiments.offline_preferences import labeller_agreement, synthesise_preferences
 from rl_core import datasets
 from rl_core.logging import write_json
 
 
-def per_step_fit(path: str, spec, env_name: str, ds: datasets.OfflineDataset, key, stride: int = 7) -> dict:
+def per_step_fit(q_fn, v_fn, discount: float, ds: datasets.OfflineDataset, stride: int = 7) -> dict:
     """Correlation of the critic's implied per-step reward with the true reward (every `stride`-th step)."""
-    q_fn, v_fn, info = sac_agent.load_critic(path, spec, env_name, key)
     idx = np.arange(0, ds.size, stride)
     r_hat = np.asarray(teachers_lib.implied_reward(q_fn, v_fn, ds.observations[idx], ds.actions[idx],
-                                                   ds.next_observations[idx], info["discount"], ds.terminals[idx]))
+                                                   ds.next_observations[idx], discount, ds.terminals[idx]))
     r = ds.rewards[idx]
     return {"steps": int(idx.size), "correlation": float(np.corrcoef(r_hat, r)[0, 1]), "true_std": float(r.std()),
             "implied_std": float(r_hat.std()), "true_mean": float(r.mean()), "implied_mean": float(r_hat.mean())}
@@ -53,19 +52,20 @@ def main(argv=None) -> dict:
     path = args.critic_path or os.path.join(args.data_dir, f"{args.env}-expert-sac.msgpack")
     key = jax.random.PRNGKey(args.seed)
     k_critic = jax.random.fold_in(key, 23)  # as experiments.offline_preferences draws the value samples
+    q_fn, v_fn, info = sac_agent.load_critic(path, spec, args.env, k_critic)  # loaded once for every dataset
     rows = {}
     for name in args.datasets:
         ds = datasets.load(os.path.join(args.data_dir, f"{args.env}-{name}.h5"), spec)
         row = {}
         for score in ("reward", "advantage"):
-            labeller, _ = critic_labeller_from_file(path, spec, args.env, score, k_critic)
+            labeller = teachers_lib.critic_labeller(q_fn, v_fn, discount=info["discount"], score=score)
             prefs = synthesise_preferences(ds, args.queries, args.segment_length, None, key, labeller)
             row[score] = labeller_agreement(prefs, jax.random.fold_in(key, 19))
             if score == "reward":
                 blind = labeller._replace(label=lambda k, a, b, ta=None, tb=None, f=labeller.label: f(k, a, b))
                 prefs = synthesise_preferences(ds, args.queries, args.segment_length, None, key, blind)
                 row["reward_without_terminations"] = labeller_agreement(prefs, jax.random.fold_in(key, 19))
-        row["per_step"] = per_step_fit(path, spec, args.env, ds, k_critic)
+        row["per_step"] = per_step_fit(q_fn, v_fn, info["discount"], ds)
         rows[name] = row
         print(name, row, flush=True)
     result = {"env": args.env, "critic": path, "queries": args.queries, "segment_length": args.segment_length,
