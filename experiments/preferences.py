@@ -638,6 +638,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    if args.true_reward and (args.teacher != "oracle" or args.critic_path is not None):
+        p.error(f"--true-reward asks no teacher: drop --teacher {args.teacher}"
+                + (" and --critic-path" if args.critic_path is not None else ""))
     if (args.teacher == "critic") != (args.critic_path is not None):
         p.error("--teacher critic needs --critic-path (and --critic-path needs --teacher critic)")
     if args.reward_shift is None:
@@ -682,7 +685,8 @@ def main(argv=None) -> dict:
                                                          resume=args.resume, progress=not args.no_progress),
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
-    summary = {"env": args.env, "teacher": args.teacher, "selection": args.selection, "budget": args.budget,
+    summary = {"env": args.env, "teacher": None if args.true_reward else args.teacher,  # the baseline asks none
+               "selection": args.selection, "budget": args.budget,
                "reward_shift": args.reward_shift, "ai_labeller": ai_summary,
                "env_steps": int(final["iteration"]) * args.num_envs,  # whole chunks: may pass `iterations`
                "final": final, "compiled_step_traces": result.trace_count,
