@@ -639,8 +639,9 @@ def main(argv=None) -> dict:
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
     if args.true_reward and (args.teacher != "oracle" or args.critic_path is not None):
-        p.error(f"--true-reward asks no teacher: drop --teacher {args.teacher}"
-                + (" and --critic-path" if args.critic_path is not None else ""))
+        named = ([f"--teacher {args.teacher}"] if args.teacher != "oracle" else []) \
+            + (["--critic-path"] if args.critic_path is not None else [])
+        p.error(f"--true-reward asks no teacher: drop {' and '.join(named)}")
     if (args.teacher == "critic") != (args.critic_path is not None):
         p.error("--teacher critic needs --critic-path (and --critic-path needs --teacher critic)")
     if args.reward_shift is None:

@@ -217,8 +217,8 @@ def test_an_expert_critic_labels_the_loop_queries(tmp_path, capsys):
         with pytest.raises(SystemExit):
             pref_cmd.main(["--env", "point_mass", "--backend", "jax", *flags])
         assert "--teacher critic needs --critic-path" in capsys.readouterr().err
-    for flags, named in ((["--teacher", "ai"], "--teacher ai"), (["--teacher", "critic", "--critic-path", path],
-                                                                 "--teacher critic and --critic-path")):
+    for flags, named in ((["--teacher", "ai"], "--teacher ai"), (["--critic-path", path], "--critic-path"),
+                         (["--teacher", "critic", "--critic-path", path], "--teacher critic and --critic-path")):
         with pytest.raises(SystemExit):  # the baseline asks no teacher: a named one is a contradiction
             pref_cmd.main(["--env", "point_mass", "--backend", "jax", "--true-reward", *flags])
         assert f"--true-reward asks no teacher: drop {named}" in capsys.readouterr().err
