@@ -638,9 +638,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
-    if args.true_reward and (args.teacher != "oracle" or args.critic_path is not None):
-        named = ([f"--teacher {args.teacher}"] if args.teacher != "oracle" else []) \
-            + (["--critic-path"] if args.critic_path is not None else [])
+    named = ([f"--teacher {args.teacher}"] if args.teacher != p.get_default("teacher") else []) \
+        + (["--critic-path"] if args.critic_path is not None else [])
+    if args.true_reward and named:
         p.error(f"--true-reward asks no teacher: drop {' and '.join(named)}")
     if (args.teacher == "critic") != (args.critic_path is not None):
         p.error("--teacher critic needs --critic-path (and --critic-path needs --teacher critic)")
