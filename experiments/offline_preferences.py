@@ -212,6 +212,10 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
 
 
 AI_LABELLER_ENSEMBLE = 5  # as the online loop's labeller (experiments.preferences.train_ai_labeller)
+# below this many validation pairs the command says that early stopping chooses its update on few pairs: on
+# halfcheetah with 200 queries (20 validation pairs) it kept update 100 of 3,000 for two noisy labellers
+# (benchmark notes, forty-third and forty-fourth sessions); the default split is unchanged
+SMALL_VALIDATION_PAIRS = 50
 
 
 def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: int, updates: int, batch: int, key,
@@ -233,6 +237,18 @@ def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: 
                "heldout_accuracy_on_source": heldout_accuracy(rm, state, source, heldout_pairs, length, k_held),
                **{k: metrics[k] for k in ("val_accuracy", "best_update") if k in metrics}}
     return teachers_lib.reward_model_labeller(rm, state), summary
+
+
+def small_validation_note(metrics: dict) -> str | None:
+    """A warning for `train_reward_model`'s metrics when its early stopping chose the kept update on fewer
+    than SMALL_VALIDATION_PAIRS validation pairs; None without validation or with enough pairs."""
+    n_val = metrics.get("val_pairs")
+    if n_val is None or n_val >= SMALL_VALIDATION_PAIRS:
+        return None
+    return (f"note: early stopping chose update {metrics['best_update']} on {n_val} validation pairs (fewer than "
+            f"{SMALL_VALIDATION_PAIRS}; an accuracy measured on them has a standard error of up to "
+            f"{0.5 / np.sqrt(n_val):.2f}), so the kept update is a noisy choice. With this few labels, "
+            "--reward-val-fraction 0 trains on all of them to the last update")
 
 
 def critic_labeller_from_file(path: str, spec, env_name: str, score: str, key):
@@ -424,6 +440,9 @@ def main(argv=None) -> dict:
     print(f"reward model: {n_pairs} labelled pairs from {source}, train accuracy (last 100 updates) "
           f"{rm_metrics['preference_accuracy']:.3f}{val_text}, held-out oracle accuracy {held_acc:.3f} "
           f"({args.heldout_queries} fresh pairs); correlation with the true reward {corr:.3f}", flush=True)
+    note = small_validation_note(rm_metrics)
+    if note:
+        print(note, flush=True)
     summary = {"env": args.env, "dataset": args.dataset, "algo": None if args.reward_only else args.algo,
                "pairs": n_pairs,
                "teacher": args.teacher if not args.preferences else "file",

@@ -142,7 +142,7 @@ def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(datas
         op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2), hidden=(8,), val=val, eval_every=0)
 
 
-def test_reward_only_stops_after_the_reward_model(dataset, tmp_path):
+def test_reward_only_stops_after_the_reward_model(dataset, tmp_path, capsys):
     path, _ = dataset
     log = str(tmp_path / "rm")
     summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--queries", "100",
@@ -151,6 +151,11 @@ def test_reward_only_stops_after_the_reward_model(dataset, tmp_path):
     assert "score_learned_reward" not in summary and summary["pairs"] == 100
     assert summary["algo"] is None  # no learner ran
     assert summary["reward_model"]["val_pairs"] == 10 and summary["reward_model"]["val_curve"]["updates"] == [20, 40, 60]
+    # 10 validation pairs: the command says the kept update is a noisy choice, and how to train to the end
+    out = capsys.readouterr().out
+    assert "on 10 validation pairs" in out and "standard error of up to 0.16" in out and "--reward-val-fraction 0" in out
+    assert op.small_validation_note({"val_pairs": op.SMALL_VALIDATION_PAIRS, "best_update": 20}) is None
+    assert op.small_validation_note({"preference_accuracy": 1.0}) is None  # trained to the end: no validation
     assert json.load(open(os.path.join(log, "summary.json")))["reward_model"]["best_update"] in (20, 40, 60)
     assert os.path.exists(os.path.join(log, "relabelled.h5")) and not os.path.exists(os.path.join(log, "learned-reward"))
 
