@@ -235,17 +235,19 @@ def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: 
                                             ensemble_size=AI_LABELLER_ENSEMBLE)
     summary = {"oracle_labels": num_labels,
                "heldout_accuracy_on_source": heldout_accuracy(rm, state, source, heldout_pairs, length, k_held),
-               **{k: metrics[k] for k in ("val_accuracy", "best_update") if k in metrics}}
+               **{k: metrics[k] for k in ("val_accuracy", "best_update", "val_pairs") if k in metrics}}
     return teachers_lib.reward_model_labeller(rm, state), summary
 
 
-def small_validation_note(metrics: dict) -> str | None:
-    """A warning for `train_reward_model`'s metrics when its early stopping chose the kept update on fewer
-    than SMALL_VALIDATION_PAIRS validation pairs; None without validation or with enough pairs."""
+def small_validation_note(metrics: dict, who: str = "") -> str | None:
+    """A warning for `train_reward_model`'s metrics (or the AI labeller's summary, `who` naming it) when its
+    early stopping chose the kept update on fewer than SMALL_VALIDATION_PAIRS validation pairs; None without
+    validation or with enough pairs."""
     n_val = metrics.get("val_pairs")
     if n_val is None or n_val >= SMALL_VALIDATION_PAIRS:
         return None
-    return (f"note: early stopping chose update {metrics['best_update']} on {n_val} validation pairs (fewer than "
+    whose = f"{who}'s " if who else ""
+    return (f"note: {whose}early stopping chose update {metrics['best_update']} on {n_val} validation pairs (fewer than "
             f"{SMALL_VALIDATION_PAIRS}; an accuracy measured on them has a standard error of up to "
             f"{0.5 / np.sqrt(n_val):.2f}), so the kept update is a noisy choice. With this few labels, "
             "--reward-val-fraction 0 trains on all of them to the last update")
@@ -416,6 +418,9 @@ def main(argv=None) -> dict:
                     else f"critic labeller ({ai_summary['score']}, {ai_summary['critic']})")
             print(f"{what}; agrees with the oracle on {ai_summary['agreement']:.3f} of the {args.queries} queries "
                   f"({ai_summary['agreement_untied']:.3f} where the true returns differ)", flush=True)
+            note = small_validation_note(ai_summary, "the AI labeller") if args.teacher == "ai" else None
+            if note:
+                print(note, flush=True)
         source = os.path.join(log_dir, "preferences.h5")
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
                                                    "segment_length": args.segment_length})

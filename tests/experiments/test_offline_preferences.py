@@ -173,7 +173,7 @@ def test_an_ai_labeller_labels_the_queries_and_its_agreement_with_the_oracle_is_
     assert op.labeller_agreement(oracle, key)["agreement"] == 1.0
 
 
-def test_offline_preferences_with_an_ai_teacher(dataset, tmp_path):
+def test_offline_preferences_with_an_ai_teacher(dataset, tmp_path, capsys):
     path, _ = dataset
     log = str(tmp_path / "ai")
     summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "ai",
@@ -182,6 +182,12 @@ def test_offline_preferences_with_an_ai_teacher(dataset, tmp_path):
                        "--heldout-queries", "200", "--reward-only", "--no-progress", "--log-dir", log])
     ai = summary["ai_labeller"]
     assert ai["oracle_labels"] == 400 and ai["source"] == path
+    # 10% of the 400 labels validate the labeller's early stopping, and 10% of the 100 queries the reward model's:
+    # both are below SMALL_VALIDATION_PAIRS, so each gets its note
+    assert ai["val_pairs"] == 40
+    out = capsys.readouterr().out
+    assert "note: the AI labeller's early stopping chose update" in out and "on 40 validation pairs" in out
+    assert "note: early stopping chose update" in out and "on 10 validation pairs" in out
     # a labeller from 400 oracle pairs of the dense -distance reward mostly agrees with the oracle, and the
     # reward model it teaches ranks fresh oracle-labelled pairs well above chance
     assert ai["heldout_accuracy_on_source"] > 0.7 and ai["agreement_untied"] > 0.7
