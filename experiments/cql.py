@@ -248,21 +248,38 @@ def main(argv=None) -> dict:
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
     carry, step_fn, real_runs = place_runs(args, carry, jax.vmap(step), args.seeds)
     eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs, reward_scale=scale)
+    score = "normalized_score" if "ref_min_score" in ds.metadata and "ref_max_score" in ds.metadata else "return"
+
+    def eval_with_seeds(c):  # each seed's score as its own metrics.csv column, so per-seed curves survive --resume
+        out = eval_fn(c)
+        out.update({f"{score}_seed{i}": float(v) for i, v in enumerate(eval_fn.last_per_run[score])})
+        return out
+
     chunk = min(args.eval_every, args.steps)
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
-        progress=not args.no_progress), eval_fn=eval_fn, params_of=lambda c: c.agent)
+        progress=not args.no_progress), eval_fn=eval_with_seeds, params_of=lambda c: c.agent)
     done = finished_report(args, result, "results.json")
     if done is not None:
         return done
-    final = {k[len("eval/"):]: v for k, v in result.history[-1].items() if k.startswith("eval/")}
+    final = {k[len("eval/"):]: v for k, v in result.history[-1].items()
+             if k.startswith("eval/") and not k.startswith(f"eval/{score}_seed")}
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
-               "compiled_step_traces": result.trace_count}
+               "compiled_step_traces": result.trace_count,
+               "per_seed_curve": per_seed_curve(result.history, score, args.seeds)}
     if eval_fn.last_per_run is not None:  # the last evaluation, one value per seed
         summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
     write_report(args, result.history, summary)
     return summary
+
+
+def per_seed_curve(history: list[dict], score: str, seeds: int) -> dict:
+    """{"updates": [U], score: [U][seeds]} from the history's `eval/<score>_seed<i>` columns (rows of a run
+    logged before these columns existed are left out)."""
+    cols = [f"eval/{score}_seed{i}" for i in range(seeds)]
+    rows = [r for r in history if all(c in r and np.isfinite(r[c]) for c in cols)]
+    return {"updates": [int(r["iteration"]) for r in rows], score: [[float(r[c]) for c in cols] for r in rows]}
 
 
 def finished_report(args, result, report: str) -> dict | None:
@@ -373,6 +390,10 @@ def write_report(args, history: list[dict], summary: dict) -> None:
     std = np.array([r[key.replace("_mean", "_std")] for r in rows])
     axes[0].plot(it, mean, label=args.algo)
     axes[0].fill_between(it, mean - std, mean + std, alpha=0.25)
+    curve = summary.get("per_seed_curve") or {}
+    per_seed = np.array(next((v for k, v in curve.items() if k != "updates"), []))
+    if per_seed.size:  # one thin line per seed
+        axes[0].plot(curve["updates"], per_seed, color="grey", lw=0.6, alpha=0.6)
     axes[0].set(xlabel="gradient updates", ylabel=key.split("/")[1].replace("_mean", ""),
                 title=f"{args.env} {args.dataset_path or args.dataset} ({args.seeds} seeds)")
     axes[1].plot(it, [r["eval/mc_discounted_return"] for r in rows], label="MC discounted return of π")

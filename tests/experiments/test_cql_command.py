@@ -38,6 +38,10 @@ def test_command_runs_end_to_end_and_writes_report(dataset_path, tmp_path, algo)
     assert len(per_seed["normalized_score"]) == 2
     assert np.mean(per_seed["normalized_score"]) == pytest.approx(final["normalized_score_mean"], rel=1e-5)
     assert np.std(per_seed["return"]) == pytest.approx(final["return_std"], rel=1e-4, abs=1e-6)
+    curve = summary["per_seed_curve"]  # every evaluation's value for each seed, from metrics.csv's seed columns
+    assert curve["updates"] == [30, 60] and np.shape(curve["normalized_score"]) == (2, 2)
+    assert curve["normalized_score"][-1] == pytest.approx(per_seed["normalized_score"], rel=1e-6)
+    assert "normalized_score_seed0" not in final
     for f in ("curves.png", "results.md", "results.json", "metrics.csv"):
         assert os.path.exists(os.path.join(log, f))
     assert json.load(open(os.path.join(log, "results.json")))["algo"] == algo
@@ -122,6 +126,10 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     resumed = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
     for k, v in whole["final"].items():
         assert resumed["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
+    # the per-seed curve's first evaluation was logged before the interruption and read back from metrics.csv
+    assert resumed["per_seed_curve"]["updates"] == [30, 60]
+    np.testing.assert_allclose(resumed["per_seed_curve"]["normalized_score"],
+                               whole["per_seed_curve"]["normalized_score"], rtol=1e-6, atol=1e-6)
     rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
     assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
     # resuming the finished run trains nothing, rewrites nothing and returns its saved report
@@ -134,6 +142,8 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     report.unlink()
     rebuilt = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
     assert rebuilt["final"] == pytest.approx(resumed["final"], rel=1e-6) and report.exists()
+    np.testing.assert_allclose(rebuilt["per_seed_curve"]["normalized_score"],
+                               resumed["per_seed_curve"]["normalized_score"], rtol=1e-6)
     with pytest.raises(ValueError, match="past --steps 30"):
         cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut"), "--resume"])
     # --steps 50 runs two chunks of 30, so the checkpoint at 60 is that run's end, not past it
