@@ -1,0 +1,90 @@
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from experiments import compare_seeds as cs
+
+
+def _run(path, scores, updates=(10, 20, 30), env="hopper", curve=True):
+    """A results.json as experiments.cql writes it: scores [evaluations][seeds]."""
+    path.mkdir()
+    summary = {"algo": "cql", "env": env, "dataset": "medium", "updates": updates[-1],
+               "final_per_seed": {"normalized_score": list(scores[-1]), "return": [10 * s for s in scores[-1]]}}
+    if curve:
+        summary["per_seed_curve"] = {"updates": list(updates), "normalized_score": [list(r) for r in scores]}
+    (path / "results.json").write_text(json.dumps(summary))
+    return str(path)
+
+
+def test_permutation_test_is_exact_for_small_groups_and_seeded_beyond():
+    x, y = np.array([5.0, 6.0, 7.0]), np.array([1.0, 2.0, 3.0])
+    t = cs.permutation_test(x, y)
+    # the observed split is the most extreme of the C(6, 3) = 20 and so is its mirror: p = 2 / 20
+    assert t["kind"] == "exact" and t["splits"] == 20 and t["p"] == pytest.approx(0.1)
+    assert t["difference"] == pytest.approx(4.0)
+    # by brute force on an uneven example
+    a, b = np.array([0.3, -1.2, 4.0, 2.2]), np.array([1.0, 0.1, -0.5])
+    both = np.concatenate([a, b])
+    obs = abs(a.mean() - b.mean())
+    hits = [abs(both[list(i)].mean() - np.delete(both, list(i)).mean()) >= obs - 1e-12
+            for i in itertools.combinations(range(7), 4)]
+    assert cs.permutation_test(a, b)["p"] == pytest.approx(np.mean(hits))
+    # beyond max_splits: random permutations, repeatable with the seed and close to the exact value
+    u, v = np.random.default_rng(0).normal(0.0, 1.0, (2, 10)) + np.array([[0.8], [0.0]])
+    exact = cs.permutation_test(u, v)  # C(20, 10) = 184,756 splits
+    mc = cs.permutation_test(u, v, max_splits=20_000, seed=1)
+    assert exact["kind"] == "exact" and exact["splits"] == 184_756
+    assert mc["kind"] == "monte-carlo" and mc == cs.permutation_test(u, v, max_splits=20_000, seed=1)
+    assert mc["p"] == pytest.approx(exact["p"], abs=0.01) and 0.0 < exact["p"] < 1.0
+    assert cs.permutation_test(np.ones(3), np.ones(4))["p"] == 1.0  # identical values: every split ties
+
+
+def test_groups_pool_their_runs_and_average_the_last_evaluations(tmp_path, capsys):
+    ref = _run(tmp_path / "ref", [[1, 2, 3], [10, 11, 12], [20, 21, 22]])
+    ref2 = _run(tmp_path / "ref2", [[0, 0, 0], [13, 14, 15], [23, 24, 25]])
+    low = _run(tmp_path / "low", [[0, 0, 0], [1, 2, 3], [4, 5, 6]])
+    out = tmp_path / "cmp.json"
+    res = cs.main([f"ref={ref},{ref2}", f"low={low}", "--last", "2", "--out", str(out)])
+    assert res["evaluations"] == [20, 30]
+    np.testing.assert_allclose(res["groups"][0]["values"], [15, 16, 17, 18, 19, 20])
+    np.testing.assert_allclose(res["groups"][1]["values"], [2.5, 3.5, 4.5])
+    t = res["tests"][0]
+    assert t["difference"] == pytest.approx(3.5 - 17.5) and t["splits"] == 84
+    assert t["p"] == pytest.approx(1 / 84)  # only the observed split (the three lowest of nine) is as extreme
+    assert json.loads(out.read_text())["tests"][0]["p"] == t["p"]
+    printed = capsys.readouterr().out
+    assert "| ref | 6 | 17.5 ± 1.7 |" in printed and "low minus ref: -14.0" in printed
+    # the last evaluation alone is final_per_seed's value
+    assert cs.main([f"ref={ref}", "--metric", "return"])["groups"][0]["values"] == [200, 210, 220]
+
+
+def test_runs_that_do_not_compare_are_refused_by_name(tmp_path):
+    ref = _run(tmp_path / "ref", [[1, 2], [3, 4], [5, 6]])
+    old = _run(tmp_path / "old", [[1, 2], [3, 4], [5, 6]], curve=False)  # written before per_seed_curve
+    assert cs.main([f"old={old}"])["groups"][0]["values"] == [5, 6]
+    with pytest.raises(cs.RunError, match="old: --last 2 needs results.json's per_seed_curve"):
+        cs.main([f"old={old}", "--last", "2"])
+    with pytest.raises(cs.RunError, match="--last 4 but the run has 3 evaluations"):
+        cs.main([f"ref={ref}", "--last", "4"])
+    other = _run(tmp_path / "walker", [[1, 2], [3, 4], [5, 6]], env="walker2d")
+    with pytest.raises(cs.RunError, match="different envs"):
+        cs.main([f"ref={ref}", f"w={other}"])
+    short = _run(tmp_path / "short", [[1, 2], [3, 4]], updates=(10, 20))
+    with pytest.raises(cs.RunError, match="different updates"):
+        cs.main([f"ref={ref}", f"s={short}"])
+    with pytest.raises(cs.RunError, match="no per-seed 'q_s0'"):
+        cs.main([f"ref={ref}", "--metric", "q_s0"])
+    with pytest.raises(cs.RunError, match="no such run directory"):
+        cs.main([f"ref={tmp_path / 'missing'}"])
+    (tmp_path / "cut").mkdir()
+    with pytest.raises(cs.RunError, match="cut: no results.json"):
+        cs.main([f"ref={tmp_path / 'cut'}"])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "results.json").write_text("{")
+    with pytest.raises(cs.RunError, match="not valid JSON"):
+        cs.main([f"ref={tmp_path / 'bad'}"])
+    for argv in (["nolabel"], [f"a={ref}", f"a={ref}"], [f"a={ref}", "--last", "0"]):
+        with pytest.raises(SystemExit):
+            cs.main(argv)
