@@ -11,6 +11,8 @@ group's is tested with a two-sided permutation test: exact over every split of t
 there are at most `--max-splits` of them, else over that many random permutations (seeded, so the p
 value repeats). Seeds are treated as independent draws; nothing is pooled across evaluations of one seed.
 The table goes to stdout, and with `--out` to a JSON file (written atomically).
+Not read yet: `experiments.sweep`'s `sweep.json` (its configurations keep the last evaluation's per-seed
+values, `per_seed`, but no per-seed curves).
 """
 from __future__ import annotations
 
