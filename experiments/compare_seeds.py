@@ -57,8 +57,9 @@ def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
         known = sorted(set(final) | {k for k in curve if k != "updates"})
         raise RunError(f"{path}: no per-seed {metric!r} in results.json (it has {known})")
     if last != 1:
-        raise RunError(f"{path}: --last {last} needs results.json's per_seed_curve, which this run predates; "
-                       "use --last 1")
+        has = [k for k in curve if k != "updates"]
+        why = (f"its per_seed_curve holds {has} only" if has else "this run predates results.json's per_seed_curve")
+        raise RunError(f"{path}: --last {last} needs a per-seed curve of {metric!r}, but {why}; use --last 1")
     info["evaluations"] = [summary.get("updates")]
     return np.asarray(final[metric], np.float64), info
 

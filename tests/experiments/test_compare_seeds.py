@@ -64,8 +64,13 @@ def test_runs_that_do_not_compare_are_refused_by_name(tmp_path):
     ref = _run(tmp_path / "ref", [[1, 2], [3, 4], [5, 6]])
     old = _run(tmp_path / "old", [[1, 2], [3, 4], [5, 6]], curve=False)  # written before per_seed_curve
     assert cs.main([f"old={old}"])["groups"][0]["values"] == [5, 6]
-    with pytest.raises(cs.RunError, match="old: --last 2 needs results.json's per_seed_curve"):
+    with pytest.raises(cs.RunError, match="old: --last 2 needs a per-seed curve of 'normalized_score', but this run "
+                                          "predates"):
         cs.main([f"old={old}", "--last", "2"])
+    # the curve holds the score only: other metrics come from the last evaluation
+    assert cs.main([f"ref={ref}", "--metric", "return"])["groups"][0]["values"] == [50, 60]
+    with pytest.raises(cs.RunError, match=r"per_seed_curve holds \['normalized_score'\] only"):
+        cs.main([f"ref={ref}", "--metric", "return", "--last", "2"])
     with pytest.raises(cs.RunError, match="--last 4 but the run has 3 evaluations"):
         cs.main([f"ref={ref}", "--last", "4"])
     other = _run(tmp_path / "walker", [[1, 2], [3, 4], [5, 6]], env="walker2d")
