@@ -248,7 +248,7 @@ def main(argv=None) -> dict:
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
     carry, step_fn, real_runs = place_runs(args, carry, jax.vmap(step), args.seeds)
     eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs, reward_scale=scale)
-    score = "normalized_score" if "ref_min_score" in ds.metadata and "ref_max_score" in ds.metadata else "return"
+    score = eval_fn.score  # normalized_score where the dataset has reference scores, else return
 
     def eval_with_seeds(c):  # each seed's score as its own metrics.csv column, so per-seed curves survive --resume
         out = eval_fn(c)
@@ -373,6 +373,7 @@ def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, rewa
         return out
 
     eval_fn.last_per_run = None
+    eval_fn.score = "normalized_score" if has_refs else "return"  # the per-seed value reports lead with
     return eval_fn
 
 

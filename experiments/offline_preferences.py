@@ -418,7 +418,7 @@ def main(argv=None) -> dict:
                     else f"critic labeller ({ai_summary['score']}, {ai_summary['critic']})")
             print(f"{what}; agrees with the oracle on {ai_summary['agreement']:.3f} of the {args.queries} queries "
                   f"({ai_summary['agreement_untied']:.3f} where the true returns differ)", flush=True)
-            note = small_validation_note(ai_summary, "the AI labeller") if args.teacher == "ai" else None
+            note = small_validation_note(ai_summary, "the AI labeller")  # None for the critic: no validation
             if note:
                 print(note, flush=True)
         source = os.path.join(log_dir, "preferences.h5")
