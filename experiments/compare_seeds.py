@@ -6,13 +6,20 @@ Each argument is `label=DIR[,DIR...]`: the log directories of `experiments.cql` 
 pooled into one group (e.g. the same configuration run with `--seed 0` and `--seed 3`). A seed's value
 is its `--metric` at the last evaluation, or averaged over its last `--last` evaluations (read from
 `results.json`'s `per_seed_curve`; runs written before that field existed support `--last 1` only,
-from `final_per_seed`). For every group after the first, the difference of its mean from the first
-group's is tested with a two-sided permutation test: exact over every split of the pooled seeds when
-there are at most `--max-splits` of them, else over that many random permutations (seeded, so the p
-value repeats). Seeds are treated as independent draws; nothing is pooled across evaluations of one seed.
+from `final_per_seed`). For every group but the reference (`--reference`; default the first), the
+difference of its mean from the reference's is tested with a two-sided permutation test: exact over
+every split of the pooled seeds when there are at most `--max-splits` of them, else over that many
+random permutations (seeded, so the p value repeats). Seeds are treated as independent draws;
+nothing is pooled across evaluations of one seed.
+With more than one group tested, each p value also gets Holm's step-down adjustment over the family of
+tests, for reading a sweep's several configurations against one reference.
 The table goes to stdout, and with `--out` to a JSON file (written atomically).
-Not read yet: `experiments.sweep`'s `sweep.json` (its configurations keep the last evaluation's per-seed
-values, `per_seed`, but no per-seed curves).
+
+    python -m experiments.compare_seeds runs/sweep-cql-hopper-medium-replay --last 3 --reference cql_alpha=5
+
+An `experiments.sweep` log directory given alone becomes one group per configuration, labelled by its
+grid values; `label=DIR@i` names configuration i of a sweep inside a group (to pool it with other runs).
+Sweeps written before sweep.json kept `per_seed_curve` support `--last 1` only (from `per_seed`).
 """
 from __future__ import annotations
 
@@ -31,37 +38,83 @@ class RunError(ValueError):
     """A log directory that cannot be compared: missing, unfinished, or unlike the others."""
 
 
-def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
-    """(values [seeds], info) of one run directory: each seed's `metric` averaged over its last `last`
-    evaluations, and the run's env, dataset, updates and the evaluations averaged."""
-    report = os.path.join(path, "results.json")
+def load_summary(path: str) -> tuple[dict, str]:
+    """(summary, kind) of a log directory: an `experiments.cql` run's results.json ("run") or an
+    `experiments.sweep` program's sweep.json ("sweep")."""
     if not os.path.isdir(path):
         raise RunError(f"{path}: no such run directory")
-    if not os.path.exists(report):
-        raise RunError(f"{path}: no results.json (the run has not finished; `experiments.cql --resume` finishes it)")
+    found = [(name, kind) for name, kind in (("results.json", "run"), ("sweep.json", "sweep"))
+             if os.path.exists(os.path.join(path, name))]
+    if not found:
+        raise RunError(f"{path}: no results.json or sweep.json (the run has not finished; "
+                       "`experiments.cql --resume` or `experiments.sweep --resume` finishes it)")
+    if len(found) > 1:
+        raise RunError(f"{path}: holds both results.json and sweep.json (two runs shared a --log-dir); "
+                       "compare copies that hold one each")
+    report = os.path.join(path, found[0][0])
     with open(report) as f:
         try:
             summary = json.load(f)
         except json.JSONDecodeError as e:
             raise RunError(f"{report}: not valid JSON ({e})") from None
-    info = {"dir": path, "env": summary.get("env"), "dataset": summary.get("dataset"), "updates": summary.get("updates")}
-    curve = summary.get("per_seed_curve") or {}
+    if not isinstance(summary, dict) or (found[0][1] == "sweep" and not isinstance(summary.get("configs"), list)):
+        raise RunError(f"{report}: not a {found[0][1]} report (no {'configs' if found[0][1] == 'sweep' else 'fields'})")
+    return summary, found[0][1]
+
+
+def seed_values(where: str, curve: dict, final: dict, metric: str, last: int) -> tuple[np.ndarray, list]:
+    """(values [seeds], updates averaged) from a per-seed curve {"updates": [U], metric: [U][seeds]} or,
+    for --last 1, the last evaluation's per-seed values `final` {metric: [seeds]}."""
     if metric in curve and curve["updates"]:
         values = np.asarray(curve[metric], np.float64)  # [evaluations, seeds]
         if last > len(values):
-            raise RunError(f"{path}: --last {last} but the run has {len(values)} evaluations")
-        info["evaluations"] = curve["updates"][-last:]
-        return values[-last:].mean(0), info
-    final = summary.get("final_per_seed") or {}
+            raise RunError(f"{where}: --last {last} but the run has {len(values)} evaluations")
+        return values[-last:].mean(0), list(curve["updates"][-last:])
     if metric not in final and metric not in curve:
         known = sorted(set(final) | {k for k in curve if k != "updates"})
-        raise RunError(f"{path}: no per-seed {metric!r} in results.json (it has {known})")
+        raise RunError(f"{where}: no per-seed {metric!r} in its report (it has {known})")
     if last != 1:
         has = [k for k in curve if k != "updates"]
-        why = (f"its per_seed_curve holds {has} only" if has else "this run predates results.json's per_seed_curve")
-        raise RunError(f"{path}: --last {last} needs a per-seed curve of {metric!r}, but {why}; use --last 1")
-    info["evaluations"] = [summary.get("updates")]
-    return np.asarray(final[metric], np.float64), info
+        why = (f"its per_seed_curve holds {has} only" if has else "this run predates its report's per_seed_curve")
+        raise RunError(f"{where}: --last {last} needs a per-seed curve of {metric!r}, but {why}; use --last 1")
+    return np.asarray(final[metric], np.float64), None
+
+
+def config_label(summary: dict, i: int) -> str:
+    """"cql_alpha=5" for configuration i of a sweep (its grid's values; sweeps written before sweep.json
+    named its grid are labelled by every field that is not a reported value)."""
+    cfg = summary["configs"][i]
+    names = summary.get("grid") or [k for k, v in cfg.items() if isinstance(v, (int, float))
+                                    and not k.endswith(("_mean", "_std")) and k not in ("q_s0", "mc_discounted_return")]
+    return ",".join(f"{n}={cfg[n]:g}" for n in names if n in cfg) or f"cfg{i}"
+
+
+def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
+    """(values [seeds], info) of one run: `DIR` (an `experiments.cql` run) or `DIR@i` (configuration i
+    of an `experiments.sweep` program): each seed's `metric` averaged over its last `last` evaluations,
+    and the run's env, dataset, updates and the evaluations averaged."""
+    directory, at, index = path.rpartition("@") if "@" in path and not os.path.isdir(path) else (path, "", "")
+    summary, kind = load_summary(directory)
+    info = {"dir": path, "env": summary.get("env"), "dataset": summary.get("dataset"),
+            "updates": summary.get("updates")}
+    if kind == "run":
+        if at:
+            raise RunError(f"{path}: {directory} is an experiments.cql run, not a sweep: drop @{index}")
+        values, evals = seed_values(path, summary.get("per_seed_curve") or {}, summary.get("final_per_seed") or {},
+                                    metric, last)
+    else:
+        n = len(summary["configs"])
+        if not at:
+            raise RunError(f"{path}: a sweep of {n} configurations; name one as {path}@i (i from 0 to {n - 1}), "
+                           f"or pass {path} alone for one group per configuration")
+        if not index.isdigit() or int(index) >= n:
+            raise RunError(f"{path}: the sweep has configurations 0 to {n - 1}, not {index!r}")
+        cfg = summary["configs"][int(index)]
+        info["config"] = config_label(summary, int(index))
+        values, evals = seed_values(f"{path} ({info['config']})", cfg.get("per_seed_curve") or {},
+                                    cfg.get("per_seed") or {}, metric, last)
+    info["evaluations"] = evals if evals is not None else [summary.get("updates")]
+    return values, info
 
 
 def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, seed: int = 0) -> dict:
@@ -92,16 +145,36 @@ def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, se
     return {"difference": float(observed), "p": p, "splits": int(splits), "kind": kind}
 
 
-def parse_group(text: str) -> tuple[str, list[str]]:
+def parse_group(text: str) -> list[tuple[str, list[str]]]:
+    """`label=DIR[,DIR...]` -> one group; a bare run directory -> a group labelled by its name; a bare sweep
+    directory -> one group per configuration, labelled by its grid values (e.g. "cql_alpha=5")."""
+    if os.path.isdir(text):
+        summary, kind = load_summary(text)
+        if kind == "run":
+            return [(os.path.basename(os.path.normpath(text)), [text])]
+        return [(config_label(summary, i), [f"{text}@{i}"]) for i in range(len(summary["configs"]))]
     label, sep, dirs = text.partition("=")
     if not sep or not label or not dirs:
-        raise argparse.ArgumentTypeError(f"a group is label=DIR[,DIR...], got {text!r}")
-    return label, [d for d in dirs.split(",") if d]
+        raise argparse.ArgumentTypeError(f"a group is label=DIR[,DIR...] or a run or sweep directory, got {text!r} "
+                                         "(no such directory)")
+    return [(label, [d for d in dirs.split(",") if d])]
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of m p values: each is compared as if with a family-wise error rate."""
+    order = np.argsort(p_values, kind="stable")
+    m, running, out = len(p_values), 0.0, [0.0] * len(p_values)
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p_values[i]))
+        out[i] = running
+    return out
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("groups", nargs="+", type=parse_group, help="label=DIR[,DIR...]; the first is the reference")
+    p.add_argument("groups", nargs="+",
+                   help="label=DIR[,DIR...] (DIR an experiments.cql run, or DIR@i configuration i of an "
+                        "experiments.sweep), or a bare run or sweep directory; the first group is the reference")
     p.add_argument("--metric", default="normalized_score",
                    help="the per-seed value compared: normalized_score (default), return, q_s0 or "
                         "mc_discounted_return (the last two from final_per_seed, --last 1 only)")
@@ -109,18 +182,31 @@ def main(argv=None) -> dict:
     p.add_argument("--max-splits", type=int, default=200_000,
                    help="exact test up to this many splits, else this many random permutations")
     p.add_argument("--seed", type=int, default=0, help="the random permutations' seed (beyond --max-splits)")
+    p.add_argument("--reference", default=None, help="the group the others are tested against (default: the first)")
     p.add_argument("--out", default=None, help="also write the comparison as JSON here")
     args = p.parse_args(argv)
     if args.last < 1:
         p.error(f"--last must be at least 1, got {args.last}")
     if args.max_splits < 1:
         p.error(f"--max-splits must be at least 1, got {args.max_splits}")
-    labels = [g[0] for g in args.groups]
+    try:
+        specs = [g for text in args.groups for g in parse_group(text)]
+    except argparse.ArgumentTypeError as e:
+        p.error(str(e))
+    if args.reference is not None:
+        if args.reference not in [g[0] for g in specs]:
+            p.error(f"--reference {args.reference!r} names no group (the groups are {[g[0] for g in specs]})")
+        specs.sort(key=lambda g: g[0] != args.reference)  # stable: the others keep their order
+    labels = [g[0] for g in specs]
     if len(set(labels)) != len(labels):
         p.error(f"group labels must differ, got {labels}")
 
+    every = [d for _, dirs in specs for d in dirs]
+    twice = sorted({d for d in every if every.count(d) > 1})
+    if twice:
+        p.error(f"{', '.join(twice)} named more than once: its seeds would be counted twice")
     groups = []
-    for label, dirs in args.groups:
+    for label, dirs in specs:
         values, infos = [], []
         for d in dirs:
             v, info = read_run(d, args.metric, args.last)
@@ -152,8 +238,13 @@ def main(argv=None) -> dict:
     for g in groups[1:]:
         t = permutation_test(g["values"], ref["values"], args.max_splits, args.seed)
         tests.append({"group": g["label"], "reference": ref["label"], **t})
-        lines.append(f"{g['label']} minus {ref['label']}: {t['difference']:+.1f}, two-sided permutation p = "
-                     f"{t['p']:.3f} ({t['kind']}, {t['splits']} splits)")
+    if len(tests) > 1:  # several groups against one reference: Holm's adjustment for the family of tests
+        for t, adjusted in zip(tests, holm([t["p"] for t in tests])):
+            t["p_holm"] = adjusted
+    for t in tests:
+        lines.append(f"{t['group']} minus {ref['label']}: {t['difference']:+.1f}, two-sided permutation p = "
+                     f"{t['p']:.3f} ({t['kind']}, {t['splits']} splits)"
+                     + (f", Holm-adjusted p = {t['p_holm']:.3f} over {len(tests)} tests" if "p_holm" in t else ""))
     print("\n".join(lines))
     result = {"metric": args.metric, "last": args.last, "evaluations": list(next(iter(evals))), "groups": rows,
               "tests": tests}

@@ -274,10 +274,10 @@ def main(argv=None) -> dict:
     return summary
 
 
-def per_seed_curve(history: list[dict], score: str, seeds: int) -> dict:
-    """{"updates": [U], score: [U][seeds]} from the history's `eval/<score>_seed<i>` columns (rows of a run
-    logged before these columns existed are left out)."""
-    cols = [f"eval/{score}_seed{i}" for i in range(seeds)]
+def per_seed_curve(history: list[dict], score: str, seeds: int, prefix: str = "") -> dict:
+    """{"updates": [U], score: [U][seeds]} from the history's `eval/<prefix><score>_seed<i>` columns (rows
+    of a run logged before these columns existed are left out); `prefix` is e.g. a sweep's "cfg2/"."""
+    cols = [f"eval/{prefix}{score}_seed{i}" for i in range(seeds)]
     rows = [r for r in history if all(c in r for c in cols)]
     return {"updates": [int(r["iteration"]) for r in rows], score: [[float(r[c]) for c in cols] for r in rows]}
 

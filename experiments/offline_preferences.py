@@ -241,16 +241,21 @@ def train_ai_labeller(source: datasets.OfflineDataset, num_labels: int, length: 
 
 def small_validation_note(metrics: dict, who: str = "") -> str | None:
     """A warning for `train_reward_model`'s metrics (or the AI labeller's summary, `who` naming it) when its
-    early stopping chose the kept update on fewer than SMALL_VALIDATION_PAIRS validation pairs; None without
-    validation or with enough pairs."""
+    early stopping chose the kept update on fewer than SMALL_VALIDATION_PAIRS validation pairs, or, where the
+    metrics hold `val_rankings` (a ranking file's held-out rankings of k, expanded into pairs), on fewer than
+    that many rankings: each ranking's pair accuracy lies in [0, 1], so 0.5 / sqrt(rankings) bounds the
+    standard error however its pairs correlate. None without validation or with enough."""
     n_val = metrics.get("val_pairs")
-    if n_val is None or n_val >= SMALL_VALIDATION_PAIRS:
+    # the pairs of one ranking share its segments, so a ranking file's independent items are its rankings
+    n_items = metrics.get("val_rankings", n_val)
+    if n_val is None or n_items >= SMALL_VALIDATION_PAIRS:
         return None
     whose = f"{who}'s " if who else ""
-    return (f"note: {whose}early stopping chose update {metrics['best_update']} on {n_val} validation pairs (fewer than "
-            f"{SMALL_VALIDATION_PAIRS}; an accuracy measured on them has a standard error of up to "
-            f"{0.5 / np.sqrt(n_val):.2f}), so the kept update is a noisy choice. With this few labels, "
-            "--reward-val-fraction 0 trains on all of them to the last update")
+    of = "" if "val_rankings" not in metrics else f" from {n_items} rankings"
+    return (f"note: {whose}early stopping chose update {metrics['best_update']} on {n_val} validation pairs{of} "
+            f"(fewer than {SMALL_VALIDATION_PAIRS} independent {'rankings' if of else 'pairs'}; an accuracy measured "
+            f"on them has a standard error of up to {0.5 / np.sqrt(n_items):.2f}), so the kept update is a noisy "
+            "choice. With this few labels, --reward-val-fraction 0 trains on all of them to the last update")
 
 
 def critic_labeller_from_file(path: str, spec, env_name: str, score: str, key):
@@ -426,13 +431,17 @@ def main(argv=None) -> dict:
                                                    "segment_length": args.segment_length})
         prefs, _ = preference_data.load(source)  # train on exactly what was written (answered pairs only)
     train_prefs, val_prefs = split_holdout(prefs, args.reward_val_fraction, jax.random.fold_in(key, 13))
+    val_rankings = None
     if not isinstance(prefs, PreferenceBatch):  # rankings of k: split whole rankings, then expand to pairs
+        val_rankings = None if val_prefs is None else int(val_prefs.order.shape[0])
         train_prefs = rankings_to_pairs(train_prefs)
         val_prefs = None if val_prefs is None else rankings_to_pairs(val_prefs)
     n_pairs = int(train_prefs.label.shape[0]) + (0 if val_prefs is None else int(val_prefs.label.shape[0]))
     rm, rm_state, rm_metrics = train_reward_model(train_prefs, env1.spec.observation_size, env1.spec.action_size,
                                                   args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7),
                                                   reward_shift=shift, val=val_prefs, eval_every=args.reward_eval_every)
+    if val_rankings is not None:
+        rm_metrics["val_rankings"] = val_rankings
     held_acc = heldout_accuracy(rm, rm_state, ds, args.heldout_queries, args.segment_length,
                                 jax.random.fold_in(key, 11))
     relabelled = relabel(ds, rm, rm_state)
@@ -440,7 +449,9 @@ def main(argv=None) -> dict:
     rel_path = os.path.join(log_dir, "relabelled.h5")
     datasets.save(rel_path, relabelled)
     val_text = ("" if val_prefs is None else f", validation accuracy {rm_metrics['val_accuracy']:.3f} on "
-                f"{rm_metrics['val_pairs']} held-out labelled pairs (kept the parameters of update "
+                f"{rm_metrics['val_pairs']} held-out labelled pairs"
+                + ("" if val_rankings is None else f" (from {val_rankings} rankings)")
+                + f" (kept the parameters of update "
                 f"{rm_metrics['best_update']} of {args.reward_updates})")
     print(f"reward model: {n_pairs} labelled pairs from {source}, train accuracy (last 100 updates) "
           f"{rm_metrics['preference_accuracy']:.3f}{val_text}, held-out oracle accuracy {held_acc:.3f} "

@@ -7,7 +7,9 @@ Every (configuration, seed) pair is one slice of a single `jit(vmap(step))`, so 
 compile once and train together. `--grid name=v1,v2,...` may be repeated for a Cartesian product;
 names are fields of the algorithm's hparams (CQLHparams, SACHparams, IQLHparams, BCHparams). Other
 arguments are those of `experiments.cql`. Writes `sweep.md`, `sweep.json` and `sweep.png` (final
-score per configuration, mean ± std over seeds, and in `sweep.json` each seed's value) to --log-dir.
+score per configuration, mean ± std over seeds, and in `sweep.json` each seed's value at the last
+evaluation, `per_seed`, and at every evaluation, `per_seed_curve`) to --log-dir. Configurations compare
+seed by seed with `python -m experiments.compare_seeds LOG_DIR` (a permutation test against the first).
 """
 from __future__ import annotations
 
@@ -78,10 +80,15 @@ def main(argv=None) -> dict:
                                  lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()},
                                  runs, reward_scale=scale)
 
+    score = inner.score  # normalized_score where the dataset has reference scores, else return
+
     def eval_fn(c):  # flatten per-config arrays into scalar metrics for the driver's logs
         out = inner(c)
         flat = {f"{k}": float(np.mean(v)) for k, v in out.items()}
         flat.update({f"cfg{i}/{k}": float(v[i]) for k, v in out.items() for i in range(n_cfg)})
+        # each seed's score as its own metrics.csv column, so per-seed curves survive --resume
+        per_seed = inner.last_per_run[score]
+        flat.update({f"cfg{i}/{score}_seed{j}": float(per_seed[i, j]) for i in range(n_cfg) for j in range(args.seeds)})
         return flat
 
     result = driver.run(step_fn, carry, driver.DriverConfig(
@@ -92,7 +99,6 @@ def main(argv=None) -> dict:
     if done is not None:
         return done
     last = result.history[-1]
-    metric = "normalized_score" if "eval/cfg0/normalized_score_mean" in last else "return"
     training = last_chunk_training(result.run_history, n_cfg, args.seeds)
     rows = []
     for i, cfg in enumerate(configs):
@@ -103,14 +109,18 @@ def main(argv=None) -> dict:
                 row[k] = last[f"eval/cfg{i}/{k}"]
         if inner.last_per_run is not None:  # the last evaluation, one value per seed
             row["per_seed"] = {k: np.asarray(v)[i].tolist() for k, v in inner.last_per_run.items()}
+        row["per_seed_curve"] = cql_cmd.per_seed_curve(result.history, score, args.seeds, prefix=f"cfg{i}/")
+        if "per_seed" not in row and row["per_seed_curve"]["updates"]:  # a report rebuilt from the log
+            row["per_seed"] = {score: row["per_seed_curve"][score][-1]}
         if training is not None:
             row["training"] = {k: {"mean": float(np.mean(v[i])), "per_seed": v[i].tolist()}
                                for k, v in training.items()}
         rows.append(row)
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
-               "updates": args.steps, "configs": rows, "runs": len(index), "compiled_step_traces": result.trace_count,
+               "updates": args.steps, "grid": list(grid), "configs": rows, "runs": len(index),
+               "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}
-    write(args, rows, metric, summary)
+    write(args, rows, score, summary)
     return summary
 
 
@@ -130,7 +140,7 @@ def write(args, rows, metric, summary):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    reported = ("q_s0", "mc_discounted_return", "per_seed", "training")
+    reported = ("q_s0", "mc_discounted_return", "per_seed", "per_seed_curve", "training")
     names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in reported]
     labels = [", ".join(f"{n}={r[n]:g}" for n in names) for r in rows]
     # the training metrics that differ between a sweep's configurations and explain its scores

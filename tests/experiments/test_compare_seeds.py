@@ -93,3 +93,81 @@ def test_runs_that_do_not_compare_are_refused_by_name(tmp_path):
     for argv in (["nolabel"], [f"a={ref}", f"a={ref}"], [f"a={ref}", "--last", "0"]):
         with pytest.raises(SystemExit):
             cs.main(argv)
+
+
+def _sweep(path, configs, updates=(10, 20, 30), grid=("cql_alpha",), curve=True):
+    """A sweep.json as experiments.sweep writes it: configs [(cql_alpha, scores [evaluations][seeds])]."""
+    path.mkdir()
+    rows = []
+    for alpha, scores in configs:
+        row = {"cql_alpha": alpha, "normalized_score_mean": float(np.mean(scores[-1])),
+               "per_seed": {"normalized_score": list(scores[-1])}}
+        if curve:
+            row["per_seed_curve"] = {"updates": list(updates), "normalized_score": [list(r) for r in scores]}
+        rows.append(row)
+    summary = {"algo": "cql", "env": "hopper", "dataset": "medium", "updates": updates[-1], "configs": rows}
+    if grid is not None:
+        summary["grid"] = list(grid)
+    (path / "sweep.json").write_text(json.dumps(summary))
+    return str(path)
+
+
+def test_a_sweep_becomes_one_group_per_configuration_with_holm_adjusted_tests(tmp_path, capsys):
+    sweep = _sweep(tmp_path / "sweep", [(0.0, [[0, 1, 2], [1, 2, 3], [2, 3, 4]]),
+                                        (5.0, [[5, 6, 7], [8, 9, 10], [9, 10, 11]]),
+                                        (10.0, [[1, 2, 3], [2, 3, 4], [2, 3, 5]])])
+    res = cs.main([sweep, "--last", "2", "--reference", "cql_alpha=5"])
+    assert [g["label"] for g in res["groups"]] == ["cql_alpha=5", "cql_alpha=0", "cql_alpha=10"]
+    np.testing.assert_allclose(res["groups"][0]["values"], [8.5, 9.5, 10.5])
+    np.testing.assert_allclose(res["groups"][2]["values"], [2.0, 3.0, 4.5])
+    assert res["groups"][1]["runs"][0]["config"] == "cql_alpha=0" and res["evaluations"] == [20, 30]
+    p = [t["p"] for t in res["tests"]]
+    assert all(t["reference"] == "cql_alpha=5" for t in res["tests"])
+    assert p == [pytest.approx(0.1)] * 2  # 3 against 3 fully separated: the most extreme 2 of 20 splits
+    # Holm with two tests: the smaller p doubled, the larger at least that (here both 0.2)
+    assert [t["p_holm"] for t in res["tests"]] == [pytest.approx(0.2)] * 2
+    assert "Holm-adjusted p = 0.200 over 2 tests" in capsys.readouterr().out
+    assert cs.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert cs.holm([0.5, 0.01]) == pytest.approx([0.5, 0.02])
+    # one configuration pooled with an experiments.cql run of other seeds, and compared with another
+    run = _run(tmp_path / "more", [[4, 4], [9, 9], [9, 9]])
+    res = cs.main([f"five={sweep}@1,{run}", f"ten={sweep}@2"])
+    np.testing.assert_allclose(res["groups"][0]["values"], [9, 10, 11, 9, 9])
+    assert "p_holm" not in res["tests"][0]  # a single test needs no adjustment
+    # a bare experiments.cql directory is a group named after it
+    assert cs.main([run])["groups"][0]["label"] == "more"
+    # a sweep from before sweep.json named its grid or kept curves: labelled by its fields, --last 1 only
+    old = _sweep(tmp_path / "old", [(1.0, [[1, 2], [3, 4], [5, 6]]), (2.0, [[1, 2], [3, 4], [7, 8]])],
+                 grid=None, curve=False)
+    res = cs.main([old])
+    assert [g["label"] for g in res["groups"]] == ["cql_alpha=1", "cql_alpha=2"]
+    assert res["groups"][1]["values"] == [7, 8]
+    with pytest.raises(cs.RunError, match=r"old@0 \(cql_alpha=1\): --last 2 needs a per-seed curve"):
+        cs.main([old, "--last", "2"])
+
+
+def test_sweep_groups_that_do_not_resolve_are_refused_by_name(tmp_path, capsys):
+    sweep = _sweep(tmp_path / "sweep", [(0.0, [[0, 1], [1, 2], [2, 3]]), (5.0, [[5, 6], [8, 9], [9, 10]])])
+    run = _run(tmp_path / "run", [[1, 2], [3, 4], [5, 6]])
+    with pytest.raises(cs.RunError, match=r"a sweep of 2 configurations; name one as .*sweep@i \(i from 0 to 1\)"):
+        cs.main([f"a={sweep}"])
+    with pytest.raises(cs.RunError, match="the sweep has configurations 0 to 1, not '2'"):
+        cs.main([f"a={sweep}@2"])
+    with pytest.raises(cs.RunError, match="not a sweep: drop @0"):
+        cs.main([f"a={run}@0"])
+    both = tmp_path / "both"
+    both.mkdir()
+    for name in ("results.json", "sweep.json"):
+        (both / name).write_text((tmp_path / ("run" if name == "results.json" else "sweep") / name).read_text())
+    with pytest.raises(cs.RunError, match="holds both results.json and sweep.json"):
+        cs.main([f"a={both}"])
+    (tmp_path / "notsweep").mkdir()
+    (tmp_path / "notsweep" / "sweep.json").write_text("[1, 2]")
+    with pytest.raises(cs.RunError, match="not a sweep report"):
+        cs.main([str(tmp_path / "notsweep")])
+    for argv, message in (([sweep, "--reference", "cql_alpha=7"], "--reference 'cql_alpha=7' names no group"),
+                          ([f"a={sweep}@1", f"b={sweep}@1"], "named more than once"),
+                          ([str(tmp_path / "nowhere")], "or a run or sweep directory")):
+        with pytest.raises(SystemExit):
+            cs.main(argv)
+        assert message in capsys.readouterr().err

@@ -95,9 +95,19 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     assert summary["runs"] == 4 and summary["compiled_step_traces"] == 1
     assert [r["cql_alpha"] for r in summary["configs"]] == [0.0, 5.0]
     assert all(np.isfinite(r["normalized_score_mean"]) for r in summary["configs"])
-    for r in summary["configs"]:  # the per-seed values behind each row's mean
+    for r in summary["configs"]:  # the per-seed values behind each row's mean, at every evaluation
         assert len(r["per_seed"]["normalized_score"]) == 2
         np.testing.assert_allclose(np.mean(r["per_seed"]["normalized_score"]), r["normalized_score_mean"], rtol=1e-5)
+        curve = r["per_seed_curve"]
+        assert curve["updates"] == [30, 60] and np.shape(curve["normalized_score"]) == (2, 2)
+        np.testing.assert_allclose(curve["normalized_score"][-1], r["per_seed"]["normalized_score"], rtol=1e-6)
+    assert summary["grid"] == ["cql_alpha"]
+    # the sweep's configurations compare seed by seed
+    from experiments import compare_seeds
+    cmp = compare_seeds.main([str(tmp_path), "--last", "2"])
+    assert [g["label"] for g in cmp["groups"]] == ["cql_alpha=0", "cql_alpha=5"] and cmp["evaluations"] == [30, 60]
+    np.testing.assert_allclose(cmp["groups"][1]["values"],
+                               np.mean(summary["configs"][1]["per_seed_curve"]["normalized_score"], axis=0))
     # the penalty makes the critic more conservative at the start states
     assert summary["configs"][1]["q_s0"] < summary["configs"][0]["q_s0"]
     # each configuration's own training metrics; the logged CSV row is their mean over all runs
@@ -111,6 +121,13 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     assert gaps[1] < gaps[0]  # the penalty shrinks the gap it penalises
     assert "cql_gap (last chunk)" in (tmp_path / "sweep.md").read_text()
     assert (tmp_path / "sweep.png").exists() and (tmp_path / "sweep.md").exists()
+    os.remove(tmp_path / "sweep.json")  # killed while writing its report: --resume rebuilds it from metrics.csv
+    rebuilt = sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,5", "--log-dir",
+                                     str(tmp_path), "--resume"])
+    for r, again in zip(summary["configs"], rebuilt["configs"]):
+        np.testing.assert_allclose(again["per_seed_curve"]["normalized_score"], r["per_seed_curve"]["normalized_score"],
+                                   rtol=1e-6)
+        np.testing.assert_allclose(again["per_seed"]["normalized_score"], r["per_seed"]["normalized_score"], rtol=1e-6)
     with pytest.raises(ValueError, match="cql_alpha"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="alpha_prime_lr acts in cql's Lagrange mode only"):

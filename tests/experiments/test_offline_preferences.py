@@ -142,6 +142,38 @@ def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(datas
         op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2), hidden=(8,), val=val, eval_every=0)
 
 
+def test_a_ranking_file_trains_on_whole_rankings_and_its_note_counts_rankings(dataset, tmp_path, capsys):
+    # 40 rankings of k = 3 segments of the dataset, ordered by their true returns (a person's file)
+    import jax.numpy as jnp
+    from rl_core.types import RankingBatch
+    path, ds = dataset
+    parts = [op.synthesise_preferences(ds, 40, 4, teachers_lib.make_teacher("oracle"), jax.random.PRNGKey(i)).a
+             for i in range(3)]
+    segments = jax.tree.map(lambda *x: jnp.stack(x, axis=1), *parts)  # [40, 3, H, ...]
+    order = jnp.argsort(-segments.reward.sum(-1), axis=-1).astype(jnp.int32)
+    ranks_path = str(tmp_path / "rankings.h5")
+    preference_data.save_rankings(ranks_path, RankingBatch(segments=segments, order=order, weight=jnp.ones(40)),
+                                  {"env": "point_mass"})
+    log = str(tmp_path / "rm")
+    summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--preferences", ranks_path,
+                       "--segment-length", "4", "--reward-updates", "60", "--reward-batch", "16",
+                       "--reward-eval-every", "20", "--reward-val-fraction", "0.25", "--heldout-queries", "200",
+                       "--reward-only", "--no-progress", "--log-dir", log])
+    rm = summary["reward_model"]
+    # 10 of the 40 rankings held out whole, each expanded into its 3 pairs; 30 rankings train (90 pairs)
+    assert summary["pairs"] == 120 and rm["val_pairs"] == 30 and rm["val_rankings"] == 10
+    out = capsys.readouterr().out
+    assert "on 30 held-out labelled pairs (from 10 rankings)" in out
+    # the note bounds the standard error by the 10 independent rankings, not the 30 pairs they share
+    assert "on 30 validation pairs from 10 rankings (fewer than 50 independent rankings" in out
+    assert "standard error of up to 0.16" in out
+    assert summary["reward_model"]["heldout_accuracy"] > 0.6  # true rankings of a dense reward teach it
+    # 60 independent pairs are enough; the same 60 pairs from 10 rankings are not
+    assert op.small_validation_note({"val_pairs": 60, "best_update": 20}) is None
+    assert op.small_validation_note({"val_pairs": 60, "val_rankings": 10, "best_update": 20}) is not None
+    assert op.small_validation_note({"val_pairs": 150, "val_rankings": 50, "best_update": 20}) is None
+
+
 def test_reward_only_stops_after_the_reward_model(dataset, tmp_path, capsys):
     path, _ = dataset
     log = str(tmp_path / "rm")
