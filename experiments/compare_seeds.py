@@ -13,7 +13,8 @@ random permutations (seeded, so the p value repeats). Seeds are treated as indep
 nothing is pooled across evaluations of one seed.
 With more than one group tested, each p value also gets Holm's step-down adjustment over the family of
 tests, for reading a sweep's several configurations against one reference.
-The table goes to stdout, and with `--out` to a JSON file (written atomically).
+The table goes to stdout, with `--out` to a JSON file, and with `--plot` each group's mean curve ± its
+standard error to a PNG (both written atomically).
 
     python -m experiments.compare_seeds runs/sweep-cql-hopper-medium-replay --last 3 --reference cql_alpha=5
 
@@ -31,7 +32,7 @@ import os
 
 import numpy as np
 
-from rl_core.logging import write_json
+from rl_core.logging import save_figure, write_json
 
 
 class RunError(ValueError):
@@ -89,10 +90,11 @@ def config_label(summary: dict, i: int) -> str:
     return ",".join(f"{n}={cfg[n]:g}" for n in names if n in cfg) or f"cfg{i}"
 
 
-def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
-    """(values [seeds], info) of one run: `DIR` (an `experiments.cql` run) or `DIR@i` (configuration i
-    of an `experiments.sweep` program): each seed's `metric` averaged over its last `last` evaluations,
-    and the run's env, dataset, updates and the evaluations averaged."""
+def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict, tuple | None]:
+    """(values [seeds], info, curve) of one run: `DIR` (an `experiments.cql` run) or `DIR@i` (configuration
+    i of an `experiments.sweep` program): each seed's `metric` averaged over its last `last` evaluations;
+    the run's env, dataset, updates and the evaluations averaged; and its whole per-seed curve of `metric`,
+    (updates [U], values [U, seeds]), or None where its report has none."""
     directory, at, index = path.rpartition("@") if "@" in path and not os.path.isdir(path) else (path, "", "")
     summary, kind = load_summary(directory)
     info = {"dir": path, "env": summary.get("env"), "dataset": summary.get("dataset"),
@@ -100,8 +102,8 @@ def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
     if kind == "run":
         if at:
             raise RunError(f"{path}: {directory} is an experiments.cql run, not a sweep: drop @{index}")
-        values, evals = seed_values(path, summary.get("per_seed_curve") or {}, summary.get("final_per_seed") or {},
-                                    metric, last)
+        curve = summary.get("per_seed_curve") or {}
+        values, evals = seed_values(path, curve, summary.get("final_per_seed") or {}, metric, last)
     else:
         n = len(summary["configs"])
         if not at:
@@ -111,10 +113,12 @@ def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict]:
             raise RunError(f"{path}: the sweep has configurations 0 to {n - 1}, not {index!r}")
         cfg = summary["configs"][int(index)]
         info["config"] = config_label(summary, int(index))
-        values, evals = seed_values(f"{path} ({info['config']})", cfg.get("per_seed_curve") or {},
-                                    cfg.get("per_seed") or {}, metric, last)
+        curve = cfg.get("per_seed_curve") or {}
+        values, evals = seed_values(f"{path} ({info['config']})", curve, cfg.get("per_seed") or {}, metric, last)
     info["evaluations"] = evals if evals is not None else [summary.get("updates")]
-    return values, info
+    whole = ((list(curve["updates"]), np.asarray(curve[metric], np.float64))
+             if metric in curve and curve.get("updates") else None)
+    return values, info, whole
 
 
 def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, seed: int = 0) -> dict:
@@ -170,6 +174,37 @@ def holm(p_values: list[float]) -> list[float]:
     return out
 
 
+def plot_curves(groups: list[dict], metric: str, path: str) -> None:
+    """Each group's mean per-seed curve ± its standard error, its seeds pooled across its runs, to a PNG at
+    `path` (written atomically). Every run needs a per-seed curve at the same updates."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    updates = None
+    for g in groups:
+        for info, curve in zip(g["runs"], g["curves"]):
+            if curve is None:
+                raise RunError(f"{info['dir']}: --plot needs a per-seed curve of {metric!r}, which its report lacks")
+            if updates is None:
+                updates = curve[0]
+            elif curve[0] != updates:
+                raise RunError(f"{info['dir']}: --plot needs every run evaluated at the same updates; its "
+                               f"{curve[0]} differ from {updates}")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for g in groups:
+        values = np.concatenate([c[1] for c in g["curves"]], axis=1)  # [evaluations, pooled seeds]
+        mean = values.mean(1)
+        se = values.std(1, ddof=1) / math.sqrt(values.shape[1]) if values.shape[1] > 1 else np.zeros_like(mean)
+        ax.plot(updates, mean, label=f"{g['label']} ({values.shape[1]} seeds)")
+        ax.fill_between(updates, mean - se, mean + se, alpha=0.2)
+    ax.set(xlabel="gradient updates", ylabel=metric, title="mean over seeds ± standard error")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("groups", nargs="+",
@@ -183,6 +218,7 @@ def main(argv=None) -> dict:
                    help="exact test up to this many splits, else this many random permutations")
     p.add_argument("--seed", type=int, default=0, help="the random permutations' seed (beyond --max-splits)")
     p.add_argument("--reference", default=None, help="the group the others are tested against (default: the first)")
+    p.add_argument("--plot", default=None, help="also draw each group's mean curve over training to this PNG")
     p.add_argument("--out", default=None, help="also write the comparison as JSON here")
     args = p.parse_args(argv)
     if args.last < 1:
@@ -207,12 +243,13 @@ def main(argv=None) -> dict:
         p.error(f"{', '.join(twice)} named more than once: its seeds would be counted twice")
     groups = []
     for label, dirs in specs:
-        values, infos = [], []
+        values, infos, curves = [], [], []
         for d in dirs:
-            v, info = read_run(d, args.metric, args.last)
+            v, info, curve = read_run(d, args.metric, args.last)
             values.append(v)
             infos.append(info)
-        groups.append({"label": label, "values": np.concatenate(values), "runs": infos})
+            curves.append(curve)
+        groups.append({"label": label, "values": np.concatenate(values), "runs": infos, "curves": curves})
     envs = {info["env"] for g in groups for info in g["runs"]}
     if len(envs) > 1:
         raise RunError(f"the runs are of different envs {sorted(map(str, envs))}: their scores do not compare")
@@ -224,6 +261,8 @@ def main(argv=None) -> dict:
     what = args.metric + ("" if args.last == 1 else f", mean of the last {args.last} evaluations")
     lines = [f"| group ({what}) | seeds | mean ± std | median | standard error | per seed |",
              "| --- | --- | --- | --- | --- | --- |"]
+    if args.plot:
+        plot_curves(groups, args.metric, args.plot)
     rows = []
     for g in groups:
         a = g["values"]

@@ -6,10 +6,13 @@
 Every (configuration, seed) pair is one slice of a single `jit(vmap(step))`, so 5 values x 8 seeds
 compile once and train together. `--grid name=v1,v2,...` may be repeated for a Cartesian product;
 names are fields of the algorithm's hparams (CQLHparams, SACHparams, IQLHparams, BCHparams). Other
-arguments are those of `experiments.cql`. Writes `sweep.md`, `sweep.json` and `sweep.png` (final
-score per configuration, mean ± std over seeds, and in `sweep.json` each seed's value at the last
-evaluation, `per_seed`, and at every evaluation, `per_seed_curve`) to --log-dir. Configurations compare
-seed by seed with `python -m experiments.compare_seeds LOG_DIR` (a permutation test against the first).
+arguments are those of `experiments.cql`. Writes to --log-dir `sweep.md` (the final score per
+configuration, mean ± std over seeds), `sweep.png` (those as bars, beside each configuration's mean
+learning curve) and `sweep.json` (also each seed's value at the last evaluation, `per_seed`, and at
+every evaluation, `per_seed_curve`). Configurations compare seed by seed with
+`python -m experiments.compare_seeds LOG_DIR` (a permutation test against the first).
+A report rebuilt by --resume after a kill during its writing comes from metrics.csv, which keeps the
+per-seed scores but not the per-configuration training metrics (`training`: cql_gap, alpha_prime).
 """
 from __future__ import annotations
 
@@ -156,10 +159,22 @@ def write(args, rows, metric, summary):
                                        + [f"{r['training'][k]['mean']:.3g}" for k in shown]) + " |")
     text = "\n".join(lines)
     print(f"{summary['runs']} runs ({len(rows)} configurations x {args.seeds} seeds) in one program:\n" + text)
-    fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(rows)), 3.5))
+    fig, (ax, ax_curves) = plt.subplots(1, 2, figsize=(max(4, 1.2 * len(rows)) + 5, 3.8))
     ax.bar(range(len(rows)), [r[metric + "_mean"] for r in rows], yerr=[r[metric + "_std"] for r in rows], capsize=4)
     ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right")
-    ax.set(ylabel=metric, title=f"{args.algo} on {args.env} {args.dataset_path or args.dataset} ({args.seeds} seeds)")
+    ax.set(ylabel=f"final {metric}", title=f"{args.algo} on {args.env} {args.dataset_path or args.dataset} "
+                                           f"({args.seeds} seeds)")
+    for r, label in zip(rows, labels):  # each configuration's learning curve: the mean of its seeds' curves
+        curve = r.get("per_seed_curve") or {}
+        if curve.get("updates"):
+            values = np.asarray(curve[metric], np.float64)  # [evaluations, seeds]
+            mean = values.mean(1)
+            se = values.std(1, ddof=1) / np.sqrt(values.shape[1]) if values.shape[1] > 1 else np.zeros_like(mean)
+            ax_curves.plot(curve["updates"], mean, label=label)
+            ax_curves.fill_between(curve["updates"], mean - se, mean + se, alpha=0.2)
+    ax_curves.set(xlabel="gradient updates", ylabel=metric, title="mean over seeds ± standard error")
+    if ax_curves.lines:
+        ax_curves.legend(fontsize=7)
     fig.tight_layout()
     write_text(os.path.join(args.log_dir, "sweep.md"), text + "\n")
     write_json(os.path.join(args.log_dir, "sweep.json"), summary)

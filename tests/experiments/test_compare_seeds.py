@@ -171,3 +171,28 @@ def test_sweep_groups_that_do_not_resolve_are_refused_by_name(tmp_path, capsys):
         with pytest.raises(SystemExit):
             cs.main(argv)
         assert message in capsys.readouterr().err
+
+
+def test_plot_draws_each_groups_pooled_mean_curve(tmp_path, monkeypatch):
+    ref = _run(tmp_path / "ref", [[1, 2, 3], [10, 11, 12], [20, 21, 22]])
+    ref2 = _run(tmp_path / "ref2", [[0, 0, 0], [13, 14, 15], [23, 24, 25]])
+    sweep = _sweep(tmp_path / "sweep", [(0.0, [[0, 1], [1, 2], [2, 3]]), (5.0, [[5, 6], [8, 9], [9, 10]])])
+    drawn = []
+    real_plot = cs.plot_curves
+
+    def spy(groups, metric, path):  # draw, then record what was drawn
+        real_plot(groups, metric, path)
+        drawn.extend((g["label"], np.concatenate([c[1] for c in g["curves"]], axis=1)) for g in groups)
+    monkeypatch.setattr(cs, "plot_curves", spy)
+    png = tmp_path / "curves.png"
+    cs.main([f"ref={ref},{ref2}", f"five={sweep}@1", "--plot", str(png)])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [d[0] for d in drawn] == ["ref", "five"]
+    np.testing.assert_allclose(drawn[0][1].mean(1), [1.0, 12.5, 22.5])  # six pooled seeds per evaluation
+    assert drawn[1][1].shape == (3, 2)
+    old = _run(tmp_path / "old", [[1, 2], [3, 4], [5, 6]], curve=False)
+    with pytest.raises(cs.RunError, match="old: --plot needs a per-seed curve"):
+        cs.main([f"ref={ref}", f"old={old}", "--plot", str(png)])
+    later = _run(tmp_path / "later", [[1, 2], [3, 4], [5, 6], [7, 8]], updates=(5, 10, 20, 30))
+    with pytest.raises(cs.RunError, match=r"later: --plot needs every run evaluated at the same updates"):
+        cs.main([f"ref={ref}", f"later={later}", "--plot", str(png)])  # the last evaluations agree, the curves not
