@@ -123,3 +123,40 @@ def test_classifier_probe_finds_the_one_dimension_a_classifier_uses():
     assert out["positives_kept"][0] == 1.0 and out["policy_flipped"][0] == out["policy_classified_success"]
     assert out["positives_kept"][1] < 0.05 and out["policy_flipped"][1] == 1.0
     assert len(out["positive_mean"]) == 2 and out["policy_std"][1] > 0.5
+
+
+def test_early_stopping_rules_pick_checkpoints_by_hand_and_the_bench_runs(tmp_path):
+    from experiments.bench import early_stopping as es
+    # 2 splits x 4 checkpoints (every 10 updates), validation sizes 5 and 50
+    accuracy = np.array([[0.6, 0.8, 0.7, 0.75], [0.5, 0.6, 0.9, 0.7]])
+    teacher = np.zeros((2, 4, 2))
+    teacher[:, :, 0] = [[0.5, 0.4, 0.3, 0.6], [0.1, 0.5, 0.5, 0.5]]  # 5 pairs: minima at 3rd and 1st
+    teacher[:, :, 1] = [[0.5, 0.2, 0.3, 0.3], [0.4, 0.3, 0.2, 0.2]]  # 50 pairs: minima at 2nd and 3rd (first of ties)
+    oracle = np.ones((2, 4, 2))  # a flat curve: the first checkpoint is kept
+    rules = es.summarise(teacher, oracle, accuracy, (5, 50), eval_every=10)
+    assert rules["last update"]["kept_update"] == [40, 40]
+    assert rules["best held-out accuracy (upper bound)"]["kept_update"] == [20, 30]
+    small = rules["lowest validation loss, 5 teacher-labelled pairs"]
+    assert small["kept_update"] == [30, 10] and small["heldout_accuracy"] == [0.7, 0.5]
+    assert small["mean_gain_over_last"] == pytest.approx(((0.7 - 0.75) + (0.5 - 0.7)) / 2)
+    assert small["splits_worse_than_last"] == 2 and small["splits_better_than_last"] == 0
+    assert rules["lowest validation loss, 50 teacher-labelled pairs"]["kept_update"] == [20, 30]
+    assert rules["lowest validation loss, 50 oracle-labelled pairs"]["kept_update"] == [10, 10]
+    # the whole bench on a tiny point-mass dataset: one teacher, two vmapped splits
+    import os
+    import envs
+    from envs.collection import collect_dataset, uniform_policy
+    from rl_core import datasets
+    env = envs.make("point_mass", 4, backend="jax", max_episode_steps=50)
+    datasets.save(str(tmp_path / "point_mass-medium-replay.h5"),
+                  collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 200, {"env": "point_mass"}))
+    res = es.main(["--env", "point_mass", "--backend", "jax", "--data-dir", str(tmp_path), "--teachers", "mistake",
+                   "--train-pairs", "30", "--val-sizes", "4", "10", "--heldout", "50", "--splits", "2", "--updates",
+                   "40", "--eval-every", "20", "--batch", "8", "--hidden", "8", "--segment-length", "4",
+                   "--out", str(tmp_path / "out")])
+    mistake = res["teachers"]["mistake"]
+    assert 0.5 < mistake["train_label_agreement_with_oracle"] < 1.0  # about 0.9: some labels are flipped
+    assert len(mistake["heldout_accuracy_curve_mean"]) == 2 and len(mistake["rules"]) == 6
+    assert os.path.exists(tmp_path / "out" / "early_stopping.json")
+    with pytest.raises(SystemExit):
+        es.main(["--data-dir", str(tmp_path), "--updates", "45", "--eval-every", "20"])
