@@ -36,13 +36,15 @@ case $part in
     # one process per setting, compiling side by side, timing one at a time. (A process with the
     # whole while loop in CUDA graphs was tried on 2026-12-14 and gained nothing: NOTES.md.) The
     # third process is the fastest precision with jax's RngBitGenerator PRNG instead of threefry.
+    # fused only: fused-flat and fused-merged gained nothing over it on an H100 at default precision
+    # (2026-12-21, results/2026-12-21f_h100_cql_speed_variants.json).
     rm -rf /tmp/cql_barrier
     common="--updates 1000 --seeds 1 32 --unroll 4 --barrier /tmp/cql_barrier --barrier-count 3 --barrier-timeout 240"
     L=${CQL_LIMIT:-540}
     for setting in default:threefry2x32 bf16-critic:threefry2x32 bf16-critic:unsafe_rbg; do
       IFS=: read -r prec prng <<< "$setting"
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $L python -m experiments.bench.cql_speed $common --precision $prec \
-        --prng $prng --label prng=$prng --variant fused fused-flat fused-merged --profile /tmp/cql_prof_${prec}_$prng \
+        --prng $prng --label prng=$prng --variant fused --profile /tmp/cql_prof_${prec}_$prng \
         --out "$OUT/cql_speed_${prec}_$prng.json" > "$OUT/cql_${prec}_$prng.raw.log" 2>&1 &
     done
     wait
