@@ -13,10 +13,13 @@ trains on `--train-pairs` teacher-labelled pairs, and every `--eval-every` updat
   - its validation loss on nested validation sets of each `--val-sizes` size, once with the teacher's
     labels (what the command stops on) and once with the oracle's labels of the same pairs (a clean
     validation set, which no real run has);
+    and its accuracy on the same validation sets (both labellings);
   - its accuracy on `--heldout` fresh oracle-labelled pairs (as the command's held-out accuracy).
 A stopping rule is a choice of checkpoint along that one training run: the last update, the lowest
-teacher-labelled or oracle-labelled validation loss at each size, and the best held-out accuracy (an
-upper bound no rule can know). The validation pairs are extra labels here: the training set is the same
+teacher-labelled or oracle-labelled validation loss at each size, the highest validation accuracy at
+each size (a small split's accuracy moves in steps of 1/m, so checkpoints tie: one rule keeps the
+latest of the tied ones, another the first), and the best held-out accuracy (an upper bound no rule
+can know). The validation pairs are extra labels here: the training set is the same
 for every rule, so the rules differ only in the checkpoint they keep (a run with `--reward-val-fraction
 0` would also train on the 20 pairs the command holds out; that is not measured). Splits are vmapped
 in one compiled program per teacher. Results go to `<out>/early_stopping.json`.
@@ -54,7 +57,8 @@ def split_pairs(ds, teacher_name: str, labeller, train_pairs: int, val_pairs: in
 
 def make_trace(rm, obs_dim: int, action_dim: int, updates: int, batch: int, eval_every: int, val_sizes):
     """`trace(key, train, val_teacher, val_oracle, held) -> (teacher_losses [C, V], oracle_losses [C, V],
-    heldout_accuracy [C])` at each of the C = updates / eval_every checkpoints, for one split."""
+    heldout_accuracy [C], teacher_accuracy [C, V], oracle_accuracy [C, V])` at each of the
+    C = updates / eval_every checkpoints, for one split (the last two: accuracy on each validation prefix)."""
     chunks = updates // eval_every
 
     def trace(key, train, val_teacher, val_oracle, held):
@@ -66,13 +70,14 @@ def make_trace(rm, obs_dim: int, action_dim: int, updates: int, batch: int, eval
             i = jax.random.randint(k, (batch,), 0, n)
             return rm.update(s, jax.tree.map(lambda x: x[i], train))[0], None
 
-        def losses(s, val):  # the command's validation loss (weighted by the answered pairs) on each prefix
-            return jnp.stack([rm.evaluate(s, jax.tree.map(lambda x: x[:m], val))["preference_loss"]
-                              for m in val_sizes])
+        def metrics(s, val):  # the command's validation loss (weighted by the answered pairs) and accuracy, per prefix
+            ev = [rm.evaluate(s, jax.tree.map(lambda x: x[:m], val)) for m in val_sizes]
+            return (jnp.stack([e["preference_loss"] for e in ev]), jnp.stack([e["preference_accuracy"] for e in ev]))
 
         def chunk(s, ks):
             s, _ = jax.lax.scan(one, s, ks)
-            return s, (losses(s, val_teacher), losses(s, val_oracle), true_order_accuracy(rm, s, held.a, held.b))
+            (tl, ta), (ol, oa) = metrics(s, val_teacher), metrics(s, val_oracle)
+            return s, (tl, ol, true_order_accuracy(rm, s, held.a, held.b), ta, oa)
 
         keys = jax.random.split(k_steps, chunks * eval_every).reshape(chunks, eval_every, -1)
         _, out = jax.lax.scan(chunk, state, keys)
@@ -80,13 +85,22 @@ def make_trace(rm, obs_dim: int, action_dim: int, updates: int, batch: int, eval
     return trace
 
 
-def summarise(teacher_losses, oracle_losses, accuracy, val_sizes, eval_every: int) -> dict:
-    """Per stopping rule: the kept update and the held-out accuracy there, per split, and their means."""
+def summarise(teacher_losses, oracle_losses, accuracy, val_sizes, eval_every: int, teacher_accuracy=None,
+              oracle_accuracy=None) -> dict:
+    """Per stopping rule: the kept update and the held-out accuracy there, per split, and their means.
+    Losses and validation accuracies are [splits, checkpoints, validation sizes]; `accuracy` (held out)
+    is [splits, checkpoints]. The accuracy rules come only with the validation accuracies."""
     s, c = accuracy.shape
     rules = {"last update": np.full(s, c - 1), "best held-out accuracy (upper bound)": accuracy.argmax(1)}
     for j, m in enumerate(val_sizes):
         rules[f"lowest validation loss, {m} teacher-labelled pairs"] = teacher_losses[:, :, j].argmin(1)
         rules[f"lowest validation loss, {m} oracle-labelled pairs"] = oracle_losses[:, :, j].argmin(1)
+        for labels, acc in (("teacher", teacher_accuracy), ("oracle", oracle_accuracy)):
+            if acc is not None:
+                a = np.asarray(acc)[:, :, j]
+                rules[f"highest validation accuracy, {m} {labels}-labelled pairs (latest of ties)"] = \
+                    c - 1 - a[:, ::-1].argmax(1)
+                rules[f"highest validation accuracy, {m} {labels}-labelled pairs (first of ties)"] = a.argmax(1)
     last = accuracy[:, -1]
     out = {}
     for name, idx in rules.items():
@@ -147,11 +161,12 @@ def main(argv=None) -> dict:
                               jax.random.PRNGKey(1000 * args.seed + s)) for s in range(args.splits)]
         batched = jax.tree.map(lambda *x: jnp.stack(x), *splits)
         keys = jnp.stack([jax.random.PRNGKey(args.seed * 1000 + 500 + s) for s in range(args.splits)])
-        teacher_losses, oracle_losses, accuracy = (np.asarray(x, np.float64) for x in trace(keys, *batched))
+        teacher_losses, oracle_losses, accuracy, teacher_acc, oracle_acc = (
+            np.asarray(x, np.float64) for x in trace(keys, *batched))
         train_agreement = float(np.mean([np.mean(np.asarray(t.label) == np.asarray(
             teachers_lib.teacher_label(jax.random.PRNGKey(0), teachers_lib.TeacherParams(), t.a.reward,
                                        t.b.reward)[0])) for t, *_ in splits]))
-        rules = summarise(teacher_losses, oracle_losses, accuracy, val_sizes, args.eval_every)
+        rules = summarise(teacher_losses, oracle_losses, accuracy, val_sizes, args.eval_every, teacher_acc, oracle_acc)
         result["teachers"][name] = {"train_label_agreement_with_oracle": train_agreement, "rules": rules,
                                     "heldout_accuracy_curve_mean": accuracy.mean(0).tolist()}
         print(f"{name}: training labels agree with the oracle on {train_agreement:.3f}; held-out accuracy by "

@@ -24,6 +24,18 @@ def _stats(event) -> dict:
         return {}
 
 
+def is_kernel_line(name: str) -> bool:
+    """Whether a device plane's line holds kernels: a stream that computes.
+
+    "XLA Modules"/"XLA Ops" lines duplicate the kernels as spans, and a stream named only for copies
+    ("Stream #3(MemcpyH2D)") overlaps the compute streams, so both are left out. A stream that both
+    copies and computes ("Stream #14(MemcpyD2D,Compute)", the only stream of a one-seed CQL loop on an
+    H200) is kept: before 2026-12-21 it was dropped, and that loop's profile came out empty.
+    """
+    n = name.lower()
+    return "stream" in n and ("compute" in n or "memcpy" not in n)
+
+
 def kernel_summary(trace_dir: str, units: int = 1, top: int = 25) -> dict:
     """Aggregate device kernel time in the newest trace under `trace_dir`, per `units` (e.g. updates)."""
     from jax.profiler import ProfileData
@@ -40,8 +52,7 @@ def kernel_summary(trace_dir: str, units: int = 1, top: int = 25) -> dict:
         planes.append(plane.name)
         for line in plane.lines:
             line_names.add(line.name)
-            # kernels run on stream lines; "XLA Modules"/"XLA Ops" lines duplicate them as spans
-            if "stream" not in line.name.lower() or "memcpy" in line.name.lower():
+            if not is_kernel_line(line.name):
                 continue
             for ev in line.events:
                 # the kernel's own name: inside a CUDA graph the `hlo_op` stat names the command buffer

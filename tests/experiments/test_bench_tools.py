@@ -35,6 +35,16 @@ def test_profile_summary_reports_a_trace_without_device_kernels(tmp_path):
     assert "no .xplane.pb" in gpu_profile.kernel_summary(str(tmp_path / "empty"))["error"]
 
 
+def test_profile_counts_streams_that_compute_and_skips_span_and_copy_lines():
+    # the first two line names are from the 2026-12-21 H200 traces
+    assert gpu_profile.is_kernel_line("Stream #14(MemcpyD2D,Compute)")  # one-seed CQL's only stream
+    assert gpu_profile.is_kernel_line("Stream #14(Compute,MemcpyD2D)")
+    assert gpu_profile.is_kernel_line("Stream #7")
+    assert not gpu_profile.is_kernel_line("Stream #3(MemcpyH2D)")
+    assert not gpu_profile.is_kernel_line("XLA Modules")
+    assert not gpu_profile.is_kernel_line("XLA Ops")
+
+
 def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path, capsys):
     import json
     from experiments.bench import preference_bench as pb
@@ -142,6 +152,13 @@ def test_early_stopping_rules_pick_checkpoints_by_hand_and_the_bench_runs(tmp_pa
     assert small["splits_worse_than_last"] == 2 and small["splits_better_than_last"] == 0
     assert rules["lowest validation loss, 50 teacher-labelled pairs"]["kept_update"] == [20, 30]
     assert rules["lowest validation loss, 50 oracle-labelled pairs"]["kept_update"] == [10, 10]
+    assert not any(r.startswith("highest validation accuracy") for r in rules)  # no accuracies given
+    val_acc = np.zeros((2, 4, 2))
+    val_acc[:, :, 0] = [[0.6, 0.8, 0.8, 0.4], [0.2, 0.2, 0.2, 0.2]]  # 5 pairs: ties at 2nd/3rd, all four
+    rules = es.summarise(teacher, oracle, accuracy, (5, 50), 10, val_acc, np.ones((2, 4, 2)))
+    assert rules["highest validation accuracy, 5 teacher-labelled pairs (latest of ties)"]["kept_update"] == [30, 40]
+    assert rules["highest validation accuracy, 5 teacher-labelled pairs (first of ties)"]["kept_update"] == [20, 10]
+    assert rules["highest validation accuracy, 50 oracle-labelled pairs (latest of ties)"]["kept_update"] == [40, 40]
     # the whole bench on a tiny point-mass dataset: one teacher, two vmapped splits
     import os
     import envs
@@ -156,7 +173,7 @@ def test_early_stopping_rules_pick_checkpoints_by_hand_and_the_bench_runs(tmp_pa
                    "--out", str(tmp_path / "out")])
     mistake = res["teachers"]["mistake"]
     assert 0.5 < mistake["train_label_agreement_with_oracle"] < 1.0  # about 0.9: some labels are flipped
-    assert len(mistake["heldout_accuracy_curve_mean"]) == 2 and len(mistake["rules"]) == 6
+    assert len(mistake["heldout_accuracy_curve_mean"]) == 2 and len(mistake["rules"]) == 14
     assert os.path.exists(tmp_path / "out" / "early_stopping.json")
     with pytest.raises(SystemExit):
         es.main(["--data-dir", str(tmp_path), "--updates", "45", "--eval-every", "20"])

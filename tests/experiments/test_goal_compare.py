@@ -31,6 +31,15 @@ def test_targets_pass_fail_and_inconclusive():
     assert line.startswith("PASS adversarial success 0.800 >= 0.8 x oracle 0.900")
     assert line.endswith("the run stopped at 2 of 3 env steps, where the oracle had 0.300")
     assert gc.final(rows["oracle"], "true_success_rate", 2, end=2)[0] == pytest.approx(0.2)
+    # an oracle cut short sets the budget: the adversarial run is taken at the oracle's last step
+    rows = {"oracle": _row([0.1, 0.5], [0, 0]), "adversarial": _row([0.1, 0.3, 0.9], [-1, -1, -1])}
+    line = gc.check_targets(rows, 1)[0]
+    assert line.startswith("FAIL adversarial success 0.300 >= 0.8 x oracle 0.500")
+    assert line.endswith("the oracle stopped at 2 of 3 env steps, so this run is taken there too (it ended at 0.900)")
+    rows["adversarial"]["env_steps"] = [2, 4, 6]  # logged at other steps: no common point, so the line says so
+    line = gc.check_targets(rows, 1)[0]
+    assert line.startswith("PASS adversarial success 0.900")
+    assert line.endswith("not the same budget: the oracle stopped at 2 env steps, this run at 6")
 
 
 def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
