@@ -32,7 +32,7 @@ import os
 
 import numpy as np
 
-from rl_core.logging import save_figure, write_json
+from rl_core.logging import plot_mean_se, save_figure, write_json
 
 
 class RunError(ValueError):
@@ -194,10 +194,7 @@ def plot_curves(groups: list[dict], metric: str, path: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for g in groups:
         values = np.concatenate([c[1] for c in g["curves"]], axis=1)  # [evaluations, pooled seeds]
-        mean = values.mean(1)
-        se = values.std(1, ddof=1) / math.sqrt(values.shape[1]) if values.shape[1] > 1 else np.zeros_like(mean)
-        ax.plot(updates, mean, label=f"{g['label']} ({values.shape[1]} seeds)")
-        ax.fill_between(updates, mean - se, mean + se, alpha=0.2)
+        plot_mean_se(ax, updates, values, f"{g['label']} ({values.shape[1]} seeds)")
     ax.set(xlabel="gradient updates", ylabel=metric, title="mean over seeds ± standard error")
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -27,7 +27,7 @@ from agents.cql import LAGRANGE_ONLY_HPARAMS
 from experiments import cql as cql_cmd
 from rl_core import driver, sweep
 from rl_core import hparams as hp_lib
-from rl_core.logging import save_figure, write_json, write_text
+from rl_core.logging import plot_mean_se, save_figure, write_json, write_text
 from rl_core.offline import make_offline_step
 
 
@@ -167,11 +167,7 @@ def write(args, rows, metric, summary):
     for r, label in zip(rows, labels):  # each configuration's learning curve: the mean of its seeds' curves
         curve = r.get("per_seed_curve") or {}
         if curve.get("updates"):
-            values = np.asarray(curve[metric], np.float64)  # [evaluations, seeds]
-            mean = values.mean(1)
-            se = values.std(1, ddof=1) / np.sqrt(values.shape[1]) if values.shape[1] > 1 else np.zeros_like(mean)
-            ax_curves.plot(curve["updates"], mean, label=label)
-            ax_curves.fill_between(curve["updates"], mean - se, mean + se, alpha=0.2)
+            plot_mean_se(ax_curves, curve["updates"], curve[metric], label)  # [evaluations, seeds]
     ax_curves.set(xlabel="gradient updates", ylabel=metric, title="mean over seeds ± standard error")
     if ax_curves.lines:
         ax_curves.legend(fontsize=7)

@@ -125,6 +125,17 @@ def save_figure(fig, path: str, dpi: int = 110) -> None:
         fig.savefig(tmp, dpi=dpi)
 
 
+def plot_mean_se(ax, x, values, label: str) -> None:
+    """One learning curve on a matplotlib axis: the mean over seeds of `values` ([points, seeds]) ±
+    its standard error (std with ddof 1 over √seeds; no band for one seed)."""
+    import numpy as np
+    values = np.asarray(values, np.float64)
+    mean = values.mean(1)
+    se = values.std(1, ddof=1) / np.sqrt(values.shape[1]) if values.shape[1] > 1 else np.zeros_like(mean)
+    ax.plot(x, mean, label=label)
+    ax.fill_between(x, mean - se, mean + se, alpha=0.2)
+
+
 _REQUIRED = object()
 
 
