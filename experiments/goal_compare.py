@@ -14,7 +14,10 @@ instead of log D (not run by default).
 Writes <out>/<task>-results.json (per-chunk mean and std over seeds of the true success rate and
 the classifier reward, plus wall-clock), a PNG plot of both curves, and a markdown table, and
 checks the issue's targets: adversarial >= 80% of the oracle's final success rate, and the naive
-run's classifier reward rising while its true success stays below the adversarial run's.
+run's classifier reward rising while its true success stays below the adversarial run's. When the
+oracle was cut short by a time limit, a longer row is taken at the oracle's last step (the same
+budget); a row cut before the oracle's end keeps its own final value, and the line says where the
+oracle was then.
 Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
 several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
 
