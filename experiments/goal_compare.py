@@ -263,7 +263,9 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         k = success_key(rows["oracle"], rows["adversarial"])
         o = final(rows["oracle"], k, chunks)[0]
         a, budget = against_oracle(rows["adversarial"], rows["oracle"], k, chunks)
-        verdict = "INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1 else "PASS" if a >= 0.8 * o else "FAIL"
+        verdict = ("INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1
+                   else "NO VERDICT (not the same budget)" if "not the same budget" in budget
+                   else "PASS" if a >= 0.8 * o else "FAIL")
         lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
                      + budget)
     if "naive" in rows and "adversarial" in rows:

@@ -38,7 +38,7 @@ def test_targets_pass_fail_and_inconclusive():
     assert line.endswith("the oracle stopped at 2 of 3 env steps, so this run is taken there too (it ended at 0.900)")
     rows["adversarial"]["env_steps"] = [2, 4, 6]  # logged at other steps: no common point, so the line says so
     line = gc.check_targets(rows, 1)[0]
-    assert line.startswith("PASS adversarial success 0.900")
+    assert line.startswith("NO VERDICT (not the same budget) adversarial success 0.900")
     assert line.endswith("not the same budget: the oracle stopped at 2 env steps, this run at 6")
 
 
