@@ -8,9 +8,10 @@
    dataset's episodes (never across an episode boundary), labelled by a B-Pref teacher from the
    hidden rewards, and written to <log-dir>/preferences.h5 so they can be reused.
 3. A Bradley-Terry reward-model ensemble is trained on them (one compiled scan). `--reward-val-fraction`
-   (default 0.1) of the labelled pairs (whole rankings, for a ranking file) are held out: their loss is
-   computed every `--reward-eval-every` updates and the parameters with the lowest one are kept. This
-   needs no true reward, so it works for human labels too; `--heldout-queries` fresh pairs labelled by
+   (default 0.1) of the labelled pairs (whole rankings, for a ranking file) are held out: their loss and
+   accuracy are computed every `--reward-eval-every` updates and the parameters of the lowest loss are
+   kept (`--reward-stop-on accuracy`: of the highest accuracy, ties to the latest). This needs no true
+   reward, so it works for human labels too; `--heldout-queries` fresh pairs labelled by
    the oracle from the dataset's rewards measure the model against the truth where there is one.
    `--reward-only` stops here.
    `--teacher ai` is RLAIF: the queries are labelled not from the hidden rewards but by an AI labeller,
@@ -147,11 +148,14 @@ def split_holdout(prefs, val_fraction: float, key):
 
 def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
                        hidden=(256, 256, 256), reward_shift: float = 0.0, val: PreferenceBatch | None = None,
-                       eval_every: int = 100, ensemble_size: int = 3):
+                       eval_every: int = 100, ensemble_size: int = 3, stop_on: str = "loss"):
     """Fit a Bradley-Terry ensemble to `prefs` with `updates` steps of `batch` random pairs, in one compiled
-    program. With `val` (held-out pairs), the validation loss is computed every `eval_every` updates and
-    the parameters with the lowest one are returned (early stopping by best checkpoint); without it, the
-    last parameters. Returns (model, state, metrics)."""
+    program. With `val` (held-out pairs), the validation loss and accuracy are computed every `eval_every`
+    updates and the parameters of the best checkpoint are returned (early stopping): with `stop_on="loss"`
+    the lowest validation loss (the first of ties), with `stop_on="accuracy"` the highest validation
+    accuracy, ties going to the latest checkpoint (an accuracy on m pairs moves in steps of 1/m, so ties
+    are common; among them the latest has trained most). A checkpoint whose validation loss is not
+    finite is never kept. Without `val`, the last parameters. Returns (model, state, metrics)."""
     rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden), ensemble_size=ensemble_size))
     state = rm.init(key, obs_dim, action_dim, PreferenceHparams(reward_shift=reward_shift))
     n = prefs.label.shape[0]
@@ -159,6 +163,8 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
         raise ValueError("the preference set is empty (every query was skipped?)")
     if eval_every < 1:
         raise ValueError(f"--reward-eval-every must be at least 1, got {eval_every}")
+    if stop_on not in STOP_RULES:
+        raise ValueError(f"--reward-stop-on must be one of {STOP_RULES}, got {stop_on!r}")
     keys = jax.random.split(jax.random.fold_in(key, 1), updates)
 
     def one(s, k):
@@ -170,21 +176,28 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
         return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
 
     # chunks of eval_every updates (and a shorter last one when eval_every does not divide updates), each
-    # followed by a validation pass; the best state so far rides in the carry
+    # followed by a validation pass; the best state so far rides in the carry, with its score (lower is
+    # better: the loss, or minus the accuracy), its loss and its step
     n_full, rem = divmod(updates, eval_every)
 
     def chunk(carry, ks):
         state, best = carry
         state, m = jax.lax.scan(one, state, ks)
-        v = rm.evaluate(state, val)["preference_loss"]
-        better = v < best[1]
-        best = (jax.tree.map(lambda a, b: jnp.where(better, a, b), state, best[0]), jnp.where(better, v, best[1]),
-                jnp.where(better, state.step, best[2]))
-        return (state, best), (m, v)
+        ev = rm.evaluate(state, val)
+        v, acc = ev["preference_loss"], ev["preference_accuracy"]
+        if stop_on == "loss":
+            better = v < best[1]
+        else:
+            better = (-acc <= best[1]) & jnp.isfinite(v)
+        score = v if stop_on == "loss" else -acc
+        best = (jax.tree.map(lambda a, b: jnp.where(better, a, b), state, best[0]),
+                jnp.where(better, score, best[1]), jnp.where(better, v, best[2]), jnp.where(better, state.step, best[3]))
+        return (state, best), (m, (v, acc))
 
     @jax.jit
     def fit(state):
-        carry = (state, (state, jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((), jnp.int32)))
+        inf = jnp.asarray(jnp.inf, jnp.float32)
+        carry = (state, (state, inf, inf, jnp.zeros((), jnp.int32)))
         out = []
         if n_full:
             full = keys[:n_full * eval_every].reshape((n_full, eval_every) + keys.shape[1:])
@@ -192,12 +205,12 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
             out.append((jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), m), v))
         if rem:
             carry, (m, v) = chunk(carry, keys[n_full * eval_every:])
-            out.append((m, v[None]))
+            out.append((m, jax.tree.map(lambda x: x[None], v)))
         metrics = jax.tree.map(lambda *x: jnp.concatenate(x), *[o[0] for o in out])
-        return carry[1], metrics, jnp.concatenate([o[1] for o in out])
+        return carry[1], metrics, jax.tree.map(lambda *x: jnp.concatenate(x), *[o[1] for o in out])
 
     bounds = [eval_every * (i + 1) for i in range(n_full)] + ([updates] if rem else [])
-    (best_state, best_loss, best_step), metrics, val_curve = fit(state)
+    (best_state, _, best_loss, best_step), metrics, (val_curve, val_acc_curve) = fit(state)
     if not np.isfinite(float(best_loss)):  # never improved on inf: every validation loss was NaN or inf
         raise FloatingPointError(f"the reward model's validation loss was never finite ({np.asarray(val_curve)[:5]} "
                                  "...): check the preference data for NaNs, or lower the learning rate")
@@ -207,10 +220,12 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
                             "val_loss": float(best_loss), "val_accuracy": float(val_m["preference_accuracy"]),
                             "train_loss_at_best": float(train_m["preference_loss"]),
                             "train_accuracy_at_best": float(train_m["preference_accuracy"]),
-                            "best_update": int(best_step), "val_pairs": int(val.label.shape[0]),
-                            "val_curve": {"updates": bounds, "loss": np.asarray(val_curve).tolist()}}
+                            "best_update": int(best_step), "val_pairs": int(val.label.shape[0]), "stop_on": stop_on,
+                            "val_curve": {"updates": bounds, "loss": np.asarray(val_curve).tolist(),
+                                          "accuracy": np.asarray(val_acc_curve).tolist()}}
 
 
+STOP_RULES = ("loss", "accuracy")  # train_reward_model's early-stopping criteria (--reward-stop-on)
 AI_LABELLER_ENSEMBLE = 5  # as the online loop's labeller (experiments.preferences.train_ai_labeller)
 # below this many validation pairs the command says that early stopping chooses its update on few pairs: on
 # halfcheetah with 200 queries (20 validation pairs) it kept update 100 of 3,000 for two noisy labellers
@@ -342,12 +357,17 @@ def main(argv=None) -> dict:
     p.add_argument("--reward-batch", type=int, default=128)
     p.add_argument("--reward-val-fraction", type=float, default=0.1,
                    help="fraction of the labelled pairs (or rankings) held out of the reward model's training; its "
-                        "parameters at the lowest validation loss are kept (early stopping). 0: train on all, keep "
-                        "the last parameters")
+                        "parameters at the best validation checkpoint are kept (early stopping, --reward-stop-on). "
+                        "0: train on all, keep the last parameters")
     p.add_argument("--reward-only", action="store_true",
                    help="stop after the reward model: write the preferences, the relabelled dataset and the reward "
                         "model's metrics (summary.json), train no offline learner")
     p.add_argument("--reward-eval-every", type=int, default=100, help="reward-model updates between validations")
+    p.add_argument("--reward-stop-on", default="loss", choices=STOP_RULES,
+                   help="which validation checkpoint is kept: the lowest loss (default) or the highest accuracy, "
+                        "ties to the latest (on halfcheetah's 200 mistake-teacher queries the loss kept update 250 "
+                        "of 1,500 and lost 0.017 of held-out accuracy, the accuracy kept 960 and lost 0.004: "
+                        "benchmark notes, forty-seventh session)")
     p.add_argument("--algo", default="iql", choices=("cql", "iql"))
     p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--seeds", type=int, default=3)
@@ -439,7 +459,8 @@ def main(argv=None) -> dict:
     n_pairs = int(train_prefs.label.shape[0]) + (0 if val_prefs is None else int(val_prefs.label.shape[0]))
     rm, rm_state, rm_metrics = train_reward_model(train_prefs, env1.spec.observation_size, env1.spec.action_size,
                                                   args.reward_updates, args.reward_batch, jax.random.fold_in(key, 7),
-                                                  reward_shift=shift, val=val_prefs, eval_every=args.reward_eval_every)
+                                                  reward_shift=shift, val=val_prefs, eval_every=args.reward_eval_every,
+                                                  stop_on=args.reward_stop_on)
     if val_rankings is not None:
         rm_metrics["val_rankings"] = val_rankings
     held_acc = heldout_accuracy(rm, rm_state, ds, args.heldout_queries, args.segment_length,
@@ -451,8 +472,8 @@ def main(argv=None) -> dict:
     val_text = ("" if val_prefs is None else f", validation accuracy {rm_metrics['val_accuracy']:.3f} on "
                 f"{rm_metrics['val_pairs']} held-out labelled pairs"
                 + ("" if val_rankings is None else f" (from {val_rankings} rankings)")
-                + f" (kept the parameters of update "
-                f"{rm_metrics['best_update']} of {args.reward_updates})")
+                + f" (kept the parameters of update {rm_metrics['best_update']} of {args.reward_updates}, "
+                f"{'its lowest validation loss' if args.reward_stop_on == 'loss' else 'its highest validation accuracy'})")
     print(f"reward model: {n_pairs} labelled pairs from {source}, train accuracy (last 100 updates) "
           f"{rm_metrics['preference_accuracy']:.3f}{val_text}, held-out oracle accuracy {held_acc:.3f} "
           f"({args.heldout_queries} fresh pairs); correlation with the true reward {corr:.3f}", flush=True)

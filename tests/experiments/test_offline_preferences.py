@@ -120,7 +120,7 @@ def test_holdout_split_is_a_partition_and_keeps_rankings_whole(dataset):
     assert train_r.order.shape == (7, 3) and val_r.segments.obs.shape == (3, 3, 4, 4)
 
 
-def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(dataset):
+def test_early_stopping_keeps_the_lowest_validation_loss_or_the_highest_accuracy(dataset):
     _, ds = dataset
     # 20 noisy pairs (the mistake teacher) and many updates: the validation loss turns up, the best is kept
     prefs = op.synthesise_preferences(ds, 40, 4, teachers_lib.make_teacher("mistake"), jax.random.PRNGKey(1))
@@ -140,6 +140,21 @@ def test_early_stopping_keeps_the_parameters_of_the_lowest_validation_loss(datas
                               hidden=(8,), val=bad, eval_every=10)
     with pytest.raises(ValueError, match="reward-eval-every"):
         op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2), hidden=(8,), val=val, eval_every=0)
+    # the other rule: the highest validation accuracy, ties to the latest checkpoint, from the same run
+    rm, state, m = op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 610, 16,
+                                         jax.random.PRNGKey(2), hidden=(64, 64), val=val, eval_every=40,
+                                         stop_on="accuracy")
+    acc = np.asarray(m["val_curve"]["accuracy"])
+    assert m["val_curve"]["loss"] == curve["loss"]  # the rule picks a checkpoint; the training is the same
+    kept = len(acc) - 1 - int(np.argmax(acc[::-1]))
+    assert m["stop_on"] == "accuracy" and m["best_update"] == curve["updates"][kept] == int(state.step)
+    assert m["val_accuracy"] == pytest.approx(acc.max()) and m["val_loss"] == pytest.approx(curve["loss"][kept])
+    with pytest.raises(FloatingPointError, match="validation loss was never finite"):  # NaN: never kept
+        op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 20, 16, jax.random.PRNGKey(2),
+                              hidden=(8,), val=bad, eval_every=10, stop_on="accuracy")
+    with pytest.raises(ValueError, match="reward-stop-on must be one of"):
+        op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 10, 16, jax.random.PRNGKey(2),
+                              hidden=(8,), val=val, stop_on="auc")
 
 
 def test_a_ranking_file_trains_on_whole_rankings_and_its_note_counts_rankings(dataset, tmp_path, capsys):
@@ -158,12 +173,13 @@ def test_a_ranking_file_trains_on_whole_rankings_and_its_note_counts_rankings(da
     summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--preferences", ranks_path,
                        "--segment-length", "4", "--reward-updates", "60", "--reward-batch", "16",
                        "--reward-eval-every", "20", "--reward-val-fraction", "0.25", "--heldout-queries", "200",
-                       "--reward-only", "--no-progress", "--log-dir", log])
+                       "--reward-stop-on", "accuracy", "--reward-only", "--no-progress", "--log-dir", log])
     rm = summary["reward_model"]
     # 10 of the 40 rankings held out whole, each expanded into its 3 pairs; 30 rankings train (90 pairs)
     assert summary["pairs"] == 120 and rm["val_pairs"] == 30 and rm["val_rankings"] == 10
+    assert rm["stop_on"] == "accuracy" and rm["val_accuracy"] == pytest.approx(max(rm["val_curve"]["accuracy"]))
     out = capsys.readouterr().out
-    assert "on 30 held-out labelled pairs (from 10 rankings)" in out
+    assert "on 30 held-out labelled pairs (from 10 rankings)" in out and "its highest validation accuracy)" in out
     # the note bounds the standard error by the 10 independent rankings, not the 30 pairs they share
     assert "on 30 validation pairs from 10 rankings (fewer than 50 independent rankings" in out
     assert "standard error of up to 0.16" in out
