@@ -363,7 +363,7 @@ def main(argv=None) -> dict:
                    help="stop after the reward model: write the preferences, the relabelled dataset and the reward "
                         "model's metrics (summary.json), train no offline learner")
     p.add_argument("--reward-eval-every", type=int, default=100, help="reward-model updates between validations")
-    p.add_argument("--reward-stop-on", default="loss", choices=STOP_RULES,
+    p.add_argument("--reward-stop-on", default=None, choices=STOP_RULES,
                    help="which validation checkpoint is kept: the lowest loss (default) or the highest accuracy, "
                         "ties to the latest (on halfcheetah's 200 mistake-teacher queries the loss kept update 250 "
                         "of 1,500 and lost 0.017 of held-out accuracy, the accuracy kept 960 and lost 0.004: "
@@ -385,6 +385,10 @@ def main(argv=None) -> dict:
     args, extra = p.parse_known_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    if args.reward_stop_on is not None and args.reward_val_fraction == 0.0:
+        p.error("--reward-stop-on chooses a validation checkpoint, and --reward-val-fraction 0 holds out no "
+                "validation pairs (the last parameters are kept): drop one of the two")
+    args.reward_stop_on = args.reward_stop_on or "loss"
     if args.teacher != "ai" and (args.ai_dataset or args.ai_dataset_path):
         p.error("--ai-dataset and --ai-dataset-path need --teacher ai")
     if args.teacher != "critic" and (args.critic_path or args.critic_score):

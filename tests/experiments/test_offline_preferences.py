@@ -186,6 +186,10 @@ def test_a_ranking_file_trains_on_whole_rankings_and_its_note_counts_rankings(da
     assert summary["reward_model"]["heldout_accuracy"] > 0.6  # true rankings of a dense reward teach it
     # 60 independent pairs are enough; the same 60 pairs from 10 rankings are not
     assert op.small_validation_note({"val_pairs": 60, "best_update": 20}) is None
+    with pytest.raises(SystemExit):  # a stopping rule without a validation split is refused, not ignored
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--preferences", ranks_path,
+                 "--reward-val-fraction", "0", "--reward-stop-on", "accuracy", "--reward-only", "--log-dir", log])
+    assert "--reward-stop-on chooses a validation checkpoint" in capsys.readouterr().err
     assert op.small_validation_note({"val_pairs": 60, "val_rankings": 10, "best_update": 20}) is not None
     assert op.small_validation_note({"val_pairs": 150, "val_rankings": 50, "best_update": 20}) is None
 
