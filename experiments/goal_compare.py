@@ -238,8 +238,9 @@ def cut_short(row: dict, oracle: dict, key: str, chunks: int) -> str:
             f"where the oracle had {final(oracle, key, chunks, end=n)[0]:.3f}")
 
 
-def against_oracle(row: dict, oracle: dict, key: str, chunks: int) -> tuple[float, str]:
-    """The row's success to set against the oracle's final one, and what the line should say about budgets.
+def against_oracle(row: dict, oracle: dict, key: str, chunks: int) -> tuple[float, str, bool]:
+    """The row's success to set against the oracle's final one, what the line should say about budgets,
+    and whether the two could be set at one budget (else no verdict).
 
     A row cut before the oracle's end keeps its own final value (the stricter test) and `cut_short`
     says where the oracle was then. An oracle cut before the row's end sets the budget: the row is
@@ -247,14 +248,14 @@ def against_oracle(row: dict, oracle: dict, key: str, chunks: int) -> tuple[floa
     the budgets differ."""
     n, m = len(row["env_steps"]), len(oracle["env_steps"])
     if n <= m:
-        return final(row, key, chunks)[0], cut_short(row, oracle, key, chunks)
+        return final(row, key, chunks)[0], cut_short(row, oracle, key, chunks), True
     ended = final(row, key, chunks)[0]
     if list(row["env_steps"][:m]) == list(oracle["env_steps"]):
         return final(row, key, chunks, end=m)[0], (
             f"; the oracle stopped at {oracle['env_steps'][-1]} of {row['env_steps'][-1]} env steps, so this run is "
-            f"taken there too (it ended at {ended:.3f})")
+            f"taken there too (it ended at {ended:.3f})"), True
     return ended, (f"; not the same budget: the oracle stopped at {oracle['env_steps'][-1]} env steps, this run at "
-                   f"{row['env_steps'][-1]}")
+                   f"{row['env_steps'][-1]}"), False
 
 
 def check_targets(rows: dict, chunks: int) -> list[str]:
@@ -262,9 +263,9 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
     if "oracle" in rows and "adversarial" in rows:
         k = success_key(rows["oracle"], rows["adversarial"])
         o = final(rows["oracle"], k, chunks)[0]
-        a, budget = against_oracle(rows["adversarial"], rows["oracle"], k, chunks)
+        a, budget, matched = against_oracle(rows["adversarial"], rows["oracle"], k, chunks)
         verdict = ("INCONCLUSIVE (the oracle itself did not learn)" if o < 0.1
-                   else "NO VERDICT (not the same budget)" if "not the same budget" in budget
+                   else "NO VERDICT (not the same budget)" if not matched
                    else "PASS" if a >= 0.8 * o else "FAIL")
         lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
                      + budget)
@@ -286,7 +287,7 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
             k = success_key(rows["oracle"], row)
             o = final(rows["oracle"], k, chunks)[0]
             if (name.startswith("adversarial[") or name.startswith("adversarial-logit")) and o > 0:
-                a, budget = against_oracle(row, rows["oracle"], k, chunks)
+                a, budget, _ = against_oracle(row, rows["oracle"], k, chunks)
                 lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]" + budget)
     return lines
 

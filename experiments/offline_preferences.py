@@ -185,11 +185,9 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
         state, m = jax.lax.scan(one, state, ks)
         ev = rm.evaluate(state, val)
         v, acc = ev["preference_loss"], ev["preference_accuracy"]
-        if stop_on == "loss":
-            better = v < best[1]
-        else:
-            better = (-acc <= best[1]) & jnp.isfinite(v)
         score = v if stop_on == "loss" else -acc
+        # the loss keeps the first of ties (NaN never compares lower); the accuracy the latest finite one
+        better = score < best[1] if stop_on == "loss" else (score <= best[1]) & jnp.isfinite(v)
         best = (jax.tree.map(lambda a, b: jnp.where(better, a, b), state, best[0]),
                 jnp.where(better, score, best[1]), jnp.where(better, v, best[2]), jnp.where(better, state.step, best[3]))
         return (state, best), (m, (v, acc))
