@@ -17,7 +17,8 @@ checks the issue's targets: adversarial >= 80% of the oracle's final success rat
 run's classifier reward rising while its true success stays below the adversarial run's. When the
 oracle was cut short by a time limit, a longer row is taken at the oracle's last step (the same
 budget); a row cut before the oracle's end keeps its own final value, and the line says where the
-oracle was then.
+oracle was then. The naive check takes both runs at the shorter one's last step. Rows logged at
+different steps get NO VERDICT (and swept rows no ratio).
 Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
 several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
 
@@ -75,9 +76,14 @@ CURVES = ("true_success_rate", "classifier_reward", "policy_state_accuracy", "he
           "eval/final_success")  # eval/*: not with --eval-envs 0; action_sq: sum of squared actions, absent from older files
 
 
-def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, run_history: list, wall: float,
+def _row(name: str, config: GoalConfig, seeds: int, run_history: list, wall: float, chunk_wall: list[float],
          traces: int, partial: bool, runs_in_program: int | None = None) -> dict:
-    """One variant's (or swept setting's) row; `env_steps_per_s` is the whole program's throughput."""
+    """One variant's (or swept setting's) row; `env_steps_per_s` is the whole program's throughput.
+
+    `chunk_wall`: seconds from the start (set-up and compilation included) to the end of each chunk's
+    host work (its evaluation included), as `wall_s_after_chunk`. Files from before the forty-eighth
+    session have `elapsed_s` instead, computed from the chunks' compute throughput alone, which
+    counted every chunk's evaluation time as set-up before the first chunk."""
     runs_in_program = runs_in_program or seeds
     # per_run: each seed's value at every chunk, so the final number can be a mean ± std over seeds
     curves = {k: {"mean": [float(np.mean(r[k])) for r in run_history],
@@ -85,10 +91,8 @@ def _row(name: str, config: GoalConfig, seeds: int, chunk: int, history: list, r
                   "per_run": [np.ravel(r[k]).astype(float).tolist() for r in run_history]}
               for k in CURVES if k in run_history[-1]}
     steps = [int(r["iteration"]) * config.num_envs for r in run_history]
-    chunk_s = np.cumsum([chunk / h["iterations_per_s"] for h in history])
-    elapsed = (wall - chunk_s[-1]) + chunk_s  # compile and set-up time counted before the first chunk
     return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
-            "curves": curves, "wall_s_incl_compile": wall, "elapsed_s": elapsed.tolist(),
+            "curves": curves, "wall_s_incl_compile": wall, "wall_s_after_chunk": [float(t) for t in chunk_wall],
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
@@ -186,24 +190,30 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     t0 = time.perf_counter()
     carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp))
 
-    def rows_of(history, run_history, traces, partial):
+    chunk_wall = []  # measured when each chunk's host work (its evaluation included) is done
+
+    def rows_of(run_history, traces, partial):
         out = {}
         for i, s in enumerate(settings):  # runs are setting-major: setting i holds runs [i*seeds, (i+1)*seeds)
             part = [{k: (np.asarray(v)[i * seeds:(i + 1) * seeds] if np.ndim(v) else v) for k, v in r.items()}
                     for r in run_history]
-            row = _row(name, config, seeds, chunk, history, part, time.perf_counter() - t0, traces, partial,
-                       len(settings) * seeds)
+            row = _row(name, config, seeds, part, time.perf_counter() - t0, chunk_wall[:len(part)], traces,
+                       partial, len(settings) * seeds)
             row["classifier_hparams"] = dataclasses.asdict(hps[i])
             row["eval_envs"] = eval_envs
             out[row_name(name, s)] = row
         return out
 
     eval_fn = make_goal_eval_fn(config, eval_envs, vmapped=True)
-    hook = None if on_partial is None else (lambda h, rh: on_partial(rows_of(h, rh, -1, True)))
+    def hook(history, run_history):
+        chunk_wall.append(time.perf_counter() - t0)
+        if on_partial is not None:
+            on_partial(rows_of(run_history, -1, True))
+
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                                 progress=False, eval_every_chunks=int(eval_fn is not None)),
                      eval_fn=eval_fn, on_chunk=hook)
-    return rows_of(res.history, res.run_history, res.trace_count, False)
+    return rows_of(res.run_history, res.trace_count, False)
 
 
 def final(row: dict, key: str, chunks: int, end: int | None = None) -> tuple[float, float]:
@@ -226,6 +236,13 @@ EVAL = "eval/success_rate"
 def success_key(*rows: dict) -> str:
     """The deterministic evaluation's success when every row has it, else the training-time one."""
     return EVAL if all(EVAL in r["curves"] for r in rows) else "true_success_rate"
+
+
+def common_budget(a: dict, b: dict) -> int | None:
+    """How many chunks two rows share (the shorter one's length) when both were logged at the same env
+    steps up to there, else None: they cannot be compared at one budget."""
+    m = min(len(a["env_steps"]), len(b["env_steps"]))
+    return m if list(a["env_steps"][:m]) == list(b["env_steps"][:m]) else None
 
 
 def cut_short(row: dict, oracle: dict, key: str, chunks: int) -> str:
@@ -270,25 +287,34 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
         lines.append(f"{verdict} adversarial success {a:.3f} >= 0.8 x oracle {o:.3f} (= {0.8 * o:.3f}) [{k}]"
                      + budget)
     if "naive" in rows and "adversarial" in rows:
-        cr = rows["naive"]["curves"]["classifier_reward"]["mean"]
+        naive, adv = rows["naive"], rows["adversarial"]
+        cr = naive["curves"]["classifier_reward"]["mean"]
         rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
-        k = success_key(rows["naive"], rows["adversarial"])
-        n = final(rows["naive"], k, chunks)[0]
-        a = final(rows["adversarial"], k, chunks)[0]
-        ok = rising and n < a
-        # a reward already near its maximum barely rises: say how many policy states it takes for successes
-        fooled = (f"; it takes {1 - final(rows['naive'], 'policy_state_accuracy', chunks)[0]:.1%} of the policy's "
-                  "states for successes" if "policy_state_accuracy" in rows["naive"]["curves"] else "")
-        lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} -> "
-                     f"{np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "
-                     f"{n:.3f} vs adversarial {a:.3f} [{k}]" + fooled)
+        k = success_key(naive, adv)
+        end = common_budget(naive, adv)
+        if end is None:
+            lines.append(f"NO VERDICT (not the same budget) naive exploitation: naive stopped at "
+                         f"{naive['env_steps'][-1]} env steps, adversarial at {adv['env_steps'][-1]}")
+        else:
+            # both at the shorter run's last step: a run cut short would otherwise be set against a longer one
+            n, a = final(naive, k, chunks, end=end)[0], final(adv, k, chunks, end=end)[0]
+            at = ("" if end == len(naive["env_steps"]) == len(adv["env_steps"])
+                  else f"; both taken at {naive['env_steps'][end - 1]} env steps, where the shorter run stopped")
+            ok = rising and n < a
+            # a reward already near its maximum barely rises: say how many policy states it takes for successes
+            fooled = (f"; it takes {1 - final(naive, 'policy_state_accuracy', chunks)[0]:.1%} of the policy's "
+                      "states for successes" if "policy_state_accuracy" in naive["curves"] else "")
+            lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} "
+                         f"-> {np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "
+                         f"{n:.3f} vs adversarial {a:.3f} [{k}]" + at + fooled)
     if "oracle" in rows:
         for name, row in rows.items():
             k = success_key(rows["oracle"], row)
             o = final(rows["oracle"], k, chunks)[0]
             if (name.startswith("adversarial[") or name.startswith("adversarial-logit")) and o > 0:
-                a, budget, _ = against_oracle(row, rows["oracle"], k, chunks)
-                lines.append(f"SWEEP {name}: success {a:.3f} = {a / o:.2f} x oracle [{k}]" + budget)
+                a, budget, matched = against_oracle(row, rows["oracle"], k, chunks)
+                ratio = f"= {a / o:.2f} x oracle" if matched else "(no ratio to the oracle)"
+                lines.append(f"SWEEP {name}: success {a:.3f} {ratio} [{k}]" + budget)
     return lines
 
 

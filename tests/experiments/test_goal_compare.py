@@ -42,6 +42,23 @@ def test_targets_pass_fail_and_inconclusive():
     assert line.endswith("not the same budget: the oracle stopped at 2 env steps, this run at 6")
 
 
+def test_naive_exploitation_is_judged_at_the_shorter_runs_budget():
+    # naive cut after 2 chunks: the adversarial run is taken there too (0.2), not at its end (0.9)
+    rows = {"naive": _row([0.1, 0.3], [-2.0, -0.1]), "adversarial": _row([0.1, 0.2, 0.9], [-1, -1, -1])}
+    line = gc.check_targets(rows, 1)[0]
+    assert line.startswith("FAIL naive exploitation: classifier reward -2.00 -> -0.10 (rises), success 0.300 vs "
+                           "adversarial 0.200")
+    assert "; both taken at 2 env steps, where the shorter run stopped" in line
+    rows["adversarial"]["env_steps"] = [2, 4, 6]  # logged at other steps: no common budget
+    assert gc.check_targets(rows, 1)[0] == ("NO VERDICT (not the same budget) naive exploitation: naive stopped "
+                                            "at 2 env steps, adversarial at 6")
+    rows["naive"]["env_steps"] = [2, 4]  # a shared grid: compared where naive stopped
+    assert gc.common_budget(rows["naive"], rows["adversarial"]) == 2
+    rows = {"naive": _row([0.1, 0.3], [-2.0, -0.1]), "adversarial": _row([0.1, 0.5], [-1, -1])}  # no note
+    line = gc.check_targets(rows, 1)[0]
+    assert line.startswith("PASS") and "both taken" not in line
+
+
 def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
     oracle, adv = _row([0.2, 0.4], [0, 0]), _row([0.1, 0.3], [-1, -1])  # training-time: 0.3 < 0.8 x 0.4
     assert gc.check_targets({"oracle": oracle, "adversarial": adv}, 1)[0].startswith("FAIL")
@@ -112,6 +129,13 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     swept = {"oracle": _row([0.5, 0.5], [0, 0]), "adversarial[grad_penalty=0]": _row([0.1, 0.4], [-1, -1])}
     assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle [true_success_rate]" in \
         gc.check_targets(swept, 1)
+    swept["adversarial[grad_penalty=0]"]["env_steps"] = [2, 4, 6]  # with no common budget, no ratio is printed
+    swept["adversarial[grad_penalty=0]"]["curves"]["true_success_rate"]["mean"].append(0.5)
+    (line,) = [x for x in gc.check_targets(swept, 1) if x.startswith("SWEEP")]
+    assert line.startswith("SWEEP adversarial[grad_penalty=0]: success 0.500 (no ratio to the oracle)")
+    # the wall clock after each chunk, measured, rising, and within the whole run's
+    wall = row["wall_s_after_chunk"]
+    assert len(wall) == 2 and 0 < wall[0] < wall[1] <= row["wall_s_incl_compile"]
 
 
 def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
