@@ -146,6 +146,43 @@ def split_holdout(prefs, val_fraction: float, key):
     return take(perm[n_val:]), take(perm[:n_val])
 
 
+def fit_with_checkpoints(rm, state, prefs: PreferenceBatch, keys, batch: int, eval_every: int, probe, aux):
+    """`len(keys)` reward-model updates, each on `batch` random pairs of `prefs` (one key per update),
+    with `probe(state, aux) -> (aux, out)` after every `eval_every` updates and after a shorter last
+    chunk when `eval_every` does not divide them (see `checkpoint_updates`). `aux` rides along in the
+    carry (a best-so-far state, say). Traceable: jit or vmap it around. Returns (state, aux, the
+    updates' metrics [updates], the probes' outs [checkpoints])."""
+    n = prefs.label.shape[0]
+
+    def one(s, k):
+        i = jax.random.randint(k, (batch,), 0, n)
+        return rm.update(s, jax.tree.map(lambda x: x[i], prefs))
+
+    def chunk(carry, ks):
+        s, a = carry
+        s, m = jax.lax.scan(one, s, ks)
+        a, out = probe(s, a)
+        return (s, a), (m, out)
+
+    n_full, rem = divmod(keys.shape[0], eval_every)
+    carry, parts = (state, aux), []
+    if n_full:
+        full = keys[:n_full * eval_every].reshape((n_full, eval_every) + keys.shape[1:])
+        carry, (m, out) = jax.lax.scan(chunk, carry, full)
+        parts.append((jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), m), out))
+    if rem:
+        carry, (m, out) = chunk(carry, keys[n_full * eval_every:])
+        parts.append((m, jax.tree.map(lambda x: x[None], out)))
+    metrics, outs = (jax.tree.map(lambda *x: jnp.concatenate(x), *[p[i] for p in parts]) for i in (0, 1))
+    return carry[0], carry[1], metrics, outs
+
+
+def checkpoint_updates(updates: int, eval_every: int) -> list[int]:
+    """The update counts at which `fit_with_checkpoints` probes."""
+    n_full, rem = divmod(updates, eval_every)
+    return [eval_every * (i + 1) for i in range(n_full)] + ([updates] if rem else [])
+
+
 def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, updates: int, batch: int, key,
                        hidden=(256, 256, 256), reward_shift: float = 0.0, val: PreferenceBatch | None = None,
                        eval_every: int = 100, ensemble_size: int = 3, stop_on: str = "loss"):
@@ -158,8 +195,7 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
     finite is never kept. Without `val`, the last parameters. Returns (model, state, metrics)."""
     rm = make_reward_model(PreferenceConfig(hidden_sizes=tuple(hidden), ensemble_size=ensemble_size))
     state = rm.init(key, obs_dim, action_dim, PreferenceHparams(reward_shift=reward_shift))
-    n = prefs.label.shape[0]
-    if n == 0:
+    if prefs.label.shape[0] == 0:
         raise ValueError("the preference set is empty (every query was skipped?)")
     if eval_every < 1:
         raise ValueError(f"--reward-eval-every must be at least 1, got {eval_every}")
@@ -167,22 +203,14 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
         raise ValueError(f"--reward-stop-on must be one of {STOP_RULES}, got {stop_on!r}")
     keys = jax.random.split(jax.random.fold_in(key, 1), updates)
 
-    def one(s, k):
-        i = jax.random.randint(k, (batch,), 0, n)
-        return rm.update(s, jax.tree.map(lambda x: x[i], prefs))
-
-    if val is None:
-        state, metrics = jax.jit(lambda s: jax.lax.scan(one, s, keys))(state)
+    if val is None:  # one chunk of every update, probed by nothing
+        state, _, metrics, _ = jax.jit(lambda s: fit_with_checkpoints(rm, s, prefs, keys, batch, updates,
+                                                                      lambda s_, a: (a, ()), ()))(state)
         return rm, state, {k: float(v[-100:].mean()) for k, v in metrics.items()}
 
-    # chunks of eval_every updates (and a shorter last one when eval_every does not divide updates), each
-    # followed by a validation pass; the best state so far rides in the carry, with its score (lower is
-    # better: the loss, or minus the accuracy), its loss and its step
-    n_full, rem = divmod(updates, eval_every)
-
-    def chunk(carry, ks):
-        state, best = carry
-        state, m = jax.lax.scan(one, state, ks)
+    # after every chunk of eval_every updates a validation pass; the best state so far rides in the carry,
+    # with its score (lower is better: the loss, or minus the accuracy), its loss and its step
+    def probe(state, best):
         ev = rm.evaluate(state, val)
         v, acc = ev["preference_loss"], ev["preference_accuracy"]
         score = v if stop_on == "loss" else -acc
@@ -190,24 +218,15 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
         better = score < best[1] if stop_on == "loss" else (score <= best[1]) & jnp.isfinite(v)
         best = (jax.tree.map(lambda a, b: jnp.where(better, a, b), state, best[0]),
                 jnp.where(better, score, best[1]), jnp.where(better, v, best[2]), jnp.where(better, state.step, best[3]))
-        return (state, best), (m, (v, acc))
+        return best, (v, acc)
 
     @jax.jit
     def fit(state):
         inf = jnp.asarray(jnp.inf, jnp.float32)
-        carry = (state, (state, inf, inf, jnp.zeros((), jnp.int32)))
-        out = []
-        if n_full:
-            full = keys[:n_full * eval_every].reshape((n_full, eval_every) + keys.shape[1:])
-            carry, (m, v) = jax.lax.scan(chunk, carry, full)
-            out.append((jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), m), v))
-        if rem:
-            carry, (m, v) = chunk(carry, keys[n_full * eval_every:])
-            out.append((m, jax.tree.map(lambda x: x[None], v)))
-        metrics = jax.tree.map(lambda *x: jnp.concatenate(x), *[o[0] for o in out])
-        return carry[1], metrics, jax.tree.map(lambda *x: jnp.concatenate(x), *[o[1] for o in out])
+        _, best, metrics, curves = fit_with_checkpoints(rm, state, prefs, keys, batch, eval_every, probe,
+                                                        (state, inf, inf, jnp.zeros((), jnp.int32)))
+        return best, metrics, curves
 
-    bounds = [eval_every * (i + 1) for i in range(n_full)] + ([updates] if rem else [])
     (best_state, _, best_loss, best_step), metrics, (val_curve, val_acc_curve) = fit(state)
     if not np.isfinite(float(best_loss)):  # never improved on inf: every validation loss was NaN or inf
         raise FloatingPointError(f"the reward model's validation loss was never finite ({np.asarray(val_curve)[:5]} "
@@ -219,7 +238,8 @@ def train_reward_model(prefs: PreferenceBatch, obs_dim: int, action_dim: int, up
                             "train_loss_at_best": float(train_m["preference_loss"]),
                             "train_accuracy_at_best": float(train_m["preference_accuracy"]),
                             "best_update": int(best_step), "val_pairs": int(val.label.shape[0]), "stop_on": stop_on,
-                            "val_curve": {"updates": bounds, "loss": np.asarray(val_curve).tolist(),
+                            "val_curve": {"updates": checkpoint_updates(updates, eval_every),
+                                          "loss": np.asarray(val_curve).tolist(),
                                           "accuracy": np.asarray(val_acc_curve).tolist()}}
 
 

@@ -36,7 +36,7 @@ import numpy as np
 import envs
 from agents.preference import PreferenceConfig, PreferenceHparams, make_reward_model, true_order_accuracy
 from envs import teachers as teachers_lib
-from experiments.offline_preferences import critic_labeller_from_file, synthesise_preferences
+from experiments.offline_preferences import critic_labeller_from_file, fit_with_checkpoints, synthesise_preferences
 from rl_core import datasets
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch
@@ -64,24 +64,18 @@ def make_trace(rm, obs_dim: int, action_dim: int, updates: int, batch: int, eval
     def trace(key, train, val_teacher, val_oracle, held):
         k_init, k_steps = jax.random.split(key)
         state = rm.init(k_init, obs_dim, action_dim, PreferenceHparams(reward_shift=0.0))
-        n = train.label.shape[0]
-
-        def one(s, k):
-            i = jax.random.randint(k, (batch,), 0, n)
-            return rm.update(s, jax.tree.map(lambda x: x[i], train))[0], None
 
         def metrics(s, val):  # the command's validation loss (weighted by the answered pairs) and accuracy, per prefix
             ev = [rm.evaluate(s, jax.tree.map(lambda x: x[:m], val)) for m in val_sizes]
             return (jnp.stack([e["preference_loss"] for e in ev]), jnp.stack([e["preference_accuracy"] for e in ev]))
 
-        def chunk(s, ks):
-            s, _ = jax.lax.scan(one, s, ks)
+        def probe(s, aux):
             (tl, ta), (ol, oa) = metrics(s, val_teacher), metrics(s, val_oracle)
-            return s, (tl, ol, true_order_accuracy(rm, s, held.a, held.b), ta, oa)
+            return aux, (tl, ol, true_order_accuracy(rm, s, held.a, held.b), ta, oa)
 
-        keys = jax.random.split(k_steps, chunks * eval_every).reshape(chunks, eval_every, -1)
-        _, out = jax.lax.scan(chunk, state, keys)
-        return out
+        # the command's own training loop (`train_reward_model`'s), probed at every checkpoint
+        keys = jax.random.split(k_steps, chunks * eval_every)
+        return fit_with_checkpoints(rm, state, train, keys, batch, eval_every, probe, ())[3]
     return trace
 
 

@@ -149,6 +149,13 @@ def test_early_stopping_keeps_the_lowest_validation_loss_or_the_highest_accuracy
     kept = len(acc) - 1 - int(np.argmax(acc[::-1]))
     assert m["stop_on"] == "accuracy" and m["best_update"] == curve["updates"][kept] == int(state.step)
     assert m["val_accuracy"] == pytest.approx(acc.max()) and m["val_loss"] == pytest.approx(curve["loss"][kept])
+    # the early-stopping benchmark picks its checkpoints from saved curves: its rules agree with the command's
+    from experiments.bench import early_stopping as es
+    loss, val_acc = np.asarray(curve["loss"])[None, :, None], acc[None, :, None]  # 1 split, 1 validation size
+    rules = es.summarise(loss, loss, np.zeros((1, len(acc))), (10,), 1, val_acc, val_acc)
+    for rule, expected in (("lowest validation loss, 10 teacher-labelled pairs", best),
+                           ("highest validation accuracy, 10 teacher-labelled pairs (latest of ties)", kept)):
+        assert rules[rule]["kept_update"] == [expected + 1]  # eval_every=1: the checkpoint's index + 1
     with pytest.raises(FloatingPointError, match="validation loss was never finite"):  # NaN: never kept
         op.train_reward_model(train, ds.observations.shape[1], ds.actions.shape[1], 20, 16, jax.random.PRNGKey(2),
                               hidden=(8,), val=bad, eval_every=10, stop_on="accuracy")
