@@ -36,7 +36,9 @@ ranking is stored as its k(k-1)/2 pairs. The budget counts pairs.
 
 Teachers come from `envs.teachers` (oracle, stochastic, myopic, mistake, skip, equal), or are an
 AI labeller (`--teacher ai`: a reward model first trained on `--ai-labels` oracle labels, i.e.
-RLAIF, whose agreement with the oracle is logged), or an expert's critic (`--teacher critic
+RLAIF, whose agreement with the oracle is logged; its parameters are saved in the log dir as
+`ai_labeller.msgpack` before the real run starts, and `--resume` reuses them rather than training
+it again), or an expert's critic (`--teacher critic
 --critic-path FILE`: the SAC agent `experiments.collect` saves, scoring a segment by the reward its
 critic implies, as `experiments.offline_preferences --teacher critic` does; online the buffer's
 termination flags are not passed to it, so d_t = 0 on every step), or a person (`--teacher human`:
@@ -61,7 +63,7 @@ from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_
 from envs.collection import same_start_rollouts
 from agents.sac import SACConfig, SACHparams, load_critic, make_sac
 from envs import teachers as teachers_lib
-from rl_core import driver
+from rl_core import driver, params_io
 from rl_core.buffer import make_trajectory_buffer
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, RankingBatch, Segment
@@ -423,23 +425,70 @@ def make_teacher(name: str, typical_segment_return: float | None = None) -> teac
     return teachers_lib.scaled_thresholds(params, name, typical_segment_return)
 
 
-def train_ai_labeller(config: PrefLoopConfig, args) -> tuple[teachers_lib.Labeller, dict]:
-    """RLAIF's "stronger model": the same loop run first with the oracle and a budget of `--ai-labels`
-    (5x the ensemble, queries spread over the whole run); its reward model labels the real run."""
+AI_LABELLER_FILE = "ai_labeller.msgpack"  # in the log dir: the labeller's parameters, so --resume reuses them
+
+
+def _ai_labeller_loop(config: PrefLoopConfig, args):
+    """The labeller's own run: (its loop config, init, step, reward model, its carry at the start)."""
     iterations = config.buffer_rows
     rounds = -(-args.ai_labels // config.queries_per_round)
     ai_config = config._replace(budget=args.ai_labels, ensemble_size=5, val_fraction=0.0,  # trains on every label
                                 feedback_every=max(1, (iterations - config.warmup_steps) // rounds))
     init, step, _, rm = make_preference_rl(ai_config, teachers_lib.TeacherParams())
-    carry = jax.jit(init)(jax.random.PRNGKey(args.seed + 1000))
-    res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=max(1, iterations // 10),
+    return ai_config, step, rm, jax.jit(init)(jax.random.PRNGKey(args.seed + 1000))
+
+
+def _ai_labeller_meta(config: PrefLoopConfig, args) -> dict:
+    """What a saved labeller must have been trained with to serve this command."""
+    return {"kind": "preferences-ai-labeller", "env": config.env, "backend": config.backend, "ai_labels": args.ai_labels,
+            "seed": args.seed, "num_envs": config.num_envs, "iterations": config.buffer_rows,
+            "segment_length": config.segment_length, "reward_hidden": list(config.reward_hidden),
+            "reward_output": config.reward_output}
+
+
+def train_ai_labeller(config: PrefLoopConfig, args, save_to: str | None = None) -> tuple[teachers_lib.Labeller, dict]:
+    """RLAIF's "stronger model": the same loop run first with the oracle and a budget of `--ai-labels`
+    (5x the ensemble, queries spread over the whole run); its reward model labels the real run. With
+    `save_to`, its parameters and summary are written there (atomically) for `load_ai_labeller`."""
+    ai_config, step, rm, carry = _ai_labeller_loop(config, args)
+    res = driver.run(step, carry, driver.DriverConfig(num_iterations=ai_config.buffer_rows,
+                                                      chunk_size=max(1, ai_config.buffer_rows // 10),
                                                       progress=not args.no_progress))
     last = res.history[-1]
     summary = {"oracle_labels": int(last["labels_stored_total"]), "heldout_accuracy": last["heldout_accuracy"],
                "reward_correlation": last["reward_correlation"], "true_return": last["true_return"]}
     print(f"AI labeller trained on {summary['oracle_labels']} oracle labels: held-out accuracy "
           f"{summary['heldout_accuracy']:.3f}", flush=True)
+    if save_to is not None:
+        params_io.save_params(save_to, res.carry.rm.params, {**_ai_labeller_meta(config, args), "summary": summary})
     return teachers_lib.reward_model_labeller(rm, res.carry.rm), summary
+
+
+def load_ai_labeller(config: PrefLoopConfig, args, path: str) -> tuple[teachers_lib.Labeller, dict]:
+    """The labeller `train_ai_labeller(..., save_to=path)` wrote; ValueError naming the file and the field
+    when it was trained with other settings than this command's."""
+    _, _, rm, carry = _ai_labeller_loop(config, args)
+    params, meta = params_io.load_params(path, carry.rm.params, expect=_ai_labeller_meta(config, args))
+    print(f"AI labeller restored from {path} (trained on {meta['summary']['oracle_labels']} oracle labels)", flush=True)
+    return teachers_lib.reward_model_labeller(rm, carry.rm.replace(params=params)), meta["summary"]
+
+
+def ai_labeller(config: PrefLoopConfig, args, log_dir: str) -> tuple[teachers_lib.Labeller, dict]:
+    """--teacher ai: the labeller saved in `log_dir` when resuming, else a new one, saved there before the
+    real run starts. A fresh run is refused where an earlier run's labeller lies, before any training."""
+    path = os.path.join(log_dir, AI_LABELLER_FILE)
+    if not args.resume:
+        driver.refuse_earlier_run(log_dir)  # before the labeller's training, not after it
+    if os.path.exists(path):
+        if not args.resume:
+            raise ValueError(f"{path} holds the AI labeller of an earlier run: pass --resume to continue it, or "
+                             "choose another --log-dir")
+        return load_ai_labeller(config, args, path)
+    if args.resume:  # interrupted while the labeller trained, or a run from before labellers were saved
+        print(f"--resume: no AI labeller saved in {log_dir}; training it again (the same seed gives the same "
+              "labeller on the same device)", flush=True)
+    os.makedirs(log_dir, exist_ok=True)
+    return train_ai_labeller(config, args, save_to=path)
 
 
 def default_log_dir(args) -> str:
@@ -664,10 +713,11 @@ def main(argv=None) -> dict:
     if args.teacher == "human" and not args.true_reward:
         return run_human(config, args, iterations)
     labeller, ai_summary = None, None
+    log_dir = default_log_dir(args)
     if args.true_reward:
         teacher = teachers_lib.TeacherParams()  # no query is asked
     elif args.teacher == "ai":
-        labeller, ai_summary = train_ai_labeller(config, args)
+        labeller, ai_summary = ai_labeller(config, args, log_dir)
         teacher = None
     elif args.teacher == "critic":
         spec = envs.make(args.env, 1, backend=args.backend).spec
@@ -678,7 +728,6 @@ def main(argv=None) -> dict:
     else:
         teacher = make_teacher(args.teacher, args.typical_segment_return)
     init, step, _, _ = make_preference_rl(config, teacher, labeller)
-    log_dir = default_log_dir(args)
     rm_hp = PreferenceHparams(reward_shift=args.reward_shift)
     carry = jax.jit(lambda k: init(k, SACHparams(), rm_hp))(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)

@@ -59,6 +59,26 @@ def _tree_all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def _earlier_run(directory: str, step: int) -> str:
+    return (f"{directory} already holds a checkpoint (iteration {step}) of an earlier run: pass --resume to "
+            "continue it, or choose another --log-dir")
+
+
+def refuse_earlier_run(log_dir: str) -> None:
+    """The ValueError `run` raises for a fresh run whose `log_dir` holds an earlier run's checkpoint, for a
+    command to raise before work of its own (training an AI labeller, say) rather than after it."""
+    directory = os.path.join(log_dir, "checkpoints")
+    if not os.path.isdir(directory):
+        return
+    ckpt = Checkpointer(directory)
+    try:
+        step = ckpt.latest_step()
+    finally:
+        ckpt.close()
+    if step is not None:
+        raise ValueError(_earlier_run(ckpt.directory, step))
+
+
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
         eval_fn: Callable[[Any], dict] | None = None,
         params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None,
@@ -103,8 +123,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
     if ckpt is not None and not config.resume and not start_iteration and ckpt.latest_step() is not None:
         # a fresh run would collide with (and then replace) an earlier run's checkpoints, and it would
         # find out only at its first save, after a chunk of work
-        raise ValueError(f"{ckpt.directory} already holds a checkpoint (iteration {ckpt.latest_step()}) of an "
-                         "earlier run: pass --resume to continue it, or choose another --log-dir")
+        raise ValueError(_earlier_run(ckpt.directory, ckpt.latest_step()))
     if config.resume and ckpt is not None and ckpt.latest_step() is not None:
         start, carry = ckpt.restore(carry)
     elif start_iteration:

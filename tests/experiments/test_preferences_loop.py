@@ -222,3 +222,37 @@ def test_an_expert_critic_labels_the_loop_queries(tmp_path, capsys):
         with pytest.raises(SystemExit):  # the baseline asks no teacher: a named one is a contradiction
             pref_cmd.main(["--env", "point_mass", "--backend", "jax", "--true-reward", *flags])
         assert f"--true-reward asks no teacher: drop {named}" in capsys.readouterr().err
+
+
+def test_an_ai_labelled_run_saves_its_labeller_and_a_resumed_run_reuses_it(tmp_path, capsys):
+    import shutil
+
+    from experiments import preferences as pref_cmd
+    args = ["--env", "point_mass", "--backend", "jax", "--teacher", "ai", "--ai-labels", "16", "--steps", "640",
+            "--num-envs", "8", "--budget", "16", "--queries-per-round", "8", "--segment-length", "10",
+            "--reward-updates", "5", "--hidden", "16", "16", "--warmup", "20", "--no-progress"]
+    whole = pref_cmd.main(args + ["--log-dir", str(tmp_path / "whole")])
+    assert "AI labeller trained on" in capsys.readouterr().out
+    saved = tmp_path / "whole" / pref_cmd.AI_LABELLER_FILE
+    assert saved.exists()
+    # a fresh run into a used log dir is refused before the labeller trains again
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        pref_cmd.main(args + ["--log-dir", str(tmp_path / "whole")])
+    assert "AI labeller trained on" not in capsys.readouterr().out
+    # a run killed before its checkpoint (only the labeller saved) resumes with that labeller to the same result
+    (tmp_path / "cut").mkdir()
+    shutil.copy(saved, tmp_path / "cut" / pref_cmd.AI_LABELLER_FILE)
+    with pytest.raises(ValueError, match="holds the AI labeller of an earlier run"):
+        pref_cmd.main(args + ["--log-dir", str(tmp_path / "cut")])
+    resumed = pref_cmd.main(args + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    out = capsys.readouterr().out
+    assert "AI labeller restored from" in out and "AI labeller trained on" not in out
+    assert resumed["ai_labeller"] == whole["ai_labeller"]
+    for k, v in whole["final"].items():
+        if k != "iterations_per_s":  # wall clock
+            assert resumed["final"][k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    # a labeller trained with other settings is not reused
+    other = args.copy()
+    other[other.index("--ai-labels") + 1] = "32"
+    with pytest.raises(ValueError, match="metadata field 'ai_labels' is 16, expected 32"):
+        pref_cmd.main(other + ["--log-dir", str(tmp_path / "cut"), "--resume"])
