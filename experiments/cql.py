@@ -102,6 +102,7 @@ def parse(argv=None):
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--log-dir", default=None, help="default runs/<algo>-<env>-<dataset>")
     p.add_argument("--resume", action="store_true")
+    driver.add_checkpoint_flag(p)
     p.add_argument("--devices", type=int, default=0,
                    help="split the runs (seeds, or configurations x seeds) over this many devices; 0 = all")
     p.add_argument("--distributed", action="store_true",
@@ -258,7 +259,7 @@ def main(argv=None) -> dict:
     chunk = min(args.eval_every, args.steps)
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
-        progress=not args.no_progress), eval_fn=eval_with_seeds, params_of=lambda c: c.agent)
+        checkpoint_every_s=60 * args.checkpoint_minutes, progress=not args.no_progress), eval_fn=eval_with_seeds, params_of=lambda c: c.agent)
     done = finished_report(args, result, "results.json")
     if done is not None:
         return done

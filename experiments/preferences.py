@@ -683,6 +683,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
     p.add_argument("--resume", action="store_true")
+    driver.add_checkpoint_flag(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
@@ -732,7 +733,8 @@ def main(argv=None) -> dict:
     carry = jax.jit(lambda k: init(k, SACHparams(), rm_hp))(jax.random.PRNGKey(args.seed))
     chunk = args.chunk or max(1, iterations // 20)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,
-                                                         resume=args.resume, progress=not args.no_progress),
+                                                         resume=args.resume, progress=not args.no_progress,
+                                                         checkpoint_every_s=60 * args.checkpoint_minutes),
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
     summary = {"env": args.env, "teacher": None if args.true_reward else args.teacher,  # the baseline asks none

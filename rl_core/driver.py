@@ -4,15 +4,17 @@ Iterations run in `lax.scan` chunks of `chunk_size` under one `jax.jit`, so the 
 once however long the run. Between chunks, on the host: a progress bar with throughput, metrics to
 CSV and TensorBoard, periodic evaluation, orbax checkpoints, and a finiteness check that stops the
 run naming the metric and the iteration where a NaN or inf first appeared (parameters are checked
-too). With `resume=True` the run restarts from the newest checkpoint in `log_dir`; checkpoints are
-only taken at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run
-would, and on the CPU its results are bit-identical. The returned history then starts with the
+too). With `resume=True` the run restarts from the newest checkpoint in `log_dir`. Checkpoints are
+taken at the end, every `checkpoint_every_chunks` chunks and after any chunk that ends
+`checkpoint_every_s` after the last one (the commands' `--checkpoint-minutes`, 10 by default), and
+only at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run would, and on the CPU its results are bit-identical. The returned history then starts with the
 rows logged before the checkpoint (read back from the CSV, so without the per-run values of a
 vmapped run, which the CSV does not hold), so the curves and final values of a resumed run are the
 whole run's; a run resumed after it finished runs no chunk and returns its logged history.
 """
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import time
@@ -37,6 +39,9 @@ class DriverConfig(NamedTuple):
     log_dir: str | None = None
     eval_every_chunks: int = 0  # 0: never
     checkpoint_every_chunks: int = 0  # 0: only at the end (when log_dir is set)
+    # also after any chunk that ends at least this long after the last save (0: every chunk), so a killed
+    # run loses at most about this much work; None: by chunk count only. The end always checkpoints.
+    checkpoint_every_s: float | None = None
     resume: bool = False
     progress: bool = True
     tensorboard: bool = True
@@ -57,6 +62,19 @@ def _tree_all_finite(tree: Any) -> jax.Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def add_checkpoint_flag(parser) -> None:
+    """A command's `--checkpoint-minutes`; pass `checkpoint_every_s=60 * args.checkpoint_minutes` on."""
+    def minutes(text: str) -> float:
+        value = float(text)
+        if not value >= 0:  # NaN too
+            raise argparse.ArgumentTypeError(f"must be at least 0 (0: after every chunk), got {text}")
+        return value
+    parser.add_argument("--checkpoint-minutes", type=minutes, default=10.0,
+                        help="with --log-dir, also checkpoint after any chunk that ends this long after the last "
+                             "checkpoint (0: after every chunk), so a killed run continues from there with --resume; "
+                             "the end of the run always checkpoints")
 
 
 def _earlier_run(directory: str, step: int) -> str:
@@ -101,6 +119,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
     if config.num_iterations <= 0 or config.chunk_size <= 0:
         raise ValueError(f"num_iterations and chunk_size must be positive, got {config.num_iterations}, "
                          f"{config.chunk_size}")
+    if config.checkpoint_every_s is not None and not config.checkpoint_every_s >= 0:
+        raise ValueError(f"checkpoint_every_s must be at least 0 (0: after every chunk), got {config.checkpoint_every_s}")
     chunk = min(config.chunk_size, config.num_iterations)
     num_chunks = math.ceil(config.num_iterations / chunk)
     traces = [0]
@@ -144,6 +164,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         history = read_metrics(logger.path, upto=start)
     run_history: list[dict] = []
     first_chunk = start // chunk
+    last_save = time.perf_counter()
     try:
         for c_idx in range(first_chunk, num_chunks):
             t0 = time.perf_counter()
@@ -169,9 +190,11 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             history.append(row)
             if logger:
                 logger.log(it_end, {k: v for k, v in row.items() if k != "iteration"})
+            timed = config.checkpoint_every_s is not None and time.perf_counter() - last_save >= config.checkpoint_every_s
             if ckpt and ((config.checkpoint_every_chunks and (c_idx + 1) % config.checkpoint_every_chunks == 0)
-                         or is_last):
+                         or is_last or timed):
                 ckpt.save(it_end, carry)
+                last_save = time.perf_counter()
             if bar:
                 bar.update(chunk)
                 bar.set_postfix({k: f"{row[k]:.3g}" for k in list(row)[1:4]}, refresh=False)

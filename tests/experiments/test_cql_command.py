@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -149,6 +150,15 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
                                whole["per_seed_curve"]["normalized_score"], rtol=1e-6, atol=1e-6)
     rows = open(tmp_path / "cut" / "metrics.csv").read().splitlines()
     assert len(rows) == len(open(tmp_path / "whole" / "metrics.csv").read().splitlines())
+    # killed mid-run: --checkpoint-minutes 0 checkpoints after every chunk, so the run continues from 30
+    cql_cmd.main(base + ["--log-dir", str(tmp_path / "killed"), "--checkpoint-minutes", "0"])
+    shutil.rmtree(tmp_path / "killed" / "checkpoints" / "60")
+    (tmp_path / "killed" / "results.json").unlink()  # killed before the end wrote its report
+    continued = cql_cmd.main(base + ["--log-dir", str(tmp_path / "killed"), "--resume"])
+    for k, v in whole["final"].items():
+        assert continued["final"][k] == pytest.approx(v, rel=1e-6, abs=1e-6), k
+    with pytest.raises(SystemExit):
+        cql_cmd.main(base + ["--checkpoint-minutes", "-1"])
     # resuming the finished run trains nothing, rewrites nothing and returns its saved report
     report = tmp_path / "cut" / "results.json"
     written = report.stat().st_mtime_ns

@@ -96,6 +96,29 @@ def test_resume_from_checkpoint_is_bit_identical_to_uninterrupted(tmp_path):
     assert again.start_iteration == 40
 
 
+def test_timed_checkpoints_let_a_killed_run_resume_to_the_same_result(tmp_path):
+    import shutil
+    carry, step = _sac_setup()
+    cfg = dict(num_iterations=40, chunk_size=10, progress=False, tensorboard=False)
+    full = driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "a"), checkpoint_every_s=3600, **cfg))
+    assert sorted(os.listdir(tmp_path / "a" / "checkpoints")) == ["40"]  # an hour never passed: the end only
+    driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "b"), checkpoint_every_s=0, **cfg))
+    ckpts = tmp_path / "b" / "checkpoints"
+    assert sorted(os.listdir(ckpts)) == ["30", "40"]  # after every chunk, the newest two kept
+    shutil.rmtree(ckpts / "40")  # killed after logging the last chunk, before its checkpoint was written
+    resumed = driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "b"), resume=True, **cfg))
+    assert resumed.start_iteration == 30 and [r["iteration"] for r in resumed.history] == [10, 20, 30, 40]
+    for a, b in zip(jax.tree.leaves(full.carry), jax.tree.leaves(resumed.carry)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="checkpoint_every_s must be at least 0"):
+        driver.run(step, carry, driver.DriverConfig(checkpoint_every_s=-1.0, **cfg))
+    # what a command checks before work of its own: the same refusal as a fresh run's
+    with pytest.raises(ValueError, match="already holds a checkpoint .iteration 40. of an earlier run"):
+        driver.refuse_earlier_run(str(tmp_path / "b"))
+    driver.refuse_earlier_run(str(tmp_path / "new"))  # nothing there: no error
+    assert not os.path.exists(tmp_path / "new")
+
+
 def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
     carry, step = _sac_setup()
     driver.run(step, carry, driver.DriverConfig(num_iterations=10, chunk_size=10, log_dir=str(tmp_path),
