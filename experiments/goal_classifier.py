@@ -335,6 +335,8 @@ def main(argv=None) -> dict:
                    help="fresh episodes of the deterministic policy after every chunk (0: no evaluation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
+    p.add_argument("--resume", action="store_true", help="continue the run in --log-dir from its newest checkpoint")
+    driver.add_checkpoint_flag(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.eval_envs < 0:
@@ -357,7 +359,9 @@ def main(argv=None) -> dict:
     eval_fn = make_goal_eval_fn(config, args.eval_envs)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=args.iterations, chunk_size=args.chunk,
                                                          log_dir=log_dir, progress=not args.no_progress,
-                                                         eval_every_chunks=int(eval_fn is not None)),
+                                                         eval_every_chunks=int(eval_fn is not None),
+                                                         resume=args.resume,
+                                                         checkpoint_every_s=60 * args.checkpoint_minutes),
                         eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}

@@ -129,3 +129,24 @@ def test_a_negative_window_reaches_the_loop():
     recent = _run(config._replace(negative_window=2), iterations=20)
     assert recent.trace_count == 1 and recent.history[-1]["positive_fraction"] == pytest.approx(0.5)
     assert recent.history[-1]["classifier_reward"] != pytest.approx(full.history[-1]["classifier_reward"])
+
+
+def test_the_command_refuses_a_used_log_dir_and_a_killed_run_resumes_to_the_same_result(tmp_path):
+    import os
+    import shutil
+
+    from experiments import goal_classifier as cmd
+    args = ["--task", "point_mass", "--backend", "jax", "--iterations", "80", "--num-envs", "4", "--hidden", "16",
+            "--chunk", "40", "--eval-envs", "2", "--updates-per-step", "1", "--no-progress"]
+    whole = cmd.main(args + ["--log-dir", str(tmp_path / "whole")])
+    assert whole["compiled_step_traces"] == 1 and 0.0 <= whole["final"]["true_success_rate"] <= 1.0
+    with pytest.raises(ValueError, match="already holds a checkpoint .iteration 80. of an earlier run: pass --resume"):
+        cmd.main(args + ["--log-dir", str(tmp_path / "whole")])
+    # checkpointed after every chunk, then killed before the last checkpoint: --resume continues from 40
+    cmd.main(args + ["--log-dir", str(tmp_path / "cut"), "--checkpoint-minutes", "0"])
+    shutil.rmtree(tmp_path / "cut" / "checkpoints" / "80")
+    resumed = cmd.main(args + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    for k, v in whole["final"].items():
+        if k != "iterations_per_s":  # wall clock
+            assert resumed["final"][k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    assert os.path.exists(tmp_path / "cut" / "summary.json")
