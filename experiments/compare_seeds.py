@@ -10,7 +10,8 @@ from `final_per_seed`). For every group but the reference (`--reference`; defaul
 difference of its mean from the reference's is tested with a two-sided permutation test: exact over
 every split of the pooled seeds when there are at most `--max-splits` of them, else over that many
 random permutations (seeded, so the p value repeats). Seeds are treated as independent draws;
-nothing is pooled across evaluations of one seed.
+nothing is pooled across evaluations of one seed. Runs of one group that trained a seed in common
+(their reports' `seed_list`) are refused.
 With more than one group tested, each p value also gets Holm's step-down adjustment over the family of
 tests, for reading a sweep's several configurations against one reference.
 The table goes to stdout, with `--out` to a JSON file, and with `--plot` each group's mean curve ± its
@@ -98,7 +99,7 @@ def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict, tuple
     directory, at, index = path.rpartition("@") if "@" in path and not os.path.isdir(path) else (path, "", "")
     summary, kind = load_summary(directory)
     info = {"dir": path, "env": summary.get("env"), "dataset": summary.get("dataset"),
-            "updates": summary.get("updates")}
+            "updates": summary.get("updates"), "seed_list": summary.get("seed_list")}  # None before it was written
     if kind == "run":
         if at:
             raise RunError(f"{path}: {directory} is an experiments.cql run, not a sweep: drop @{index}")
@@ -119,6 +120,23 @@ def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict, tuple
     whole = ((list(curve["updates"]), np.asarray(curve[metric], np.float64))
              if metric in curve and curve.get("updates") else None)
     return values, info, whole
+
+
+def shared_seeds(label: str, runs: list[dict]) -> None:
+    """RunError when two runs pooled into one group trained a seed in common (the same PRNGKey: `--seed 0
+    --seeds 4` and `--seed 2` share seeds 2 and 3), whose values are not independent draws. Reports
+    written before `seed_list` was recorded cannot be checked; a note says which."""
+    seen: dict[int, str] = {}
+    unknown = [r["dir"] for r in runs if r.get("seed_list") is None]
+    for r in runs:
+        for s in r.get("seed_list") or []:
+            if s in seen and seen[s] != r["dir"]:
+                raise RunError(f"group {label!r} pools {seen[s]} and {r['dir']}, which both trained seed {s}: "
+                               "a seed counted twice is not an independent draw; rerun one with another --seed")
+            seen[s] = r["dir"]
+    if unknown and len(runs) > 1:
+        print(f"note: group {label!r}: {', '.join(unknown)} do not record their seeds (reports written before "
+              "seed_list), so shared seeds cannot be ruled out", flush=True)
 
 
 def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, seed: int = 0) -> dict:
@@ -246,6 +264,7 @@ def main(argv=None) -> dict:
             values.append(v)
             infos.append(info)
             curves.append(curve)
+        shared_seeds(label, infos)
         groups.append({"label": label, "values": np.concatenate(values), "runs": infos, "curves": curves})
     envs = {info["env"] for g in groups for info in g["runs"]}
     if len(envs) > 1:

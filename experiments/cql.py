@@ -245,7 +245,7 @@ def main(argv=None) -> dict:
         raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset ({ds.size} transitions)")
     agent, hparams, q_fn = build_agent(args)
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
-    keys = jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(args.seeds)])
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seed_list(args)])
     carry = jax.vmap(init, in_axes=(0, None, None))(keys, env1.spec, hparams)
     carry, step_fn, real_runs = place_runs(args, carry, jax.vmap(step), args.seeds)
     eval_fn = make_eval_fn(args, agent, q_fn, ds, lambda per_run: per_run, real_runs, reward_scale=scale)
@@ -266,6 +266,7 @@ def main(argv=None) -> dict:
     final = {k[len("eval/"):]: v for k, v in result.history[-1].items()
              if k.startswith("eval/") and not k.startswith(f"eval/{score}_seed")}
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
+               "seed_list": seed_list(args),  # for compare_seeds, which refuses to pool a seed twice
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
                "compiled_step_traces": result.trace_count,
                "per_seed_curve": per_seed_curve(result.history, score, args.seeds)}
@@ -273,6 +274,11 @@ def main(argv=None) -> dict:
         summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
     write_report(args, result.history, summary)
     return summary
+
+
+def seed_list(args) -> list[int]:
+    """The seeds a run trains (`--seed` and the `--seeds` - 1 after it), each its own PRNGKey(seed)."""
+    return list(range(args.seed, args.seed + args.seeds))
 
 
 def per_seed_curve(history: list[dict], score: str, seeds: int, prefix: str = "") -> dict:

@@ -121,6 +121,7 @@ def main(argv=None) -> dict:
                                for k, v in training.items()}
         rows.append(row)
     summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
+               "seed_list": cql_cmd.seed_list(args),  # every configuration's
                "updates": args.steps, "grid": list(grid), "configs": rows, "runs": len(index),
                "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}

@@ -7,11 +7,14 @@ import pytest
 from experiments import compare_seeds as cs
 
 
-def _run(path, scores, updates=(10, 20, 30), env="hopper", curve=True):
-    """A results.json as experiments.cql writes it: scores [evaluations][seeds]."""
+def _run(path, scores, updates=(10, 20, 30), env="hopper", curve=True, seeds=None):
+    """A results.json as experiments.cql writes it: scores [evaluations][seeds]; `seeds` its seed_list
+    (None: a report written before it was recorded)."""
     path.mkdir()
     summary = {"algo": "cql", "env": env, "dataset": "medium", "updates": updates[-1],
                "final_per_seed": {"normalized_score": list(scores[-1]), "return": [10 * s for s in scores[-1]]}}
+    if seeds is not None:
+        summary["seed_list"] = list(seeds)
     if curve:
         summary["per_seed_curve"] = {"updates": list(updates), "normalized_score": [list(r) for r in scores]}
     (path / "results.json").write_text(json.dumps(summary))
@@ -58,6 +61,20 @@ def test_groups_pool_their_runs_and_average_the_last_evaluations(tmp_path, capsy
     assert "| ref | 6 | 17.5 ± 1.7 |" in printed and "low minus ref: -14.0" in printed
     # the last evaluation alone is final_per_seed's value
     assert cs.main([f"ref={ref}", "--metric", "return"])["groups"][0]["values"] == [200, 210, 220]
+
+
+def test_runs_pooled_in_one_group_must_not_share_a_seed(tmp_path, capsys):
+    a = _run(tmp_path / "a", [[1, 2, 3]], updates=(10,), seeds=[0, 1, 2])
+    b = _run(tmp_path / "b", [[4, 5]], updates=(10,), seeds=[2, 3])  # --seed 2 --seeds 2: seed 2 again
+    c = _run(tmp_path / "c", [[6, 7]], updates=(10,), seeds=[3, 4])
+    with pytest.raises(cs.RunError, match=f"group 'g' pools {a} and {b}, which both trained seed 2"):
+        cs.main([f"g={a},{b}"])
+    assert cs.main([f"g={a},{c}"])["groups"][0]["values"] == [1, 2, 3, 6, 7]  # disjoint: pooled
+    assert "do not record their seeds" not in capsys.readouterr().out
+    assert cs.main([f"ref={a}", f"other={b}"])["groups"][1]["seeds"] == 2  # across groups shared seeds are fine
+    old = _run(tmp_path / "old", [[8]], updates=(10,))
+    cs.main([f"g={a},{old}"])
+    assert f"note: group 'g': {old} do not record their seeds" in capsys.readouterr().out
 
 
 def test_runs_that_do_not_compare_are_refused_by_name(tmp_path):

@@ -93,7 +93,7 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
     from experiments import sweep as sweep_cmd
     summary = sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,5", "--log-dir",
                                      str(tmp_path)])
-    assert summary["runs"] == 4 and summary["compiled_step_traces"] == 1
+    assert summary["runs"] == 4 and summary["compiled_step_traces"] == 1 and summary["seed_list"] == [0, 1]
     assert [r["cql_alpha"] for r in summary["configs"]] == [0.0, 5.0]
     assert all(np.isfinite(r["normalized_score_mean"]) for r in summary["configs"])
     for r in summary["configs"]:  # the per-seed values behind each row's mean, at every evaluation
@@ -139,6 +139,7 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
 def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     base = TINY + ["--dataset-path", dataset_path, "--algo", "cql"]
     whole = cql_cmd.main(base + ["--log-dir", str(tmp_path / "whole")])
+    assert whole["seed_list"] == [0, 1]  # --seed 0, --seeds 2: what compare_seeds checks pooled runs against
     # the same run stopped after its first chunk (30 updates, checkpointed), then resumed to 60
     cql_cmd.main([a if a != "60" else "30" for a in base] + ["--log-dir", str(tmp_path / "cut")])
     resumed = cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
