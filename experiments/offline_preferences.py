@@ -73,7 +73,7 @@ from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_
                                true_order_accuracy)
 from envs import teachers as teachers_lib
 from experiments import cql as cql_cmd
-from rl_core import datasets, preference_data
+from rl_core import datasets, driver, preference_data
 from rl_core.logging import write_json
 from rl_core.types import PreferenceBatch, Segment
 
@@ -421,6 +421,11 @@ def main(argv=None) -> dict:
     if not np.isfinite(shift):
         raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
+    if "--resume" not in extra and not args.reward_only:
+        # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
+        # dataset had replaced that run's: refuse first
+        for learner in ("learned-reward", "true-reward"):
+            driver.refuse_earlier_run(os.path.join(log_dir, learner))
     os.makedirs(log_dir, exist_ok=True)
     env1 = envs.make(args.env, 1, backend=args.backend)
     common = ["--env", args.env, "--backend", args.backend, "--data-dir", args.data_dir, "--algo", args.algo,

@@ -54,6 +54,12 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     relabelled = datasets.load(os.path.join(log, "relabelled.h5"))
     assert relabelled.size == ds.size and not np.allclose(relabelled.rewards, ds.rewards)
     assert json.load(open(os.path.join(log, "summary.json")))["algo"] == "iql"
+    # the same command again into the same log dir is refused before it replaces the run's preferences
+    written = os.stat(os.path.join(log, "preferences.h5")).st_mtime_ns
+    with pytest.raises(ValueError, match="learned-reward/checkpoints already holds a checkpoint"):
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "mistake",
+                 "--log-dir", log, "--no-progress"])
+    assert os.stat(os.path.join(log, "preferences.h5")).st_mtime_ns == written
 
 
 def test_standardised_true_reward_has_the_learned_reward_scale_and_keeps_the_rest(dataset):
