@@ -48,6 +48,7 @@ exploration pre-training.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from typing import NamedTuple
 
@@ -428,22 +429,26 @@ def make_teacher(name: str, typical_segment_return: float | None = None) -> teac
 AI_LABELLER_FILE = "ai_labeller.msgpack"  # in the log dir: the labeller's parameters, so --resume reuses them
 
 
-def _ai_labeller_loop(config: PrefLoopConfig, args):
-    """The labeller's own run: (its loop config, init, step, reward model, its carry at the start)."""
-    iterations = config.buffer_rows
+def _ai_labeller_loop_config(config: PrefLoopConfig, args) -> PrefLoopConfig:
+    """The labeller's loop: the real run's, with `--ai-labels` oracle queries spread over the whole run."""
     rounds = -(-args.ai_labels // config.queries_per_round)
-    ai_config = config._replace(budget=args.ai_labels, ensemble_size=5, val_fraction=0.0,  # trains on every label
-                                feedback_every=max(1, (iterations - config.warmup_steps) // rounds))
+    return config._replace(budget=args.ai_labels, ensemble_size=5, val_fraction=0.0,  # trains on every label
+                           feedback_every=max(1, (config.buffer_rows - config.warmup_steps) // rounds))
+
+
+def _ai_labeller_loop(config: PrefLoopConfig, args):
+    """The labeller's own run: (its loop config, step, reward model, its carry at the start)."""
+    ai_config = _ai_labeller_loop_config(config, args)
     init, step, _, rm = make_preference_rl(ai_config, teachers_lib.TeacherParams())
     return ai_config, step, rm, jax.jit(init)(jax.random.PRNGKey(args.seed + 1000))
 
 
 def _ai_labeller_meta(config: PrefLoopConfig, args) -> dict:
-    """What a saved labeller must have been trained with to serve this command."""
-    return {"kind": "preferences-ai-labeller", "env": config.env, "backend": config.backend, "ai_labels": args.ai_labels,
-            "seed": args.seed, "num_envs": config.num_envs, "iterations": config.buffer_rows,
-            "segment_length": config.segment_length, "reward_hidden": list(config.reward_hidden),
-            "reward_output": config.reward_output}
+    """What a saved labeller must have been trained with to serve this command: its seed and every
+    setting of its loop (`loop.<field>`, so a mismatch names the field)."""
+    loop = json.loads(json.dumps(_ai_labeller_loop_config(config, args)._asdict(), default=str))
+    return {"kind": "preferences-ai-labeller", "ai_labels": args.ai_labels, "seed": args.seed,
+            **{f"loop.{k}": v for k, v in loop.items()}}
 
 
 def train_ai_labeller(config: PrefLoopConfig, args, save_to: str | None = None) -> tuple[teachers_lib.Labeller, dict]:

@@ -7,10 +7,11 @@ run naming the metric and the iteration where a NaN or inf first appeared (param
 too). With `resume=True` the run restarts from the newest checkpoint in `log_dir`. Checkpoints are
 taken at the end, every `checkpoint_every_chunks` chunks and after any chunk that ends
 `checkpoint_every_s` after the last one (the commands' `--checkpoint-minutes`, 10 by default), and
-only at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run would, and on the CPU its results are bit-identical. The returned history then starts with the
-rows logged before the checkpoint (read back from the CSV, so without the per-run values of a
-vmapped run, which the CSV does not hold), so the curves and final values of a resumed run are the
-whole run's; a run resumed after it finished runs no chunk and returns its logged history.
+only at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run would,
+and on the CPU its results are bit-identical. The returned history then starts with the rows logged
+before the checkpoint (read back from the CSV, so without the per-run values of a vmapped run, which
+the CSV does not hold), so the curves and final values of a resumed run are the whole run's; a run
+resumed after it finished runs no chunk and returns its logged history.
 """
 from __future__ import annotations
 

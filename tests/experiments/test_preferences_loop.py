@@ -256,3 +256,7 @@ def test_an_ai_labelled_run_saves_its_labeller_and_a_resumed_run_reuses_it(tmp_p
     other[other.index("--ai-labels") + 1] = "32"
     with pytest.raises(ValueError, match="metadata field 'ai_labels' is 16, expected 32"):
         pref_cmd.main(other + ["--log-dir", str(tmp_path / "cut"), "--resume"])
+    other = args.copy()
+    other[other.index("--reward-updates") + 1] = "6"  # any setting of the labeller's own loop
+    with pytest.raises(ValueError, match="metadata field 'loop.reward_updates' is 5, expected 6"):
+        pref_cmd.main(other + ["--log-dir", str(tmp_path / "cut"), "--resume"])
