@@ -205,6 +205,7 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
         return out
 
     eval_fn = make_goal_eval_fn(config, eval_envs, vmapped=True)
+
     def hook(history, run_history):
         chunk_wall.append(time.perf_counter() - t0)
         if on_partial is not None:
@@ -288,10 +289,10 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
                      + budget)
     if "naive" in rows and "adversarial" in rows:
         naive, adv = rows["naive"], rows["adversarial"]
-        cr = naive["curves"]["classifier_reward"]["mean"]
-        rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
         k = success_key(naive, adv)
         end = common_budget(naive, adv)
+        cr = naive["curves"]["classifier_reward"]["mean"][:end]  # the whole curve when there is no common budget
+        rising = np.mean(cr[-chunks:]) > np.mean(cr[:chunks])
         if end is None:
             lines.append(f"NO VERDICT (not the same budget) naive exploitation: naive stopped at "
                          f"{naive['env_steps'][-1]} env steps, adversarial at {adv['env_steps'][-1]}")
@@ -302,7 +303,7 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
                   else f"; both taken at {naive['env_steps'][end - 1]} env steps, where the shorter run stopped")
             ok = rising and n < a
             # a reward already near its maximum barely rises: say how many policy states it takes for successes
-            fooled = (f"; it takes {1 - final(naive, 'policy_state_accuracy', chunks)[0]:.1%} of the policy's "
+            fooled = (f"; it takes {1 - final(naive, 'policy_state_accuracy', chunks, end=end)[0]:.1%} of the policy's "
                       "states for successes" if "policy_state_accuracy" in naive["curves"] else "")
             lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} "
                          f"-> {np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "

@@ -121,7 +121,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         raise ValueError(f"num_iterations and chunk_size must be positive, got {config.num_iterations}, "
                          f"{config.chunk_size}")
     if config.checkpoint_every_s is not None and not config.checkpoint_every_s >= 0:
-        raise ValueError(f"checkpoint_every_s must be at least 0 (0: after every chunk), got {config.checkpoint_every_s}")
+        raise ValueError("checkpoint_every_s must be at least 0 (0: after every chunk), got "
+                         f"{config.checkpoint_every_s}")
     chunk = min(config.chunk_size, config.num_iterations)
     num_chunks = math.ceil(config.num_iterations / chunk)
     traces = [0]
@@ -191,7 +192,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             history.append(row)
             if logger:
                 logger.log(it_end, {k: v for k, v in row.items() if k != "iteration"})
-            timed = config.checkpoint_every_s is not None and time.perf_counter() - last_save >= config.checkpoint_every_s
+            every_s = config.checkpoint_every_s
+            timed = every_s is not None and time.perf_counter() - last_save >= every_s
             if ckpt and ((config.checkpoint_every_chunks and (c_idx + 1) % config.checkpoint_every_chunks == 0)
                          or is_last or timed):
                 ckpt.save(it_end, carry)
