@@ -472,8 +472,10 @@ def train_ai_labeller(config: PrefLoopConfig, args, save_to: str | None = None) 
 def load_ai_labeller(config: PrefLoopConfig, args, path: str) -> tuple[teachers_lib.Labeller, dict]:
     """The labeller `train_ai_labeller(..., save_to=path)` wrote; ValueError naming the file and the field
     when it was trained with other settings than this command's."""
+    expect = _ai_labeller_meta(config, args)
+    params_io.check_meta(path, params_io.read_meta(path), expect)  # before the template's compilation
     _, _, rm, carry = _ai_labeller_loop(config, args)
-    params, meta = params_io.load_params(path, carry.rm.params, expect=_ai_labeller_meta(config, args))
+    params, meta = params_io.load_params(path, carry.rm.params, expect=expect)
     print(f"AI labeller restored from {path} (trained on {meta['summary']['oracle_labels']} oracle labels)", flush=True)
     return teachers_lib.reward_model_labeller(rm, carry.rm.replace(params=params)), meta["summary"]
 

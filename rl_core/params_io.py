@@ -48,17 +48,23 @@ def _read(path: str):
     return meta, params
 
 
-def load_params(path: str, template, expect: dict | None = None):
-    """(params, meta) from `path`, restored into `template`'s structure. Every key of `expect` must
-    equal the file's metadata, and every array the template's shape; else ValueError naming the field."""
-    meta, raw = _read(path)
-    for key, want in (expect or {}).items():
+def check_meta(path: str, meta: dict, expect: dict) -> None:
+    """ValueError naming the field unless every key of `expect` equals `meta`'s (the header of `path`)."""
+    for key, want in expect.items():
         if key not in meta:
             raise ValueError(f"{path}: metadata has no field '{key}' (expected {want!r})")
         got = meta[key]
         if (list(got) if isinstance(got, (list, tuple)) else got) != (list(want) if isinstance(want, (list, tuple))
                                                                        else want):
             raise ValueError(f"{path}: metadata field '{key}' is {got!r}, expected {want!r}")
+
+
+def load_params(path: str, template, expect: dict | None = None):
+    """(params, meta) from `path`, restored into `template`'s structure. Every key of `expect` must
+    equal the file's metadata, and every array the template's shape; else ValueError naming the field.
+    (`check_meta(path, read_meta(path), expect)` checks the metadata alone, before a template is built.)"""
+    meta, raw = _read(path)
+    check_meta(path, meta, expect or {})
     try:
         params = serialization.from_state_dict(template, raw)
     except Exception as e:  # noqa: BLE001 - missing or extra leaves
