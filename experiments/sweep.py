@@ -74,7 +74,7 @@ def main(argv=None) -> dict:
     agent, base, q_fn = cql_cmd.build_agent(args)
     for cfg in configs:  # host-side validation of every configuration, naming the bad field
         agent.init(jax.random.PRNGKey(0), env1.spec, hp_lib.replace(base, **cfg))
-    hp, keys, index = sweep.batch(base, configs, args.seeds, seed_offset=args.seed)
+    hp, keys, index = sweep.batch(base, configs, cql_cmd.seed_list(args))  # the seeds the report records
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
     carry, step_fn, runs = cql_cmd.place_runs(args, carry, jax.vmap(step), len(index))
