@@ -35,6 +35,9 @@ from rl_core.logging import save_figure, write_json, write_text
 from rl_core.offline import make_offline_step
 
 ALGOS = ("cql", "bc", "sac", "iql")
+# flags a --resume may change (every other one must match the run's recorded settings, driver.check_settings):
+# a longer --steps extends a finished run, and the devices only place the same runs
+RESUME_MAY_CHANGE = ("steps", "devices", "distributed")
 
 
 def parse(argv=None):
@@ -259,7 +262,8 @@ def main(argv=None) -> dict:
     chunk = min(args.eval_every, args.steps)
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
-        checkpoint_every_s=60 * args.checkpoint_minutes, progress=not args.no_progress), eval_fn=eval_with_seeds,
+        checkpoint_every_s=60 * args.checkpoint_minutes, progress=not args.no_progress,
+        settings=driver.command_settings(args, may_change=RESUME_MAY_CHANGE)), eval_fn=eval_with_seeds,
         params_of=lambda c: c.agent)
     done = finished_report(args, result, "results.json")
     if done is not None:

@@ -361,7 +361,8 @@ def main(argv=None) -> dict:
                                                          log_dir=log_dir, progress=not args.no_progress,
                                                          eval_every_chunks=int(eval_fn is not None),
                                                          resume=args.resume,
-                                                         checkpoint_every_s=60 * args.checkpoint_minutes),
+                                                         checkpoint_every_s=60 * args.checkpoint_minutes,
+                                                         settings=driver.command_settings(args)),
                         eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}

@@ -474,10 +474,13 @@ def load_ai_labeller(config: PrefLoopConfig, args, path: str) -> tuple[teachers_
     when it was trained with other settings than this command's."""
     expect = _ai_labeller_meta(config, args)
     params_io.check_meta(path, params_io.read_meta(path), expect)  # before the template's compilation
-    _, _, rm, carry = _ai_labeller_loop(config, args)
-    params, meta = params_io.load_params(path, carry.rm.params, expect=expect)
+    # The template is the reward model's own initial state (the labeller reads only its parameters), not
+    # the labeller loop's whole carry, whose compiled init (environments, buffers, SAC) it would discard.
+    _, _, env, rm = make_preference_rl(_ai_labeller_loop_config(config, args), teachers_lib.TeacherParams())
+    template = rm.init(jax.random.PRNGKey(args.seed + 1000), env.spec.observation_size, env.spec.action_size)
+    params, meta = params_io.load_params(path, template.params, expect=expect)
     print(f"AI labeller restored from {path} (trained on {meta['summary']['oracle_labels']} oracle labels)", flush=True)
-    return teachers_lib.reward_model_labeller(rm, carry.rm.replace(params=params)), meta["summary"]
+    return teachers_lib.reward_model_labeller(rm, template.replace(params=params)), meta["summary"]
 
 
 def ai_labeller(config: PrefLoopConfig, args, log_dir: str) -> tuple[teachers_lib.Labeller, dict]:
@@ -585,7 +588,8 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
     def run_to(carry, n, start=None):
         """Advance to iteration n: from the newest checkpoint (start=None), or from `carry` at `start`."""
         res = driver.run(loop.step, carry, driver.DriverConfig(num_iterations=n, chunk_size=chunk, log_dir=log_dir,
-                                                               resume=start is None, progress=not args.no_progress),
+                                                               resume=start is None, progress=not args.no_progress,
+                                                               settings=driver.command_settings(args)),
                          params_of=lambda c: (c.sac.actor_params, c.rm.params), start_iteration=start)
         return res.carry, res.history
 
@@ -741,7 +745,8 @@ def main(argv=None) -> dict:
     chunk = args.chunk or max(1, iterations // 20)
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,
                                                          resume=args.resume, progress=not args.no_progress,
-                                                         checkpoint_every_s=60 * args.checkpoint_minutes),
+                                                         checkpoint_every_s=60 * args.checkpoint_minutes,
+                                                         settings=driver.command_settings(args)),
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
     summary = {"env": args.env, "teacher": None if args.true_reward else args.teacher,  # the baseline asks none

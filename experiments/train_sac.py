@@ -86,7 +86,9 @@ def train(args):
     eval_fn = lambda c: eval_policy(c.agent, jax.random.PRNGKey(args.seed + 1))
     result = driver.run(step, carry, driver.DriverConfig(
         num_iterations=iterations, chunk_size=args.chunk, log_dir=args.log_dir, eval_every_chunks=4,
-        resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes), eval_fn=eval_fn, params_of=lambda c: c.agent)
+        resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes,
+        settings=driver.command_settings(args, may_change=("devices", "distributed"))),
+        eval_fn=eval_fn, params_of=lambda c: c.agent)
     final = {k: float(v) for k, v in eval_policy(result.carry.agent, jax.random.PRNGKey(args.seed + 2)).items()}
     chunk = min(args.chunk, iterations)  # the driver runs whole chunks, so it may pass `iterations`
     final.update(env=args.env, backend=args.backend, env_steps=-(-iterations // chunk) * chunk * args.num_envs,

@@ -12,10 +12,17 @@ and on the CPU its results are bit-identical. The returned history then starts w
 before the checkpoint (read back from the CSV, so without the per-run values of a vmapped run, which
 the CSV does not hold), so the curves and final values of a resumed run are the whole run's; a run
 resumed after it finished runs no chunk and returns its logged history.
+
+A checkpoint holds the carry, so its structure and shapes are checked on resume, but not the
+settings that leave them alone (a learning rate, a penalty weight, a seed). With `settings` (a
+command's flags, `command_settings`), a fresh run writes them to `<log_dir>/run_settings.json` and a
+resumed one must match them, else a ValueError names every field that differs: otherwise a resumed
+run would continue with the checkpoint's values while its report recorded the command line's.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import time
@@ -26,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl_core.checkpoint import Checkpointer
-from rl_core.logging import MetricLogger, read_metrics
+from rl_core.logging import MetricLogger, read_metrics, write_json
 from rl_core.sweep import gather_runs
 
 
@@ -47,6 +54,9 @@ class DriverConfig(NamedTuple):
     progress: bool = True
     tensorboard: bool = True
     check_params_finite: bool = True
+    # the run's settings (JSON-able; e.g. `command_settings(args)`), recorded by a fresh run in log_dir and
+    # checked on resume; None: not checked
+    settings: dict | None = None
 
 
 class RunResult(NamedTuple):
@@ -98,6 +108,47 @@ def refuse_earlier_run(log_dir: str) -> None:
         raise ValueError(_earlier_run(ckpt.directory, step))
 
 
+SETTINGS_FILE = "run_settings.json"  # in the log dir: the settings a resumed run must match
+# flags that name where a run writes or how it reports progress, never what it computes
+RESUMABLE_FLAGS = ("resume", "log_dir", "no_progress", "checkpoint_minutes")
+
+
+def command_settings(args: argparse.Namespace, may_change: tuple[str, ...] = ()) -> dict:
+    """A command's flags as `DriverConfig.settings`: all of them but `RESUMABLE_FLAGS` and `may_change`
+    (those a resumed run may alter, e.g. --steps where a longer run extends a finished one)."""
+    return {k: v for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS + tuple(may_change)}
+
+
+def _normalised(settings: dict) -> dict:
+    return json.loads(json.dumps(settings, default=str, sort_keys=True))  # tuples as lists, paths as text
+
+
+def check_settings(log_dir: str, settings: dict) -> None:
+    """ValueError naming every setting that differs from those the run in `log_dir` recorded when it
+    started (`SETTINGS_FILE`); a run from before they were recorded is only told so."""
+    path = os.path.join(log_dir, SETTINGS_FILE)
+    if not os.path.exists(path):
+        print(f"--resume: {log_dir} has no {SETTINGS_FILE} (a run from before settings were recorded); the "
+              "checkpoint's shapes are checked, its other settings are not", flush=True)
+        return
+    try:
+        with open(path) as f:
+            recorded = json.load(f)
+        if not isinstance(recorded, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as e:
+        raise ValueError(f"{path} is corrupt ({e}); restore it, or start a new run in another --log-dir") from e
+    now = _normalised(settings)
+
+    def shown(d: dict, k: str) -> str:
+        return json.dumps(d[k]) if k in d else "unset"
+    diffs = [f"{k} was {shown(recorded, k)}, now {shown(now, k)}" for k in sorted(set(recorded) | set(now))
+             if k not in recorded or k not in now or recorded[k] != now[k]]
+    if diffs:
+        raise ValueError(f"--resume: the run in {log_dir} was started with other settings ({'; '.join(diffs)}); "
+                         f"resume it with the settings in {path}, or start a new run in another --log-dir")
+
+
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
         eval_fn: Callable[[Any], dict] | None = None,
         params_of: Callable[[Any], Any] = lambda c: c, start_iteration: int | None = None,
@@ -147,11 +198,15 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         # find out only at its first save, after a chunk of work
         raise ValueError(_earlier_run(ckpt.directory, ckpt.latest_step()))
     if config.resume and ckpt is not None and ckpt.latest_step() is not None:
+        if config.settings is not None:
+            check_settings(config.log_dir, config.settings)  # before the restore
         start, carry = ckpt.restore(carry)
     elif start_iteration:
         if start_iteration % chunk:
             raise ValueError(f"start_iteration ({start_iteration}) must be a multiple of the chunk size ({chunk})")
         start = start_iteration
+    elif ckpt is not None and config.settings is not None:  # a fresh start
+        write_json(os.path.join(config.log_dir, SETTINGS_FILE), _normalised(config.settings))
     continuing = config.resume or bool(start_iteration)
     logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if continuing else None) \
         if config.log_dir and jax.process_index() == 0 else None

@@ -129,6 +129,10 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
         np.testing.assert_allclose(again["per_seed_curve"]["normalized_score"], r["per_seed_curve"]["normalized_score"],
                                    rtol=1e-6)
         np.testing.assert_allclose(again["per_seed"]["normalized_score"], r["per_seed"]["normalized_score"], rtol=1e-6)
+    # the grid's values are traced into the checkpoint, where no shape shows them: a resume must name the same
+    with pytest.raises(ValueError, match=r"grid was \{\"cql_alpha\": \[0.0, 5.0\]\}, now \{\"cql_alpha\": \[0.0, 6.0\]\}"):
+        sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,6", "--log-dir", str(tmp_path),
+                               "--resume"])
     with pytest.raises(ValueError, match="cql_alpha"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=-1,2", "--log-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="alpha_prime_lr acts in cql's Lagrange mode only"):
@@ -177,6 +181,9 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     # --steps 50 runs two chunks of 30, so the checkpoint at 60 is that run's end, not past it
     assert cql_cmd.main([a if a != "60" else "50" for a in base] + ["--log-dir", str(tmp_path / "cut"),
                                                                     "--resume"])["final"] == again["final"]
+    # a setting the checkpoint's shapes cannot show (a traced penalty weight) must match the recorded one
+    with pytest.raises(ValueError, match=r"started with other settings \(cql_alpha was 5.0, now 1.0\)"):
+        cql_cmd.main(base + ["--cql-alpha", "1", "--log-dir", str(tmp_path / "cut"), "--resume"])
 
 
 def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset_path):

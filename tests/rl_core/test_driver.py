@@ -129,6 +129,37 @@ def test_resume_into_a_different_configuration_fails_clearly(tmp_path):
                                                                  log_dir=str(tmp_path), resume=True, progress=False))
 
 
+def test_a_resumed_run_must_have_the_settings_its_fresh_start_recorded(tmp_path, capsys):
+    # a checkpoint's shapes say nothing of a traced setting (here the step's scale): a resume with
+    # another value would continue with the checkpoint's while the command line says otherwise
+    import argparse
+    args = argparse.Namespace(scale=2.0, hidden=(16, 16), steps=20, log_dir=str(tmp_path), resume=False,
+                              no_progress=True, checkpoint_minutes=10.0)
+    settings = driver.command_settings(args, may_change=("steps",))
+    assert sorted(settings) == ["hidden", "scale"]
+    cfg = dict(chunk_size=10, log_dir=str(tmp_path), progress=False, tensorboard=False)
+    carry = {"key": jax.random.PRNGKey(0), "x": jnp.zeros(())}
+    driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=10, settings=settings, **cfg))
+    recorded = (tmp_path / driver.SETTINGS_FILE).read_text()
+    assert '"scale": 2.0' in recorded and '"hidden": [\n    16,' in recorded  # tuples as JSON lists
+    # the same settings resume, with a longer --steps (a flag allowed to change)
+    longer = driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=20, settings={**settings},
+                                                                  resume=True, **cfg))
+    assert longer.start_iteration == 10 and len(longer.history) == 2
+    other = {**settings, "scale": 3.0, "extra": 1}
+    with pytest.raises(ValueError, match=r"started with other settings \(extra was unset, now 1; scale was 2.0, "
+                                         r"now 3.0\); resume it with the settings in .*run_settings.json"):
+        driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=other, resume=True, **cfg))
+    assert (tmp_path / driver.SETTINGS_FILE).read_text() == recorded  # a refused resume rewrites nothing
+    (tmp_path / driver.SETTINGS_FILE).write_text('{"scale": 2.0,')  # cut short while written by hand
+    with pytest.raises(ValueError, match="run_settings.json is corrupt"):
+        driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=settings, resume=True, **cfg))
+    # a run from before settings were recorded resumes, and says that only shapes were checked
+    (tmp_path / driver.SETTINGS_FILE).unlink()
+    driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=settings, resume=True, **cfg))
+    assert "its other settings are not" in capsys.readouterr().out
+
+
 def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):
     from rl_core.checkpoint import Checkpointer
     env = envs.make("point_mass", 2)  # MJX Data holds zero-size arrays (no actuator state)
