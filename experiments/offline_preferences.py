@@ -393,6 +393,10 @@ def main(argv=None) -> dict:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-dir", default=None)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the offline learners of the run in --log-dir from their checkpoints; the reward "
+                        "model is trained again from the same seed, and every flag of this command must match the "
+                        "run's (<log-dir>/run_settings.json)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--standardise-true-reward", action="store_true",
                    help="train the true-reward baseline on (r - mean) / std of the dataset's rewards, the scale "
@@ -403,6 +407,8 @@ def main(argv=None) -> dict:
     args, extra = p.parse_known_args(argv)
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
+    if args.resume and args.reward_only:
+        p.error("--resume continues the offline learners, and --reward-only trains none: drop one of the two")
     if args.reward_stop_on is not None and args.reward_val_fraction == 0.0:
         p.error("--reward-stop-on chooses a validation checkpoint, and --reward-val-fraction 0 holds out no "
                 "validation pairs (the last parameters are kept): drop one of the two")
@@ -421,17 +427,25 @@ def main(argv=None) -> dict:
     if not np.isfinite(shift):
         raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
-    if "--resume" not in extra and not args.reward_only:
-        # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
-        # dataset had replaced that run's: refuse first
-        for learner in ("learned-reward", "true-reward"):
-            driver.refuse_earlier_run(os.path.join(log_dir, learner))
+    # The learners' own checkpoints cannot show what this command changes (the preferences, the reward model,
+    # hence the relabelled rewards under the same file name), so its flags are recorded and checked here too.
+    settings = driver.command_settings(args)  # `extra` goes to the learners, whose own records check it
+    if args.resume:
+        driver.check_settings(log_dir, settings)
+    else:
+        if not args.reward_only:
+            # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
+            # dataset had replaced that run's: refuse first
+            for learner in ("learned-reward", "true-reward"):
+                driver.refuse_earlier_run(os.path.join(log_dir, learner))
+        driver.record_settings(log_dir, settings)
     os.makedirs(log_dir, exist_ok=True)
     env1 = envs.make(args.env, 1, backend=args.backend)
     common = ["--env", args.env, "--backend", args.backend, "--data-dir", args.data_dir, "--algo", args.algo,
               "--steps", str(args.steps), "--seeds", str(args.seeds), "--eval-every", str(args.eval_every),
               "--seed", str(args.seed), "--hidden", *map(str, args.hidden)] + (["--no-progress"] if args.no_progress
-                                                                             else []) + extra
+                                                                             else []) \
+        + (["--resume"] if args.resume else []) + extra
     ds_args = cql_cmd.parse(["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path
                                                            else []) + common)
     ds = cql_cmd.load_or_generate(ds_args, env1.spec)

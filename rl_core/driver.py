@@ -123,6 +123,11 @@ def _normalised(settings: dict) -> dict:
     return json.loads(json.dumps(settings, default=str, sort_keys=True))  # tuples as lists, paths as text
 
 
+def record_settings(log_dir: str, settings: dict) -> None:
+    """Write a fresh run's settings to `<log_dir>/SETTINGS_FILE` (atomically), for `check_settings`."""
+    write_json(os.path.join(log_dir, SETTINGS_FILE), _normalised(settings))
+
+
 def check_settings(log_dir: str, settings: dict) -> None:
     """ValueError naming every setting that differs from those the run in `log_dir` recorded when it
     started (`SETTINGS_FILE`); a run from before they were recorded is only told so."""
@@ -206,7 +211,7 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             raise ValueError(f"start_iteration ({start_iteration}) must be a multiple of the chunk size ({chunk})")
         start = start_iteration
     elif ckpt is not None and config.settings is not None:  # a fresh start
-        write_json(os.path.join(config.log_dir, SETTINGS_FILE), _normalised(config.settings))
+        record_settings(config.log_dir, config.settings)
     continuing = config.resume or bool(start_iteration)
     logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if continuing else None) \
         if config.log_dir and jax.process_index() == 0 else None

@@ -36,11 +36,11 @@ def test_segment_starts_stay_inside_episodes(dataset):
 def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_path):
     path, ds = dataset
     log = str(tmp_path / "run")
-    summary = op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path,
-                       "--queries", "200", "--segment-length", "4", "--reward-updates", "200", "--reward-batch", "32",
-                       "--algo", "iql", "--steps", "40", "--seeds", "2", "--eval-every", "20", "--hidden", "16", "16",
-                       "--eval-episodes", "2", "--episode-length", "50", "--batch-size", "32", "--no-progress",
-                       "--log-dir", log])
+    args = ["--env", "point_mass", "--backend", "jax", "--dataset-path", path,
+            "--queries", "200", "--segment-length", "4", "--reward-updates", "200", "--reward-batch", "32",
+            "--algo", "iql", "--steps", "40", "--seeds", "2", "--eval-every", "20", "--hidden", "16", "16",
+            "--eval-episodes", "2", "--episode-length", "50", "--batch-size", "32", "--no-progress", "--log-dir", log]
+    summary = op.main(args)
     assert summary["pairs"] == 200  # the oracle answers every query
     assert np.isfinite(summary["score_learned_reward"][0]) and np.isfinite(summary["score_true_reward"][0])
     assert summary["reward_correlation"] > 0.3  # a reward model from 200 oracle pairs tracks the true reward
@@ -60,6 +60,14 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
         op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "mistake",
                  "--log-dir", log, "--no-progress"])
     assert os.stat(os.path.join(log, "preferences.h5")).st_mtime_ns == written
+    # --resume with another teacher would relabel the dataset under the same file name, which the learners'
+    # checkpoints cannot show: refused, naming the flag, before anything is rewritten
+    with pytest.raises(ValueError, match=r"started with other settings \(teacher was \"oracle\", now \"mistake\"\)"):
+        op.main(args + ["--teacher", "mistake", "--resume"])
+    assert os.stat(os.path.join(log, "preferences.h5")).st_mtime_ns == written
+    again = op.main(args + ["--resume"])  # the same flags: the finished learners return their reports
+    assert again["score_learned_reward"] == summary["score_learned_reward"]
+    assert again["score_true_reward"] == summary["score_true_reward"]
 
 
 def test_standardised_true_reward_has_the_learned_reward_scale_and_keeps_the_rest(dataset):
