@@ -133,8 +133,8 @@ def check_settings(log_dir: str, settings: dict) -> None:
     started (`SETTINGS_FILE`); a run from before they were recorded is only told so."""
     path = os.path.join(log_dir, SETTINGS_FILE)
     if not os.path.exists(path):
-        print(f"--resume: {log_dir} has no {SETTINGS_FILE} (a run from before settings were recorded); the "
-              "checkpoint's shapes are checked, its other settings are not", flush=True)
+        print(f"{log_dir} has no {SETTINGS_FILE} (a run from before settings were recorded): continuing it "
+              "without checking its settings", flush=True)
         return
     try:
         with open(path) as f:
@@ -142,7 +142,7 @@ def check_settings(log_dir: str, settings: dict) -> None:
         if not isinstance(recorded, dict):
             raise ValueError("not a JSON object")
     except ValueError as e:
-        raise ValueError(f"{path} is corrupt ({e}); restore it, or start a new run in another --log-dir") from e
+        raise ValueError(f"{path} is corrupt ({e}); restore it, or start a new run in another directory") from e
     now = _normalised(settings)
 
     def shown(d: dict, k: str) -> str:
@@ -150,8 +150,8 @@ def check_settings(log_dir: str, settings: dict) -> None:
     diffs = [f"{k} was {shown(recorded, k)}, now {shown(now, k)}" for k in sorted(set(recorded) | set(now))
              if k not in recorded or k not in now or recorded[k] != now[k]]
     if diffs:
-        raise ValueError(f"--resume: the run in {log_dir} was started with other settings ({'; '.join(diffs)}); "
-                         f"resume it with the settings in {path}, or start a new run in another --log-dir")
+        raise ValueError(f"the run in {log_dir} was started with other settings ({'; '.join(diffs)}); continue it "
+                         f"with the settings in {path}, or start a new run in another directory")
 
 
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,

@@ -3,7 +3,8 @@
     python -m experiments.rlhf [--size small|medium|large] [--out runs/rlhf]
 
 Stages (each in `<out>/<stage>/` with a progress bar, CSV metrics and an orbax checkpoint; a rerun
-skips finished stages and resumes an interrupted one from its last checkpoint):
+skips finished stages and resumes an interrupted one from its last checkpoint, where the flags the
+stage depends on match its first run's, `STAGE_FLAGS`):
 1. pretrain: next-token prediction on a generated corpus of prompts with random digit strings;
 2. sft: fine-tuning on noisy demonstrations (loss on the response only);
 3. preferences: k samples per prompt from the SFT model, ranked by a simulated human (Boltzmann-
@@ -53,6 +54,19 @@ SIZES = {
 }
 
 
+# The flags each stage's result depends on, its upstream stages' included: a rerun restores a stage only where
+# they match those its first run recorded (`<out>/<stage>/run_settings.json`), else a ValueError names them, so
+# nothing is restored under other flags. To try other PPO flags on the same SFT model and reward model, copy
+# pretrain/, sft/, preferences/ and reward/ into a new --out: their records match there, and PPO starts fresh.
+_LM = ("size", "seed", "demos", "demo_noise")  # pretrain depends on the first two only; SFT on all four
+_PREFS = _LM + ("k", "labeller_beta")
+_PPO = ("kl_coef", "adaptive_kl", "kl_target", "ppo_lr")
+_AI = _PREFS + ("ai_label_factor",)
+STAGE_FLAGS = {"pretrain": ("size", "seed"), "sft": _LM, "preferences": _PREFS, "reward": _PREFS,
+               "ppo": _PREFS + _PPO, "ppo-kl0": _PREFS + ("ppo_lr",), "ai-labeller-data": _AI, "ai-labeller": _AI,
+               "ai-preferences": _AI, "reward-rlaif": _AI, "ppo-rlaif": _AI + _PPO}
+
+
 def _atomic_npz(path: str, **arrays) -> None:
     with atomic_path(path) as tmp:
         np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
@@ -97,12 +111,16 @@ class Pipeline:
     def stage_dir(self, name):
         return os.path.join(self.args.out, name)
 
+    def stage_settings(self, name) -> dict:
+        return {f: getattr(self.args, f) for f in STAGE_FLAGS[name]}
+
     def run_stage(self, name, step, carry, iterations, params_of, chunk=None):
         chunk = chunk or max(1, iterations // 10)
         iterations = chunk * (-(-iterations // chunk))
         res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                           log_dir=self.stage_dir(name), resume=True,
-                                                          progress=not self.args.no_progress, tensorboard=False),
+                                                          progress=not self.args.no_progress, tensorboard=False,
+                                                          settings=self.stage_settings(name)),
                          params_of=params_of)
         return res
 
@@ -137,8 +155,9 @@ class Pipeline:
     def preferences(self, sft_params, name="preferences", labeller=None, n_prompts=None, seed_offset=2):
         path = os.path.join(self.stage_dir(name), "pairs.npz")
         if os.path.exists(path):
+            driver.check_settings(self.stage_dir(name), self.stage_settings(name))
             return _load_npz(path)
-        os.makedirs(self.stage_dir(name), exist_ok=True)
+        driver.record_settings(self.stage_dir(name), self.stage_settings(name))
         k = self.args.k
         n = n_prompts or self.size["prompts"]
         key = jax.random.PRNGKey(self.args.seed + seed_offset)

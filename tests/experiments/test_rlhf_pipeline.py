@@ -24,6 +24,20 @@ def test_pipeline_runs_end_to_end_at_tiny_size_and_reruns_skip_finished_stages(t
     again = pipeline.main(args + ["--stages", "rlhf"])
     assert again["models"]["rlhf"]["true_score"] == res["models"]["rlhf"]["true_score"]
     assert again["models"]["sft"]["true_score"] == res["models"]["sft"]["true_score"]
+    # a stage is restored only under the flags it depends on: SFT with other demonstrations is refused, naming
+    # the flag, before anything is trained
+    with pytest.raises(ValueError, match=r"sft was started with other settings \(demos was 2000, now 500\)"):
+        pipeline.main(args + ["--stages", "rlhf", "--demos", "500"])
+    # other PPO flags on the same SFT and reward models: their stage folders copied into a new --out are restored
+    import shutil
+    other = str(tmp_path / "other-kl")
+    for stage in ("pretrain", "sft", "preferences", "reward"):
+        shutil.copytree(os.path.join(out, stage), os.path.join(other, stage))
+    kl = pipeline.main(["--size", "tiny", "--out", other, "--no-progress", "--k", "3", "--stages", "rlhf",
+                        "--kl-coef", "0.5"])
+    assert kl["models"]["sft"]["true_score"] == res["models"]["sft"]["true_score"]
+    assert kl["rm_heldout_accuracy"] == res["rm_heldout_accuracy"]
+    assert not os.path.exists(os.path.join(other, "ppo-kl0"))  # only the stages asked for ran
 
 
 def test_bad_arguments_fail_clearly(tmp_path):

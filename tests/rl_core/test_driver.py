@@ -148,7 +148,7 @@ def test_a_resumed_run_must_have_the_settings_its_fresh_start_recorded(tmp_path,
     assert longer.start_iteration == 10 and len(longer.history) == 2
     other = {**settings, "scale": 3.0, "extra": 1}
     with pytest.raises(ValueError, match=r"started with other settings \(extra was unset, now 1; scale was 2.0, "
-                                         r"now 3.0\); resume it with the settings in .*run_settings.json"):
+                                         r"now 3.0\); continue it with the settings in .*run_settings.json"):
         driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=other, resume=True, **cfg))
     assert (tmp_path / driver.SETTINGS_FILE).read_text() == recorded  # a refused resume rewrites nothing
     (tmp_path / driver.SETTINGS_FILE).write_text('{"scale": 2.0,')  # cut short while written by hand
@@ -157,7 +157,7 @@ def test_a_resumed_run_must_have_the_settings_its_fresh_start_recorded(tmp_path,
     # a run from before settings were recorded resumes, and says that only shapes were checked
     (tmp_path / driver.SETTINGS_FILE).unlink()
     driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=settings, resume=True, **cfg))
-    assert "its other settings are not" in capsys.readouterr().out
+    assert "without checking its settings" in capsys.readouterr().out
 
 
 def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):
