@@ -130,7 +130,8 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
                                    rtol=1e-6)
         np.testing.assert_allclose(again["per_seed"]["normalized_score"], r["per_seed"]["normalized_score"], rtol=1e-6)
     # the grid's values are traced into the checkpoint, where no shape shows them: a resume must name the same
-    with pytest.raises(ValueError, match=r"grid was \{\"cql_alpha\": \[0.0, 5.0\]\}, now \{\"cql_alpha\": \[0.0, 6.0\]\}"):
+    with pytest.raises(ValueError,
+                       match=r"grid was \{\"cql_alpha\": \[0.0, 5.0\]\}, now \{\"cql_alpha\": \[0.0, 6.0\]\}"):
         sweep_cmd.main(TINY + ["--dataset-path", dataset_path, "--grid", "cql_alpha=0,6", "--log-dir", str(tmp_path),
                                "--resume"])
     with pytest.raises(ValueError, match="cql_alpha"):
