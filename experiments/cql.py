@@ -239,6 +239,13 @@ def scale_rewards(args, ds: datasets.OfflineDataset) -> tuple[datasets.OfflineDa
     return ds.replace(rewards=(np.asarray(ds.rewards, np.float64) * scale).astype(np.float32)), scale
 
 
+def resume_settings(args, ds: datasets.OfflineDataset) -> dict:
+    """What a --resume must match (driver.check_settings): every flag but RESUME_MAY_CHANGE, and the data
+    itself (`dataset_sha256`), so a dataset regenerated or relabelled under the same path is not
+    trained on from a checkpoint of the old one."""
+    return {**driver.command_settings(args, may_change=RESUME_MAY_CHANGE), "dataset_sha256": ds.fingerprint()}
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
@@ -263,7 +270,7 @@ def main(argv=None) -> dict:
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         checkpoint_every_s=60 * args.checkpoint_minutes, progress=not args.no_progress,
-        settings=driver.command_settings(args, may_change=RESUME_MAY_CHANGE)), eval_fn=eval_with_seeds,
+        settings=resume_settings(args, ds)), eval_fn=eval_with_seeds,
         params_of=lambda c: c.agent)
     done = finished_report(args, result, "results.json")
     if done is not None:

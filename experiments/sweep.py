@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
         num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
         eval_every_chunks=1, resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes,
         progress=not args.no_progress,
-        settings={**driver.command_settings(args, may_change=cql_cmd.RESUME_MAY_CHANGE), "grid": grid}),
+        settings={**cql_cmd.resume_settings(args, ds), "grid": grid}),
         eval_fn=eval_fn,
         params_of=lambda c: c.agent)
     done = cql_cmd.finished_report(args, result, "sweep.json")

@@ -62,6 +62,17 @@ class OfflineDataset:
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(getattr(self, k)) for k in KEYS}
 
+    def fingerprint(self) -> str:
+        """SHA-256 of every array (its name, dtype, shape and bytes): a resumed run checks that it trains on
+        the data it started on (`driver.check_settings`), whatever the file is called."""
+        import hashlib
+        h = hashlib.sha256()
+        for k, v in self.arrays().items():
+            v = np.ascontiguousarray(v)
+            h.update(f"{k}:{v.dtype.str}:{v.shape};".encode())
+            h.update(v.tobytes())
+        return h.hexdigest()
+
     def normalized_score(self, episode_return):
         """100 (R - R_random) / (R_expert - R_random), from the metadata's reference returns."""
         lo, hi = self.metadata.get("ref_min_score"), self.metadata.get("ref_max_score")

@@ -142,7 +142,9 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
 
 
 def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
-    base = TINY + ["--dataset-path", dataset_path, "--algo", "cql"]
+    own = str(tmp_path / "data.h5")  # this test's copy, changed at its end
+    shutil.copy(dataset_path, own)
+    base = TINY + ["--dataset-path", own, "--algo", "cql"]
     whole = cql_cmd.main(base + ["--log-dir", str(tmp_path / "whole")])
     assert whole["seed_list"] == [0, 1]  # --seed 0, --seeds 2: what compare_seeds checks pooled runs against
     # the same run stopped after its first chunk (30 updates, checkpointed), then resumed to 60
@@ -185,6 +187,11 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     # a setting the checkpoint's shapes cannot show (a traced penalty weight) must match the recorded one
     with pytest.raises(ValueError, match=r"started with other settings \(cql_alpha was 5.0, now 1.0\)"):
         cql_cmd.main(base + ["--cql-alpha", "1", "--log-dir", str(tmp_path / "cut"), "--resume"])
+    # nor may the data change under the same file name (regenerated, or relabelled)
+    ds = datasets.load(own)
+    datasets.save(own, ds.replace(rewards=np.asarray(ds.rewards) + 1.0))
+    with pytest.raises(ValueError, match=r"started with other settings \(dataset_sha256 was \"[0-9a-f]{64}\", now"):
+        cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])
 
 
 def test_normalize_reward_scales_the_rewards_and_reports_q_in_true_units(dataset_path):
