@@ -433,11 +433,10 @@ def main(argv=None) -> dict:
     if args.resume:
         driver.check_settings(log_dir, settings)
     else:
-        if not args.reward_only:
-            # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
-            # dataset had replaced that run's: refuse first
-            for learner in ("learned-reward", "true-reward"):
-                driver.refuse_earlier_run(os.path.join(log_dir, learner))
+        # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
+        # dataset had replaced that run's (and --reward-only would replace them without any refusal): refuse first
+        for learner in ("learned-reward", "true-reward"):
+            driver.refuse_earlier_run(os.path.join(log_dir, learner))
         driver.record_settings(log_dir, settings)
     os.makedirs(log_dir, exist_ok=True)
     env1 = envs.make(args.env, 1, backend=args.backend)

@@ -59,6 +59,8 @@ def test_offline_preference_pipeline_runs_and_reports_both_scores(dataset, tmp_p
     with pytest.raises(ValueError, match="learned-reward/checkpoints already holds a checkpoint"):
         op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--teacher", "mistake",
                  "--log-dir", log, "--no-progress"])
+    with pytest.raises(ValueError, match="learned-reward/checkpoints already holds a checkpoint"):
+        op.main(args + ["--reward-only"])  # which trains no learner, but would replace the same files
     assert os.stat(os.path.join(log, "preferences.h5")).st_mtime_ns == written
     # --resume with another teacher would relabel the dataset under the same file name, which the learners'
     # checkpoints cannot show: refused, naming the flag, before anything is rewritten
