@@ -472,13 +472,12 @@ def train_ai_labeller(config: PrefLoopConfig, args, save_to: str | None = None) 
 def load_ai_labeller(config: PrefLoopConfig, args, path: str) -> tuple[teachers_lib.Labeller, dict]:
     """The labeller `train_ai_labeller(..., save_to=path)` wrote; ValueError naming the file and the field
     when it was trained with other settings than this command's."""
-    expect = _ai_labeller_meta(config, args)
-    params_io.check_meta(path, params_io.read_meta(path), expect)  # before the template's compilation
     # The template is the reward model's own initial state (the labeller reads only its parameters), not
-    # the labeller loop's whole carry, whose compiled init (environments, buffers, SAC) it would discard.
+    # the labeller loop's whole carry, whose compiled init (environments, buffers, SAC) it would discard; it
+    # compiles nothing, so `load_params` checks the metadata itself, no earlier `check_meta` is needed.
     _, _, env, rm = make_preference_rl(_ai_labeller_loop_config(config, args), teachers_lib.TeacherParams())
     template = rm.init(jax.random.PRNGKey(args.seed + 1000), env.spec.observation_size, env.spec.action_size)
-    params, meta = params_io.load_params(path, template.params, expect=expect)
+    params, meta = params_io.load_params(path, template.params, expect=_ai_labeller_meta(config, args))
     print(f"AI labeller restored from {path} (trained on {meta['summary']['oracle_labels']} oracle labels)", flush=True)
     return teachers_lib.reward_model_labeller(rm, template.replace(params=params)), meta["summary"]
 
