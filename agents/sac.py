@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from rl_core import hparams as hp_lib
 from rl_core import optim
 from rl_core.networks import CriticEnsemble, TanhGaussianPolicy, policy_action, sample_tanh_gaussian
 from rl_core.types import Agent, EnvSpec, Transition
@@ -86,6 +87,9 @@ def init_state(nets: Networks, key: jax.Array, spec: EnvSpec, hparams: SACHparam
     """Initial parameters and optimiser states; hparams are stored traced."""
     if spec.discrete:
         raise ValueError(f"SAC needs a continuous action space; env {spec.name!r} is discrete")
+    hp_lib.check_positive(hparams, "actor_lr", "critic_lr", "alpha_lr", "init_alpha")  # traced values are skipped
+    hp_lib.check_range(hparams, "discount", 0.0, 1.0)
+    hp_lib.check_range(hparams, "tau", 0.0, 1.0)
     k_actor, k_critic, key = jax.random.split(key, 3)
     obs = jnp.zeros((1, spec.observation_size))
     act = jnp.zeros((1, spec.action_size))

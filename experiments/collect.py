@@ -10,6 +10,8 @@ Writes <out>/<env>-{random,medium,expert,medium-replay,medium-expert}.h5 (format
 - medium-expert: medium followed by expert.
 Also <out>/<env>-expert-sac.msgpack: the final SAC agent (actor, critics, log α; `agents.sac.save_agent`),
 whose critic `experiments.offline_preferences --teacher critic` labels preferences with (RLAIF).
+The SAC run logs and checkpoints in <out>/<env>-collect-run/, with each chunk's policy in snapshots/<chunk>.msgpack
+(the medium one is loaded from there), so a killed run continues with --resume to the same datasets.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import jax
 import numpy as np
 
 import envs
-from agents.sac import SACConfig, SACHparams, make_sac, save_agent
+from agents.sac import SACConfig, SACHparams, load_agent, make_sac, save_agent
 from envs.collection import collect_dataset, flatten_time_major, uniform_policy, versions
 from rl_core import datasets, driver
 from rl_core.evaluation import evaluate
@@ -30,6 +32,7 @@ from rl_core.logging import write_json
 from rl_core.online import OnlineConfig, make_online_step
 
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
+RUN_DIR_SUFFIX = "-collect-run"  # <out>/<env>-collect-run: the SAC run's log, checkpoints and snapshots
 
 
 def parse(argv=None):
@@ -50,11 +53,27 @@ def parse(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="data")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    p.add_argument("--resume", action="store_true",
+                   help=f"continue the SAC run in <out>/<env>{RUN_DIR_SUFFIX} from its newest checkpoint (with the "
+                        "flags it started with; --size may change, and --out where the folder was moved), then collect")
+    driver.add_checkpoint_flag(p)
+    args = p.parse_args(argv)
+    driver.check_flags(p, args, at_least={"sac_steps": 1, "size": 1, "num_envs": 1, "updates_per_step": 1, "hidden": 1,
+                                          "batch_size": 1, "warmup": 0, "episode_length": 1, "chunk": 1,
+                                          "eval_envs": 1},
+                       positive=("lr",))
+    return args
 
 
 def main(argv=None) -> dict:
     args = parse(argv)
+    run_dir = os.path.join(args.out, f"{args.env}{RUN_DIR_SUFFIX}")
+    existing = [p for p in (os.path.join(args.out, f"{args.env}-{kind}.h5") for kind in KINDS) if os.path.exists(p)]
+    if existing and driver.latest_checkpoint(run_dir) is None:  # not this run's own output: another SAC run's
+        raise ValueError(f"{', '.join(existing)} already exist{'s' if len(existing) == 1 else ''}, from an earlier "
+                         "generation that left no checkpoint here: a new one would replace them with another SAC "
+                         "run's datasets (other reference returns, so other normalised scores); move them away or "
+                         "choose another --out")
     t_start = time.time()
     env = envs.make(args.env, args.num_envs, backend=args.backend, max_episode_steps=args.episode_length)
     eval_env = envs.make(args.env, args.eval_envs, backend=args.backend, max_episode_steps=args.episode_length)
@@ -72,18 +91,26 @@ def main(argv=None) -> dict:
     def eval_return(agent_state, key):
         return evaluate(eval_env, lambda o, k: agent.act(agent_state, o, k), key).episode_return.mean()
 
-    snapshots: list[tuple[int, float, object]] = []
+    chunk_used = min(chunk, iterations)
 
-    def snapshot(c):
+    def snapshot_path(i):
+        return os.path.join(run_dir, "snapshots", f"{i}.msgpack")
+
+    def snapshot(c):  # after every chunk: the policy's evaluation, and the policy itself on disk
         r = float(eval_return(c.agent, jax.random.PRNGKey(args.seed + 1)))
-        snapshots.append((len(snapshots) + 1, r, jax.device_get(c.agent)))
+        save_agent(snapshot_path(int(c.env_steps) // chunk_used), sac_config, jax.device_get(c.agent),
+                   {"backend": args.backend, "policy_eval_return": r})
         return {"return": r}
 
-    result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
-                                                         eval_every_chunks=1, progress=not args.no_progress),
-                        eval_fn=snapshot, params_of=lambda c: c.agent)
+    result = driver.run(step, carry, driver.DriverConfig(
+        num_iterations=iterations, chunk_size=chunk, eval_every_chunks=1, progress=not args.no_progress,
+        log_dir=run_dir, resume=args.resume, tensorboard=False, checkpoint_every_s=60 * args.checkpoint_minutes,
+        settings=driver.command_settings(args, may_change=("size", "out")),
+        settings_defaults=driver.flag_defaults(args)),
+        eval_fn=snapshot, params_of=lambda c: c.agent)
     final = result.carry
-    chunk_used = min(chunk, iterations)
+    # every chunk's evaluation, those before a resumed run's checkpoint read back from its log
+    snapshots = [(i + 1, row["eval/return"]) for i, row in enumerate(result.history)]
 
     key = jax.random.PRNGKey(args.seed + 100)
     k_rand, k_med, k_exp = jax.random.split(key, 3)
@@ -93,8 +120,9 @@ def main(argv=None) -> dict:
     r_random = float(random_ds.episode_returns().mean())
     r_expert = snapshots[-1][1]
     target = r_random + (r_expert - r_random) / 3.0
-    med_idx = int(np.argmin([abs(r - target) for _, r, _ in snapshots[:-1]] or [0.0]))
-    med_chunk, r_medium, med_state = snapshots[med_idx]
+    med_idx = int(np.argmin([abs(r - target) for _, r in snapshots[:-1]] or [0.0]))
+    med_chunk, r_medium = snapshots[med_idx]
+    med_state = load_agent(snapshot_path(med_chunk), env.spec)[1]
 
     def stochastic(agent_state):
         return lambda o, k: agent.act(agent_state, o, k)
@@ -115,7 +143,7 @@ def main(argv=None) -> dict:
     out["medium-expert"] = datasets.concatenate([out["medium"], out["expert"]],
                                                 {**base_meta, "policy": "medium followed by expert"})
     summary = {"env": args.env, "R_random": r_random, "R_medium_eval": r_medium, "R_expert_eval": r_expert,
-               "snapshots": [(i, r) for i, r, _ in snapshots], "files": {}}
+               "snapshots": snapshots, "files": {}}
     os.makedirs(args.out, exist_ok=True)
     for kind in KINDS:
         ds = out[kind]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -146,8 +147,21 @@ def parse(argv=None):
         p.error(f"--actor-lr-schedule cosine is implemented for --algo iql only, not {args.algo}")
     if args.actor_lr is None:
         args.actor_lr = (IQLHparams if args.algo == "iql" else CQLHparams)().actor_lr  # one source for each value
+    check_numbers(p, args)
     args.log_dir = args.log_dir or os.path.join("runs", f"{args.algo}-{args.env}-{args.dataset}")
     return args
+
+
+def check_numbers(p: argparse.ArgumentParser, args) -> None:
+    """Impossible sizes and hyperparameters are refused here, before a missing dataset is generated (minutes
+    to hours) rather than after it; each agent's init checks its own hyperparameters again."""
+    driver.check_flags(p, args, at_least={"batch_size": 1, "num_sampled_actions": 1, "eval_episodes": 1,
+                                          "collect_sac_steps": 1, "collect_size": 1, "hidden": 1, "episode_length": 1,
+                                          "bc_steps": 0, "cql_alpha": 0},
+                       positive=("actor_lr", "critic_lr", "alpha_prime_lr"), within={"discount": (0.0, 1.0)})
+    for name in ("cql_alpha", "target_action_gap", "target_entropy_scale"):
+        if getattr(args, name) is not None and not math.isfinite(getattr(args, name)):
+            p.error(f"--{name.replace('_', '-')} must be finite, got {getattr(args, name)}")
 
 
 def build_agent(args):
@@ -198,8 +212,9 @@ def load_or_generate(args, spec) -> datasets.OfflineDataset:
     if not os.path.exists(path):
         from experiments import collect
         print(f"{path} not found: generating datasets for {args.env} with SAC", flush=True)
+        # --resume: a generation killed earlier continues from its checkpoint (a fresh one starts when there is none)
         collect.main(["--env", args.env, "--backend", args.backend, "--sac-steps", str(args.collect_sac_steps),
-                      "--size", str(args.collect_size), "--out", args.data_dir]
+                      "--size", str(args.collect_size), "--out", args.data_dir, "--resume"]
                      + (["--episode-length", str(args.episode_length)] if args.episode_length else [])
                      + (["--no-progress"] if args.no_progress else []))
     return datasets.load(path, spec)
@@ -270,7 +285,7 @@ def main(argv=None) -> dict:
     result = driver.run(step_fn, carry, driver.DriverConfig(
         num_iterations=args.steps, chunk_size=chunk, log_dir=args.log_dir, eval_every_chunks=1, resume=args.resume,
         checkpoint_every_s=60 * args.checkpoint_minutes, progress=not args.no_progress,
-        settings=resume_settings(args, ds)), eval_fn=eval_with_seeds,
+        settings=resume_settings(args, ds), settings_defaults=driver.flag_defaults(args)), eval_fn=eval_with_seeds,
         params_of=lambda c: c.agent)
     done = finished_report(args, result, "results.json")
     if done is not None:

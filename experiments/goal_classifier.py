@@ -339,8 +339,10 @@ def main(argv=None) -> dict:
     driver.add_checkpoint_flag(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.eval_envs < 0:
-        p.error(f"--eval-envs must be 0 (no evaluation) or positive, got {args.eval_envs}")
+    driver.check_flags(p, args, at_least={
+        "iterations": 1, "num_envs": 1, "negative_window": 0, "classifier_dropout": 0, "hidden": 1,
+        "updates_per_step": 1, "classifier_every": 1, "classifier_steps": 1, "episode_length": 1, "chunk": 1,
+        "eval_envs": 0})
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
@@ -362,7 +364,8 @@ def main(argv=None) -> dict:
                                                          eval_every_chunks=int(eval_fn is not None),
                                                          resume=args.resume,
                                                          checkpoint_every_s=60 * args.checkpoint_minutes,
-                                                         settings=driver.command_settings(args)),
+                                                         settings=driver.command_settings(args),
+                                                         settings_defaults=driver.flag_defaults(args)),
                         eval_fn=eval_fn, params_of=lambda c: (c.sac.actor_params, c.clf.params))
     summary = {"task": args.task, "mode": args.mode, "final": result.history[-1], "first": result.history[0],
                "compiled_step_traces": result.trace_count, "device": jax.devices()[0].device_kind}

@@ -20,7 +20,10 @@ budget); a row cut before the oracle's end keeps its own final value, and the li
 oracle was then. The naive check takes both runs at the shorter one's last step. Rows logged at
 different steps get NO VERDICT (and swept rows no ratio).
 Finished variants are kept in the JSON and skipped on a rerun, so the comparison can be spread over
-several calls. The "final" numbers are the means over the last `--final-chunks` chunks.
+several calls. Each variant's program checkpoints under `--checkpoint-dir` (default `<out>/runs`; at
+the end, and every `--checkpoint-minutes`), so a rerun after a kill resumes a cut row from its newest
+checkpoint, to the row an uninterrupted run gives. The "final" numbers are the means over the last
+`--final-chunks` chunks.
 
 Two success measures, both from the task's true predicate (which the learner never sees):
 - `true_success_rate`: the fraction of training steps inside the goal radius, under the stochastic
@@ -174,13 +177,22 @@ def parse_sweep(specs: list[str]) -> list[dict]:
 
 
 def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
-                on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16) -> dict:
+                on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16,
+                log_dir: str | None = None, checkpoint_every_s: float | None = None,
+                earlier: dict | None = None) -> dict:
     """One variant, its seeds (and classifier `settings`, overrides of ClassifierHparams) vmapped in
     one program. Returns {row_name: row}. `on_partial(rows)` gets the curves so far after every
     chunk (each row marked `"partial": True`), so a killed run still leaves its finished chunks
     behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends.
     After every chunk each run's deterministic policy plays one episode in `eval_envs` fresh
-    environments (0: no evaluation); wall-clock and throughput include that time."""
+    environments (0: no evaluation); wall-clock and throughput include that time.
+
+    With `log_dir` the program checkpoints there (at the end, and after any chunk that ends
+    `checkpoint_every_s` after the last save), and a call that finds a checkpoint resumes from it to the
+    rows an uninterrupted run gives (its curves come from the driver's logs), provided the run's settings
+    match what the checkpoint's run recorded. `earlier`: the killed process's partial rows ({row_name: row}),
+    whose `wall_s_after_chunk` the resumed rows continue (a chunk whose time it lacks gets None); a resumed
+    row records `resumed_at_env_steps`, and its wall times add both processes' up to the checkpoint."""
     config, regularise = variant_config(name, base)
     settings = settings or [{}]
     base_hp = ClassifierHparams() if regularise else unregularised(config)[1]
@@ -191,30 +203,52 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp))
 
     chunk_wall = []  # measured when each chunk's host work (its evaluation included) is done
+    # a resumed run: the chunks before its checkpoint, and the killed process's time up to there
+    resumed = {"chunks": None, "offset": 0.0}
+    earlier_wall = next(iter((earlier or {}).values()), {}).get("wall_s_after_chunk", [])
+
+    def continue_walls(done_before):
+        if resumed["chunks"] is None:
+            resumed["chunks"] = done_before
+            chunk_wall.extend(earlier_wall[i] if i < len(earlier_wall) else None for i in range(done_before))
+            resumed["offset"] = (chunk_wall[-1] or 0.0) if done_before else 0.0
 
     def rows_of(run_history, traces, partial):
+        # a checkpoint without the per-run values logged before it
+        if not run_history or run_history[0]["iteration"] != chunk:
+            raise ValueError(f"{log_dir}: the per-run values of the chunks before the checkpoint "
+                             f"({driver.RUN_HISTORY_FILE}) are missing, so the resumed rows would lack their first "
+                             "chunks; move the folder away to rerun this variant from the start")
         out = {}
         for i, s in enumerate(settings):  # runs are setting-major: setting i holds runs [i*seeds, (i+1)*seeds)
             part = [{k: (np.asarray(v)[i * seeds:(i + 1) * seeds] if np.ndim(v) else v) for k, v in r.items()}
                     for r in run_history]
-            row = _row(name, config, seeds, part, time.perf_counter() - t0, chunk_wall[:len(part)], traces,
-                       partial, len(settings) * seeds)
+            row = _row(name, config, seeds, part, resumed["offset"] + time.perf_counter() - t0,
+                       chunk_wall[:len(part)], traces, partial, len(settings) * seeds)
             row["classifier_hparams"] = dataclasses.asdict(hps[i])
             row["eval_envs"] = eval_envs
+            if resumed["chunks"]:
+                row["resumed_at_env_steps"] = row["env_steps"][resumed["chunks"] - 1]
             out[row_name(name, s)] = row
         return out
 
     eval_fn = make_goal_eval_fn(config, eval_envs, vmapped=True)
 
     def hook(history, run_history):
-        chunk_wall.append(time.perf_counter() - t0)
+        continue_walls(len(run_history) - 1)
+        chunk_wall.append(resumed["offset"] + time.perf_counter() - t0)
         if on_partial is not None:
             on_partial(rows_of(run_history, -1, True))
 
-    res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
-                                                                progress=False, eval_every_chunks=int(eval_fn is not None)),
-                     eval_fn=eval_fn, on_chunk=hook)
-    return rows_of(res.run_history, res.trace_count, False)
+    run_settings = {"goal_config": config_record(config), "seeds": seeds, "seed0": seed0, "iterations": iterations,
+                    "chunk": chunk, "eval_envs": eval_envs, "classifier_hparams": [dataclasses.asdict(h) for h in hps]}
+    res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(
+        num_iterations=iterations, chunk_size=chunk, progress=False, eval_every_chunks=int(eval_fn is not None),
+        log_dir=log_dir, resume=log_dir is not None, tensorboard=False, checkpoint_every_s=checkpoint_every_s,
+        settings=run_settings), eval_fn=eval_fn, on_chunk=hook)
+    runs = res.run_history or []
+    continue_walls(len(runs))  # resumed after the run had ended: no chunk ran
+    return rows_of(runs, res.trace_count, False)
 
 
 def final(row: dict, key: str, chunks: int, end: int | None = None) -> tuple[float, float]:
@@ -407,10 +441,21 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default="runs/goal_compare")
     p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2",
                    help="classifier hyperparameters to sweep (vmapped with the seeds), e.g. grad_penalty=0,1e-4,1e-3")
+    p.add_argument("--checkpoint-dir", default=None,
+                   help="where each variant's program checkpoints (<dir>/<task>/<variant>; default <out>/runs), so "
+                        "a rerun after a kill resumes a cut row from its newest checkpoint instead of from the start; "
+                        "a checkpoint holds the replay buffers (235 MB a seed on pusher at 1.02M env steps, 128 envs)")
+    driver.add_checkpoint_flag(p)
+    p.add_argument("--no-checkpoints", action="store_true",
+                   help="train without checkpoints (a cut row reruns from the start), e.g. on a machine that keeps "
+                        "nothing between calls, where the end-of-run save would only cost time")
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
                    help="train nothing: merge these <task>-results.json files (e.g. one per variant, run as "
                         "separate processes) into --out and write the report")
     args = p.parse_args(argv)
+    driver.check_flags(p, args, at_least={
+        "num_envs": 1, "updates_per_step": 1, "hidden": 1, "classifier_every": 1, "classifier_steps": 1,
+        "negative_window": 0, "classifier_dropout": 0, "chunks": 1, "final_chunks": 1})
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.task}-results.json")
     if args.merge:
@@ -445,6 +490,7 @@ def main(argv=None) -> dict:
     except ValueError as e:
         p.error(str(e))
     rows = read_json(path, {})
+    checkpoints = args.checkpoint_dir or os.path.join(args.out, "runs")
     for name in args.variants:
         # the oracle never uses its classifier: one row, not one per setting
         v_settings = [{}] if VARIANTS[name]["mode"] == "oracle" else settings
@@ -466,7 +512,10 @@ def main(argv=None) -> dict:
                       flush=True)
 
         done = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial, settings=v_settings,
-                           eval_envs=args.eval_envs)
+                           eval_envs=args.eval_envs,
+                           log_dir=None if args.no_checkpoints else os.path.join(checkpoints, args.task, name),
+                           checkpoint_every_s=60 * args.checkpoint_minutes,
+                           earlier={n: rows[n] for n in names if n in rows})
         rows.update(done)
         for n, row in done.items():
             s = final(row, success_key(row), args.final_chunks)

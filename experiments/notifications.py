@@ -24,6 +24,7 @@ import envs
 from agents.discrete_cql import DiscreteCQLConfig, DiscreteCQLHparams, make_discrete_cql
 from envs.collection import flatten_time_major, rollout
 from envs.notifications import EPISODE_DAYS, heuristic_policy
+from rl_core import driver
 from rl_core.datasets import from_transitions
 from rl_core.logging import write_json, write_text
 from rl_core.offline import make_offline_step
@@ -53,6 +54,9 @@ def main(argv=None) -> dict:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--log-dir", default="runs/notifications")
     args = p.parse_args(argv)
+    driver.check_flags(p, args, at_least={"users": 1, "eval_users": 1, "steps": 1, "seeds": 1, "hidden": 1,
+                                          "batch_size": 1, "cql_alpha": 0}, positive=("lr",),
+                       within={"discount": (0.0, 1.0)})
 
     log_env = envs.make("notifications", args.users)
     eval_env = envs.make("notifications", args.eval_users)
@@ -70,8 +74,6 @@ def main(argv=None) -> dict:
 
     eval_key = jax.random.PRNGKey(123)
     rows = {"logging policy (heuristic)": [deployment_metrics(eval_env, logging_policy, eval_key)]}
-    if any(a < 0 for a in args.cql_alpha):
-        p.error(f"--cql-alpha values must be >= 0, got {args.cql_alpha}")
     runs = [(f"discrete CQL (alpha={a:g})", a) for a in args.cql_alpha] + [("offline DQN (alpha=0)", 0.0)]
     for name, alpha in runs:
         keys = jnp.stack([jax.random.PRNGKey(s) for s in range(args.seeds)])
@@ -95,7 +97,8 @@ def main(argv=None) -> dict:
     print(f"{data.size} logged transitions from {args.users} users; {args.seeds} seeds; "
           f"device {jax.devices()[0].device_kind}\n" + text)
     os.makedirs(args.log_dir, exist_ok=True)
-    summary = {"table": table, "logged_transitions": data.size, "args": vars(args),
+    summary = {"table": table, "logged_transitions": data.size,
+               "args": {**driver.command_settings(args), "log_dir": args.log_dir},
                "device": jax.devices()[0].device_kind}
     write_text(os.path.join(args.log_dir, "results.md"), text + "\n")
     write_json(os.path.join(args.log_dir, "results.json"), summary)

@@ -419,26 +419,14 @@ def main(argv=None) -> dict:
         p.error("--critic-path and --critic-score need --teacher critic")
     if args.teacher in ("ai", "critic") and args.preferences:
         p.error(f"--teacher {args.teacher} labels synthesised queries; a --preferences file is already labelled")
-    for name in ("queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch",
-                 "reward_eval_every", "ai_labels"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    driver.check_flags(p, args, at_least={name: 1 for name in (
+        "queries", "heldout_queries", "segment_length", "reward_updates", "reward_batch", "reward_eval_every",
+        "ai_labels")})
     shift = args.reward_shift if args.reward_shift is not None else default_reward_shift(args.env)
     if not np.isfinite(shift):
         raise ValueError(f"--reward-shift must be finite, got {shift}")
     log_dir = args.log_dir or os.path.join("runs", f"offline-pref-{args.algo}-{args.env}-{args.dataset}")
-    # The learners' own checkpoints cannot show what this command changes (the preferences, the reward model,
-    # hence the relabelled rewards under the same file name), so its flags are recorded and checked here too.
-    settings = driver.command_settings(args)  # `extra` goes to the learners, whose own records check it
-    if args.resume:
-        driver.check_settings(log_dir, settings)
-    else:
-        # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
-        # dataset had replaced that run's (and --reward-only would replace them without any refusal): refuse first
-        for learner in ("learned-reward", "true-reward"):
-            driver.refuse_earlier_run(os.path.join(log_dir, learner))
-        driver.record_settings(log_dir, settings)
-    os.makedirs(log_dir, exist_ok=True)
+    # the learners' flags are parsed (and checked) before anything is recorded or generated
     env1 = envs.make(args.env, 1, backend=args.backend)
     common = ["--env", args.env, "--backend", args.backend, "--data-dir", args.data_dir, "--algo", args.algo,
               "--steps", str(args.steps), "--seeds", str(args.seeds), "--eval-every", str(args.eval_every),
@@ -447,6 +435,16 @@ def main(argv=None) -> dict:
         + (["--resume"] if args.resume else []) + extra
     ds_args = cql_cmd.parse(["--dataset", args.dataset] + (["--dataset-path", args.dataset_path] if args.dataset_path
                                                            else []) + common)
+    # The learners' own checkpoints cannot show what this command changes (the preferences, the reward model,
+    # hence the relabelled rewards under the same file name), so its flags are recorded and checked here too.
+    settings = driver.command_settings(args)  # `extra` goes to the learners, whose own records check it
+    if not args.resume:
+        # an earlier run's offline learners would refuse a fresh one only after its preferences and relabelled
+        # dataset had replaced that run's (and --reward-only would replace them without any refusal): refuse first
+        for learner in ("learned-reward", "true-reward"):
+            driver.refuse_earlier_run(os.path.join(log_dir, learner))
+    driver.check_or_record_settings(log_dir, settings, continuing=args.resume, defaults=driver.flag_defaults(args))
+    os.makedirs(log_dir, exist_ok=True)
     ds = cql_cmd.load_or_generate(ds_args, env1.spec)
     cql_cmd.check_backend(ds_args, ds)  # before the reward model trains, not in the first CQL call after it
     key = jax.random.PRNGKey(args.seed)
@@ -490,6 +488,9 @@ def main(argv=None) -> dict:
         preference_data.save_pairs(source, prefs, {"env": args.env, "dataset": args.dataset, "teacher": args.teacher,
                                                    "segment_length": args.segment_length})
         prefs, _ = preference_data.load(source)  # train on exactly what was written (answered pairs only)
+    if int(prefs.weight.shape[0]) == 0:  # e.g. a labelling session whose every answer was "can't tell"
+        raise datasets.DatasetError(f"{source}: holds no answered queries, so there is nothing to train the reward "
+                                    "model on")
     train_prefs, val_prefs = split_holdout(prefs, args.reward_val_fraction, jax.random.fold_in(key, 13))
     val_rankings = None
     if not isinstance(prefs, PreferenceBatch):  # rankings of k: split whole rankings, then expand to pairs

@@ -588,7 +588,8 @@ def run_human(config: PrefLoopConfig, args, iterations: int) -> dict:
         """Advance to iteration n: from the newest checkpoint (start=None), or from `carry` at `start`."""
         res = driver.run(loop.step, carry, driver.DriverConfig(num_iterations=n, chunk_size=chunk, log_dir=log_dir,
                                                                resume=start is None, progress=not args.no_progress,
-                                                               settings=driver.command_settings(args)),
+                                                               settings=driver.command_settings(args),
+                                                               settings_defaults=driver.flag_defaults(args)),
                          params_of=lambda c: (c.sac.actor_params, c.rm.params), start_iteration=start)
         return res.carry, res.history
 
@@ -696,6 +697,12 @@ def main(argv=None) -> dict:
     driver.add_checkpoint_flag(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    driver.check_flags(p, args, at_least={
+        "steps": 1, "num_envs": 1, "budget": 1, "queries_per_round": 1, "feedback_every": 1, "segment_length": 1,
+        "ranking_k": 0, "ranking_noise": 0, "ai_labels": 1, "clip_size": 1, "updates_per_step": 1,
+        "reward_updates": 1, "warmup": 0, "hidden": 1, "chunk": 1})
+    if args.ranking_k == 1:
+        p.error("--ranking-k must be 0 (pairs) or at least 2 (rankings of k), got 1")
     if not 0.0 <= args.reward_val_fraction < 1.0:
         p.error(f"--reward-val-fraction must be in [0, 1), got {args.reward_val_fraction}")
     named = ([f"--teacher {args.teacher}"] if args.teacher != p.get_default("teacher") else []) \
@@ -745,7 +752,8 @@ def main(argv=None) -> dict:
     result = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk, log_dir=log_dir,
                                                          resume=args.resume, progress=not args.no_progress,
                                                          checkpoint_every_s=60 * args.checkpoint_minutes,
-                                                         settings=driver.command_settings(args)),
+                                                         settings=driver.command_settings(args),
+                                                         settings_defaults=driver.flag_defaults(args)),
                         params_of=lambda c: (c.sac.actor_params, c.rm.params))
     final = result.history[-1]
     summary = {"env": args.env, "teacher": None if args.true_reward else args.teacher,  # the baseline asks none

@@ -11,8 +11,9 @@ configuration, mean ± std over seeds), `sweep.png` (those as bars, beside each 
 learning curve) and `sweep.json` (also each seed's value at the last evaluation, `per_seed`, and at
 every evaluation, `per_seed_curve`). Configurations compare seed by seed with
 `python -m experiments.compare_seeds LOG_DIR` (a permutation test against the first).
-A report rebuilt by --resume after a kill during its writing comes from metrics.csv, which keeps the
-per-seed scores but not the per-configuration training metrics (`training`: cql_gap, alpha_prime).
+A report rebuilt by --resume after a kill during its writing comes from the log: the per-seed scores from
+metrics.csv, the per-configuration training metrics (`training`: cql_gap, alpha_prime) from the driver's
+per-run history (`run_history.npz`).
 """
 from __future__ import annotations
 
@@ -44,6 +45,8 @@ def parse_grid(specs: list[str]) -> dict[str, list[float]]:
             raise ValueError(f"--grid {name}: values must be numbers, got {values!r}") from e
         if not out[name.strip()]:
             raise ValueError(f"--grid {name}: no values given")
+        if len(set(out[name.strip()])) != len(out[name.strip()]):
+            raise ValueError(f"--grid {name}: a value is given twice ({values}); each configuration would run twice")
     return out
 
 
@@ -70,10 +73,10 @@ def main(argv=None) -> dict:
     configs = sweep.grid(**grid)
 
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
-    ds, scale = cql_cmd.scale_rewards(args, cql_cmd.load_or_generate(args, env1.spec))
     agent, base, q_fn = cql_cmd.build_agent(args)
-    for cfg in configs:  # host-side validation of every configuration, naming the bad field
+    for cfg in configs:  # every configuration checked by the agent's init, naming the bad field, before the data
         agent.init(jax.random.PRNGKey(0), env1.spec, hp_lib.replace(base, **cfg))
+    ds, scale = cql_cmd.scale_rewards(args, cql_cmd.load_or_generate(args, env1.spec))
     hp, keys, index = sweep.batch(base, configs, cql_cmd.seed_list(args))  # the seeds the report records
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
@@ -98,7 +101,7 @@ def main(argv=None) -> dict:
         num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
         eval_every_chunks=1, resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes,
         progress=not args.no_progress,
-        settings={**cql_cmd.resume_settings(args, ds), "grid": grid}),
+        settings={**cql_cmd.resume_settings(args, ds), "grid": grid}, settings_defaults=driver.flag_defaults(args)),
         eval_fn=eval_fn,
         params_of=lambda c: c.agent)
     done = cql_cmd.finished_report(args, result, "sweep.json")

@@ -65,6 +65,9 @@ def parse(argv=None):
     p.add_argument("--distributed", action="store_true",
                    help="multi-host: call jax.distributed.initialize() first (cluster settings from the environment)")
     args = p.parse_args(argv)
+    driver.check_flags(p, args, at_least={"num_envs": 1, "episode_length": 1, "updates_per_step": 1, "batch_size": 1,
+                                          "warmup": 0, "hidden": 1, "eval_envs": 1, "chunk": 1, "devices": 0},
+                       positive=("lr",))
     if args.steps < args.num_envs:
         p.error(f"--steps ({args.steps}) must be at least --num-envs ({args.num_envs})")
     return args
@@ -87,7 +90,8 @@ def train(args):
     result = driver.run(step, carry, driver.DriverConfig(
         num_iterations=iterations, chunk_size=args.chunk, log_dir=args.log_dir, eval_every_chunks=4,
         resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes,
-        settings=driver.command_settings(args, may_change=("devices", "distributed"))),
+        settings=driver.command_settings(args, may_change=("devices", "distributed")),
+        settings_defaults=driver.flag_defaults(args)),
         eval_fn=eval_fn, params_of=lambda c: c.agent)
     final = {k: float(v) for k, v in eval_policy(result.carry.agent, jax.random.PRNGKey(args.seed + 2)).items()}
     chunk = min(args.chunk, iterations)  # the driver runs whole chunks, so it may pass `iterations`

@@ -12,9 +12,10 @@ ref_min_score / ref_max_score (random and expert reference returns for the norma
 
 Files are written to a temporary name beside the target and renamed into place, so a crash never
 leaves a half-written dataset under the final name. Nothing is ever unpickled: HDF5 holds plain
-arrays and the metadata is JSON. D4RL HDF5 files with the same keys load as they are (next_observations
-is rebuilt when absent). Minari datasets stored locally (`<dir>/data/main_data.hdf5` with one group
-per episode) load without the minari package.
+arrays and the metadata is JSON. D4RL HDF5 files with the same keys load as they are; where
+next_observations is absent it is taken from the next row, and the rows whose successor is unknown
+(cut by a time limit) are dropped. Minari datasets stored locally (`<dir>/data/main_data.hdf5` with
+one group per episode) load without the minari package.
 """
 from __future__ import annotations
 
@@ -194,8 +195,11 @@ def _open_h5(path: str):
 
 
 def _read(f, key: str, path: str) -> np.ndarray:
+    import h5py
     if key not in f:
         raise DatasetError(f"{path}: missing field {key!r}")
+    if not isinstance(f[key], h5py.Dataset):
+        raise DatasetError(f"{path}: field {key!r} is an HDF5 group, not an array")
     try:
         return np.asarray(f[key][()])
     except (OSError, ValueError, KeyError) as e:
@@ -226,11 +230,9 @@ def load(path: str, spec: EnvSpec | None = None) -> OfflineDataset:
         arrs["timeouts"] = _read(f, "timeouts", path) if "timeouts" in f else np.zeros_like(arrs["terminals"], bool)
         if "next_observations" in f:
             arrs["next_observations"] = _read(f, "next_observations", path)
-        else:  # old D4RL files: s' is the next row; the last row of each episode has no successor
-            obs = arrs["observations"]
-            arrs["next_observations"] = np.concatenate([obs[1:], obs[-1:]])
-            arrs["timeouts"] = np.asarray(arrs["timeouts"], bool)
-            arrs["timeouts"][-1] = True
+        else:
+            arrs, dropped = _successors_from_next_rows(arrs, path)
+            meta["rows_dropped_without_successor"] = dropped
     arrs["terminals"] = np.asarray(arrs["terminals"], bool)
     arrs["timeouts"] = np.asarray(arrs["timeouts"], bool)
     for k in ("observations", "next_observations", "rewards"):
@@ -239,6 +241,35 @@ def load(path: str, spec: EnvSpec | None = None) -> OfflineDataset:
     if np.issubdtype(arrs["actions"].dtype, np.floating):
         arrs["actions"] = arrs["actions"].astype(np.float32)
     return validate(OfflineDataset(**arrs, metadata=meta), spec, source=path)
+
+
+def _successors_from_next_rows(arrs: dict, path: str) -> tuple[dict, int]:
+    """`next_observations` for a D4RL file that lacks them: s' of a row is the next row's observation.
+
+    That holds inside an episode, and a terminal row's s' is never bootstrapped from. A row cut by a time
+    limit (`timeouts`), and the file's last row unless it is terminal, has no recorded successor: the next
+    row starts another episode. Such rows are dropped, as D4RL's `qlearning_dataset` drops them, and the row
+    before each one ends its episode by a time limit instead, with the dropped row's observation as its s'
+    (the episode's return loses that last reward). Returns the arrays and the number of rows dropped."""
+    n = len(arrs["rewards"])
+    for k in ("observations", "actions", "terminals", "timeouts"):
+        if len(arrs[k]) != n:
+            raise DatasetError(f"{path}: field {k!r} has {len(arrs[k])} rows, expected {n} (the length of 'rewards')")
+    term = np.asarray(arrs["terminals"], bool)
+    timeouts = np.asarray(arrs["timeouts"], bool).copy()
+    unknown = timeouts & ~term
+    if n:
+        unknown[-1] |= not term[-1]
+    before = np.zeros(n, bool)
+    before[:-1] = unknown[1:]  # the row just before a dropped one: in the same episode unless it ends one itself
+    timeouts[before & ~term & ~unknown] = True
+    obs = arrs["observations"]
+    out = dict(arrs, next_observations=np.concatenate([obs[1:], obs[-1:]]), terminals=term, timeouts=timeouts)
+    keep = ~unknown
+    if n and not keep.any():
+        raise DatasetError(f"{path}: has no field 'next_observations', and no row has a known successor (every one "
+                           "ends an episode by a time limit or ends the file), so not one transition is complete")
+    return {k: np.asarray(v)[keep] for k, v in out.items()}, int(unknown.sum())
 
 
 def load_minari(directory: str, spec: EnvSpec | None = None) -> OfflineDataset:

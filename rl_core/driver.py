@@ -9,15 +9,18 @@ taken at the end, every `checkpoint_every_chunks` chunks and after any chunk tha
 `checkpoint_every_s` after the last one (the commands' `--checkpoint-minutes`, 10 by default), and
 only at chunk boundaries, so a resumed run replays exactly the chunks an uninterrupted run would,
 and on the CPU its results are bit-identical. The returned history then starts with the rows logged
-before the checkpoint (read back from the CSV, so without the per-run values of a vmapped run, which
-the CSV does not hold), so the curves and final values of a resumed run are the whole run's; a run
-resumed after it finished runs no chunk and returns its logged history.
+before the checkpoint (read back from the CSV, and a vmapped run's per-run values from
+`<log_dir>/run_history.npz`, rewritten after every chunk), so the curves and final values of a resumed
+run are the whole run's; a run resumed after it finished runs no chunk and returns its logged history.
 
 A checkpoint holds the carry, so its structure and shapes are checked on resume, but not the
 settings that leave them alone (a learning rate, a penalty weight, a seed). With `settings` (a
 command's flags, `command_settings`), a fresh run writes them to `<log_dir>/run_settings.json` and a
 resumed one must match them, else a ValueError names every field that differs: otherwise a resumed
-run would continue with the checkpoint's values while its report recorded the command line's.
+run would continue with the checkpoint's values while its report recorded the command line's. A flag
+added to the command after the run started is missing from its record; with `settings_defaults` (the
+parser's defaults, `flag_defaults(args)`) such a flag left at its default is accepted, since a new flag's
+default keeps the behaviour from before it existed, and one set to anything else is refused.
 """
 from __future__ import annotations
 
@@ -33,7 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl_core.checkpoint import Checkpointer
-from rl_core.logging import MetricLogger, read_metrics, write_json
+from rl_core.logging import RUN_HISTORY_FILE, MetricLogger, read_metrics, read_run_history, write_json, \
+    write_run_history
 from rl_core.sweep import gather_runs
 
 
@@ -57,6 +61,9 @@ class DriverConfig(NamedTuple):
     # the run's settings (JSON-able; e.g. `command_settings(args)`), recorded by a fresh run in log_dir and
     # checked on resume; None: not checked
     settings: dict | None = None
+    # the command's defaults of those settings (`flag_defaults(args)`), so a flag added after the run started
+    # may be left at its default when it resumes; None: every setting must be in the record
+    settings_defaults: dict | None = None
 
 
 class RunResult(NamedTuple):
@@ -73,6 +80,39 @@ def _tree_all_finite(tree: Any) -> jax.Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+_FLAG_DEFAULTS = "_flag_defaults"  # where check_flags keeps the parser's defaults on the parsed args
+
+
+def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace, at_least: dict | None = None,
+                positive: tuple[str, ...] = (), within: dict | None = None) -> None:
+    """`parser.error` (exit 2, the flag named) for a number no run can use: a flag of `at_least`
+    ({name: minimum}) below its minimum, a `positive` one not above 0, a `within` one ({name: (low, high)})
+    outside that closed range (a discount, a probability); NaN fails all three, a list flag (--hidden)
+    is checked value by value, and an unset one (None) is skipped. A command calls it right after parsing, so
+    that nothing (a dataset generated, an environment compiled) runs before the refusal.
+
+    It also keeps the parser's defaults on `args`, for `flag_defaults` (`command_settings` leaves them out)."""
+    setattr(args, _FLAG_DEFAULTS, {k: parser.get_default(k) for k in vars(args) if k != _FLAG_DEFAULTS})
+    def values(name):
+        v = getattr(args, name)
+        return [] if v is None else list(v) if isinstance(v, (list, tuple)) else [v]
+
+    def shown(name):
+        return "--" + name.replace("_", "-"), " ".join(map(str, values(name)))
+    for name, low in (at_least or {}).items():
+        if any(not x >= low for x in values(name)):
+            flag, got = shown(name)
+            parser.error(f"{flag} must be at least {low}, got {got}")
+    for name in positive:
+        if any(not (x > 0 and math.isfinite(x)) for x in values(name)):
+            flag, got = shown(name)
+            parser.error(f"{flag} must be a positive number, got {got}")
+    for name, (low, high) in (within or {}).items():
+        if any(not low <= x <= high for x in values(name)):
+            flag, got = shown(name)
+            parser.error(f"{flag} must be in [{low:g}, {high:g}], got {got}")
 
 
 def add_checkpoint_flag(parser) -> None:
@@ -93,19 +133,24 @@ def _earlier_run(directory: str, step: int) -> str:
             "continue it, or choose another --log-dir")
 
 
+def latest_checkpoint(log_dir: str) -> int | None:
+    """The iteration of the newest checkpoint `run` left in `log_dir`, or None (no checkpoint, no folder)."""
+    directory = os.path.join(log_dir, "checkpoints")
+    if not os.path.isdir(directory):
+        return None
+    ckpt = Checkpointer(directory)
+    try:
+        return ckpt.latest_step()
+    finally:
+        ckpt.close()
+
+
 def refuse_earlier_run(log_dir: str) -> None:
     """The ValueError `run` raises for a fresh run whose `log_dir` holds an earlier run's checkpoint, for a
     command to raise before work of its own (training an AI labeller, say) rather than after it."""
-    directory = os.path.join(log_dir, "checkpoints")
-    if not os.path.isdir(directory):
-        return
-    ckpt = Checkpointer(directory)
-    try:
-        step = ckpt.latest_step()
-    finally:
-        ckpt.close()
+    step = latest_checkpoint(log_dir)
     if step is not None:
-        raise ValueError(_earlier_run(ckpt.directory, step))
+        raise ValueError(_earlier_run(os.path.join(log_dir, "checkpoints"), step))
 
 
 SETTINGS_FILE = "run_settings.json"  # in the log dir: the settings a resumed run must match
@@ -116,7 +161,15 @@ RESUMABLE_FLAGS = ("resume", "log_dir", "no_progress", "checkpoint_minutes")
 def command_settings(args: argparse.Namespace, may_change: tuple[str, ...] = ()) -> dict:
     """A command's flags as `DriverConfig.settings`: all of them but `RESUMABLE_FLAGS` and `may_change`
     (those a resumed run may alter, e.g. --steps where a longer run extends a finished one)."""
-    return {k: v for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS + tuple(may_change)}
+    return {k: v for k, v in sorted(vars(args).items())
+            if k not in RESUMABLE_FLAGS + tuple(may_change) and k != _FLAG_DEFAULTS}
+
+
+def flag_defaults(args: argparse.Namespace) -> dict:
+    """The parser's default of every flag of `args` (kept by `check_flags`; empty for args it never saw), as
+    `DriverConfig.settings_defaults`. A default of None that the command resolves after parsing (cql's
+    --actor-lr, by algorithm) stays None, so such a flag newer than a run's record is refused at any value."""
+    return dict(getattr(args, _FLAG_DEFAULTS, {}))
 
 
 def _normalised(settings: dict) -> dict:
@@ -128,9 +181,11 @@ def record_settings(log_dir: str, settings: dict) -> None:
     write_json(os.path.join(log_dir, SETTINGS_FILE), _normalised(settings))
 
 
-def check_settings(log_dir: str, settings: dict) -> None:
+def check_settings(log_dir: str, settings: dict, defaults: dict | None = None) -> None:
     """ValueError naming every setting that differs from those the run in `log_dir` recorded when it
-    started (`SETTINGS_FILE`); a run from before they were recorded is only told so."""
+    started (`SETTINGS_FILE`); a run from before they were recorded is only told so. A setting the record
+    lacks (a flag added to the command since) passes, with a message, when it equals its entry in
+    `defaults`."""
     path = os.path.join(log_dir, SETTINGS_FILE)
     if not os.path.exists(path):
         print(f"{log_dir} has no {SETTINGS_FILE} (a run from before settings were recorded): continuing it "
@@ -144,14 +199,33 @@ def check_settings(log_dir: str, settings: dict) -> None:
     except ValueError as e:
         raise ValueError(f"{path} is corrupt ({e}); restore it, or start a new run in another directory") from e
     now = _normalised(settings)
+    defaults = _normalised(defaults or {})
+    newer = sorted(k for k in set(now) - set(recorded) if k in defaults and now[k] == defaults[k])
+    if newer:
+        print(f"{path} predates the setting(s) {', '.join(newer)}: continuing with their defaults "
+              f"({', '.join(f'{k}={json.dumps(now[k])}' for k in newer)}), which keep the behaviour from before "
+              "they existed", flush=True)
 
     def shown(d: dict, k: str) -> str:
-        return json.dumps(d[k]) if k in d else "unset"
+        if k in d:
+            return json.dumps(d[k])
+        return "unset (the setting is newer than the run; only its default can continue it)" \
+            if d is recorded and defaults.get(k) is not None else "unset"
     diffs = [f"{k} was {shown(recorded, k)}, now {shown(now, k)}" for k in sorted(set(recorded) | set(now))
-             if k not in recorded or k not in now or recorded[k] != now[k]]
+             if k not in newer and (k not in recorded or k not in now or recorded[k] != now[k])]
     if diffs:
         raise ValueError(f"the run in {log_dir} was started with other settings ({'; '.join(diffs)}); continue it "
                          f"with the settings in {path}, or start a new run in another directory")
+
+
+def check_or_record_settings(log_dir: str, settings: dict, continuing: bool, defaults: dict | None = None) -> None:
+    """The one rule for a run's settings: a run that continues earlier work must match what that work
+    recorded (`check_settings`, with the command's `defaults` for flags newer than the record); a fresh one
+    records its own (`record_settings`)."""
+    if continuing:
+        check_settings(log_dir, settings, defaults)
+    else:
+        record_settings(log_dir, settings)
 
 
 def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverConfig,
@@ -202,16 +276,16 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         # a fresh run would collide with (and then replace) an earlier run's checkpoints, and it would
         # find out only at its first save, after a chunk of work
         raise ValueError(_earlier_run(ckpt.directory, ckpt.latest_step()))
-    if config.resume and ckpt is not None and ckpt.latest_step() is not None:
-        if config.settings is not None:
-            check_settings(config.log_dir, config.settings)  # before the restore
+    restoring = config.resume and ckpt is not None and ckpt.latest_step() is not None
+    if start_iteration and not restoring and start_iteration % chunk:
+        raise ValueError(f"start_iteration ({start_iteration}) must be a multiple of the chunk size ({chunk})")
+    if ckpt is not None and config.settings is not None and (restoring or not start_iteration):
+        check_or_record_settings(config.log_dir, config.settings, continuing=restoring,  # before the restore
+                                 defaults=config.settings_defaults)
+    if restoring:
         start, carry = ckpt.restore(carry)
     elif start_iteration:
-        if start_iteration % chunk:
-            raise ValueError(f"start_iteration ({start_iteration}) must be a multiple of the chunk size ({chunk})")
         start = start_iteration
-    elif ckpt is not None and config.settings is not None:  # a fresh start
-        record_settings(config.log_dir, config.settings)
     continuing = config.resume or bool(start_iteration)
     logger = MetricLogger(config.log_dir, config.tensorboard, resume_from=start if continuing else None) \
         if config.log_dir and jax.process_index() == 0 else None
@@ -222,9 +296,16 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
         bar = tqdm(total=num_chunks * chunk, initial=start, unit="it", dynamic_ncols=True)
 
     history: list[dict] = []
+    run_history: list[dict] = []
+    run_history_path = os.path.join(config.log_dir, RUN_HISTORY_FILE) if logger is not None else None
+    earlier_runs: list[dict] = []  # per-run rows before `start` that the file keeps but this result does not
+    if run_history_path is not None and continuing and start:
+        earlier_runs = read_run_history(run_history_path, upto=start)
+    elif run_history_path is not None and not continuing and os.path.exists(run_history_path):
+        os.replace(run_history_path, run_history_path + ".old")  # as the logger keeps an old run's CSV
     if config.resume and start and logger is not None:  # the rows of the chunks before the checkpoint
         history = read_metrics(logger.path, upto=start)
-    run_history: list[dict] = []
+        run_history, earlier_runs = earlier_runs, []
     first_chunk = start // chunk
     last_save = time.perf_counter()
     try:
@@ -252,6 +333,8 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
             history.append(row)
             if logger:
                 logger.log(it_end, {k: v for k, v in row.items() if k != "iteration"})
+                if per_run:
+                    write_run_history(run_history_path, earlier_runs + run_history)
             every_s = config.checkpoint_every_s
             timed = every_s is not None and time.perf_counter() - last_save >= every_s
             if ckpt and ((config.checkpoint_every_chunks and (c_idx + 1) % config.checkpoint_every_chunks == 0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import os
+import zipfile
 from typing import Iterator, Mapping
 
 
@@ -104,6 +105,44 @@ class MetricLogger:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+RUN_HISTORY_FILE = "run_history.npz"
+
+
+def write_run_history(path: str, run_history: list[dict]) -> None:
+    """A vmapped run's per-run chunk values (`driver.RunResult.run_history`: rows of {"iteration": i,
+    name: array over runs}) to an .npz, atomically, for `read_run_history` after a resume: metric j's name is
+    `names[j]`, its values over the rows that have it (an evaluation logs only some chunks) `v<j>`, and those
+    rows' iterations `it<j>`. Plain arrays only, so it loads without pickle."""
+    import numpy as np
+    names = sorted({k for r in run_history for k in r if k != "iteration"})
+    arrays = {"names": np.array(names, dtype=str)}
+    for j, name in enumerate(names):
+        rows = [r for r in run_history if name in r]
+        arrays[f"it{j}"] = np.array([int(r["iteration"]) for r in rows], np.int64)
+        arrays[f"v{j}"] = np.stack([np.asarray(r[name]) for r in rows])
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **arrays)
+
+
+def read_run_history(path: str, upto: int | None = None) -> list[dict]:
+    """The rows `write_run_history` wrote, for the iterations <= `upto` when given; [] without a file. A file
+    that is not one (cut short, or another's) is a ValueError naming it."""
+    import numpy as np
+    if not os.path.exists(path):
+        return []
+    rows: dict[int, dict] = {}
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            for j, name in enumerate(f["names"].tolist()):
+                for it, v in zip(f[f"it{j}"].tolist(), f[f"v{j}"]):
+                    if upto is None or it <= upto:
+                        rows.setdefault(it, {"iteration": it})[name] = v
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} is not a readable per-run history ({e}); move it away to resume without the "
+                         "per-run values of the chunks before the checkpoint") from e
+    return [rows[it] for it in sorted(rows)]
 
 
 def write_text(path: str, text: str) -> None:

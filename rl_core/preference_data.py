@@ -90,6 +90,8 @@ def validate_rankings(arrays: dict[str, np.ndarray], source: str = "preferences"
     if order.ndim != 2:
         raise DatasetError(f"{source}: field 'order' must be [N, k], got shape {order.shape}")
     n, k = order.shape
+    if k < 2:
+        raise DatasetError(f"{source}: field 'order' ranks {k} segment(s) per query; a ranking needs at least 2")
     for name in ("obs", "actions", "next_obs"):
         x = arrays[name]
         if x.ndim != 4 or x.shape[:2] != (n, k):

@@ -78,7 +78,7 @@ def main(argv=None):
         if not all(os.path.exists(os.path.join(args.data_dir, f"{env}-{d}.h5")) for d in args.datasets):
             collect.main(["--env", env, "--backend", args.backend, "--sac-steps", str(args.collect_sac_steps),
                           "--size", str(args.collect_size), "--num-envs", str(args.collect_num_envs),
-                          "--out", args.data_dir, "--no-progress"]
+                          "--out", args.data_dir, "--no-progress", "--resume"]  # a killed generation continues
                          + (["--updates-per-step", str(args.collect_updates_per_step)]
                             if args.collect_updates_per_step else []))
         for d in args.datasets:

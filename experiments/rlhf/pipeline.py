@@ -120,7 +120,8 @@ class Pipeline:
         res = driver.run(step, carry, driver.DriverConfig(num_iterations=iterations, chunk_size=chunk,
                                                           log_dir=self.stage_dir(name), resume=True,
                                                           progress=not self.args.no_progress, tensorboard=False,
-                                                          settings=self.stage_settings(name)),
+                                                          settings=self.stage_settings(name),
+                                                          settings_defaults=driver.flag_defaults(self.args)),
                          params_of=params_of)
         return res
 
@@ -154,10 +155,10 @@ class Pipeline:
     # ------------------------------------------------------------ stage 3: preferences from rankings
     def preferences(self, sft_params, name="preferences", labeller=None, n_prompts=None, seed_offset=2):
         path = os.path.join(self.stage_dir(name), "pairs.npz")
+        driver.check_or_record_settings(self.stage_dir(name), self.stage_settings(name),
+                                        continuing=os.path.exists(path), defaults=driver.flag_defaults(self.args))
         if os.path.exists(path):
-            driver.check_settings(self.stage_dir(name), self.stage_settings(name))
             return _load_npz(path)
-        driver.record_settings(self.stage_dir(name), self.stage_settings(name))
         k = self.args.k
         n = n_prompts or self.size["prompts"]
         key = jax.random.PRNGKey(self.args.seed + seed_offset)
@@ -363,6 +364,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.k < 2:
         p.error("--k must be at least 2 (a ranking of one sample has no pairs)")
+    driver.check_flags(p, args, at_least={"demos": 1, "labeller_beta": 0, "kl_coef": 0, "kl_target": 0,
+                                          "ai_label_factor": 1}, positive=("ppo_lr",),
+                       within={"demo_noise": (0.0, 1.0)})  # a probability, checked before pretraining
     t0 = time.time()
     pl = Pipeline(args)
     results = {"size": args.size, "device": jax.devices()[0].device_kind, "models": {}}

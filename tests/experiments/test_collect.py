@@ -15,10 +15,10 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     # inverted_pendulum with Brax's generalized pipeline this test took 148 s, nearly all compiling).
     # Its reward is minus the distance to the goal, so returns are negative.
     out = str(tmp_path / "data")
-    summary = collect.main(["--env", "point_mass", "--backend", "jax", "--sac-steps", "6000",
-                            "--size", "800", "--num-envs", "4", "--updates-per-step", "4", "--hidden", "32", "32",
-                            "--batch-size", "64", "--lr", "1e-3", "--warmup", "100", "--chunk", "100",
-                            "--eval-envs", "4", "--episode-length", "50", "--out", out, "--no-progress"])
+    cmd = ["--env", "point_mass", "--backend", "jax", "--sac-steps", "6000", "--size", "800", "--num-envs", "4",
+           "--updates-per-step", "4", "--hidden", "32", "32", "--batch-size", "64", "--lr", "1e-3", "--warmup", "100",
+           "--chunk", "100", "--eval-envs", "4", "--episode-length", "50", "--no-progress", "--checkpoint-minutes", "0"]
+    summary = collect.main(cmd + ["--out", out])
     spec = envs.make("point_mass", 1, backend="jax").spec
     loaded = {k: datasets.load(os.path.join(out, f"point_mass-{k}.h5"), spec) for k in collect.KINDS}
     for kind, ds in loaded.items():
@@ -37,6 +37,33 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     for ds in loaded.values():
         assert ds.terminals[-1] or ds.timeouts[-1]
     assert json.load(open(os.path.join(out, "point_mass-summary.json")))["env"] == "point_mass"
+    # killed after the SAC run's last chunk was logged but before its checkpoint: --resume continues from the
+    # checkpoint before, takes the earlier snapshots' returns from the log and its medium policy from disk, and
+    # writes the same datasets
+    import shutil
+    run = os.path.join(out, f"point_mass{collect.RUN_DIR_SUFFIX}")
+    assert len(summary["snapshots"]) == 15 and len(os.listdir(os.path.join(run, "snapshots"))) == 15
+    cut = str(tmp_path / "cut")
+    shutil.copytree(run, os.path.join(cut, f"point_mass{collect.RUN_DIR_SUFFIX}"))
+    shutil.rmtree(os.path.join(cut, f"point_mass{collect.RUN_DIR_SUFFIX}", "checkpoints", "1500"))
+    with pytest.raises(ValueError, match="already holds a checkpoint"):  # a fresh run would replace it
+        collect.main(cmd + ["--out", cut])
+    resumed = collect.main(cmd + ["--out", cut, "--resume"])
+    assert resumed["snapshots"] == summary["snapshots"] and resumed["R_medium_eval"] == summary["R_medium_eval"]
+    for kind, ds in loaded.items():
+        again = datasets.load(os.path.join(cut, f"point_mass-{kind}.h5"), spec)
+        for name in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations"):
+            np.testing.assert_array_equal(getattr(again, name), getattr(ds, name), err_msg=f"{kind} {name}")
+    with pytest.raises(ValueError, match=r"started with other settings \(lr was 0.001, now 0.002\)"):
+        collect.main([a if a != "1e-3" else "2e-3" for a in cmd] + ["--out", cut, "--resume"])
+    # datasets of a generation that left no checkpoint are not replaced by another SAC run's
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(os.path.join(out, "point_mass-medium.h5"), other / "point_mass-medium.h5")
+    for resume in ([], ["--resume"]):
+        with pytest.raises(ValueError, match=r"point_mass-medium.h5 already exists, from an earlier generation"):
+            collect.main(cmd + ["--out", str(other)] + resume)
+    assert sorted(os.listdir(other)) == ["point_mass-medium.h5"]
     # the expert SAC agent is saved beside the datasets, and its critic is an AI labeller (RLAIF): on
     # medium-replay the reward it implies, sum Q(s,a) - γ V(s'), agrees with the oracle on 0.889 of 2,000
     # pairs of 10-step segments (seed 0; the advantage score: 0.774), well above chance (0.5)

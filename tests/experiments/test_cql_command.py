@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import shutil
 
 import jax
@@ -9,7 +10,7 @@ import pytest
 import envs
 from envs.collection import collect_dataset, uniform_policy
 from experiments import cql as cql_cmd
-from rl_core import datasets
+from rl_core import datasets, driver
 from rl_core.datasets import DatasetError
 
 TINY = ["--env", "inverted_pendulum", "--backend", "generalized", "--steps", "60", "--seeds", "2",
@@ -48,11 +49,31 @@ def test_command_runs_end_to_end_and_writes_report(dataset_path, tmp_path, algo)
     assert json.load(open(os.path.join(log, "results.json")))["algo"] == algo
 
 
-def test_bad_inputs_fail_clearly(dataset_path, tmp_path):
+def test_bad_inputs_fail_clearly(dataset_path, tmp_path, capsys):
     with pytest.raises(ValueError, match="larger than the dataset"):
         cql_cmd.main(TINY + ["--dataset-path", dataset_path, "--batch-size", "100000", "--log-dir", str(tmp_path)])
-    with pytest.raises(ValueError, match="cql_alpha"):
-        cql_cmd.main(TINY + ["--dataset-path", dataset_path, "--cql-alpha", "-1", "--log-dir", str(tmp_path)])
+    # impossible numbers are refused before a missing dataset would be generated (minutes to hours of SAC)
+    missing = ["--data-dir", str(tmp_path / "no-data"), "--log-dir", str(tmp_path / "bad")]
+    for bad, message in ((["--cql-alpha", "-1"], "--cql-alpha must be at least 0, got -1.0"),
+                         (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),
+                         (["--hidden", "16", "0"], "--hidden must be at least 1, got 16 0"),
+                         (["--num-sampled-actions", "0"], "--num-sampled-actions must be at least 1"),
+                         (["--discount", "nan"], r"--discount must be in \[0, 1\], got nan"),
+                         (["--algo", "sac", "--critic-lr", "0"], "--critic-lr must be a positive number, got 0.0"),
+                         (["--algo", "iql", "--actor-lr", "-1"], "--actor-lr must be a positive number")):
+        with pytest.raises(SystemExit):
+            cql_cmd.main(TINY + missing + bad)
+        assert re.search(message, capsys.readouterr().err), bad
+    # the same for a sweep's grid: every configuration is checked by the agent's init before the data
+    from experiments import sweep as sweep_cmd
+    for grid, message in (("discount=0.9,2", r"discount must lie in \[0.0, 1.0\], got 2.0"),
+                          ("cql_alpha=1,1", "cql_alpha: a value is given twice"),
+                          ("lr=0.1", r"unknown hyperparameter\(s\) \['lr'\] for CQLHparams")):
+        with pytest.raises(ValueError, match=message):
+            sweep_cmd.main(TINY + missing + ["--grid", grid])
+    with pytest.raises(ValueError, match=r"tau must lie in \[0.0, 1.0\]"):  # offline SAC checks its own too
+        sweep_cmd.main(TINY + missing + ["--algo", "sac", "--grid", "tau=2"])
+    assert not os.path.exists(tmp_path / "no-data")
     wrong = datasets.load(dataset_path)
     wrong = datasets.OfflineDataset(**{**wrong.arrays(), "actions": np.zeros((wrong.size, 3), np.float32)},
                                     metadata=wrong.metadata)
@@ -129,6 +150,9 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
         np.testing.assert_allclose(again["per_seed_curve"]["normalized_score"], r["per_seed_curve"]["normalized_score"],
                                    rtol=1e-6)
         np.testing.assert_allclose(again["per_seed"]["normalized_score"], r["per_seed"]["normalized_score"], rtol=1e-6)
+        # and the per-configuration training metrics from the driver's per-run history (run_history.npz)
+        for name, t in r["training"].items():
+            np.testing.assert_allclose(again["training"][name]["per_seed"], t["per_seed"], rtol=1e-6)
     # the grid's values are traced into the checkpoint, where no shape shows them: a resume must name the same
     with pytest.raises(ValueError,
                        match=r"grid was \{\"cql_alpha\": \[0.0, 5.0\]\}, now \{\"cql_alpha\": \[0.0, 6.0\]\}"):
@@ -141,7 +165,7 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
                                str(tmp_path)])
 
 
-def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
+def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path, capsys):
     own = str(tmp_path / "data.h5")  # this test's copy, changed at its end
     shutil.copy(dataset_path, own)
     base = TINY + ["--dataset-path", own, "--algo", "cql"]
@@ -187,6 +211,16 @@ def test_an_interrupted_run_resumes_to_the_same_result(dataset_path, tmp_path):
     # a setting the checkpoint's shapes cannot show (a traced penalty weight) must match the recorded one
     with pytest.raises(ValueError, match=r"started with other settings \(cql_alpha was 5.0, now 1.0\)"):
         cql_cmd.main(base + ["--cql-alpha", "1", "--log-dir", str(tmp_path / "cut"), "--resume"])
+    # a flag added to the command after the run started (here taken out of its record) may stay at its default
+    record = tmp_path / "cut" / driver.SETTINGS_FILE
+    record.write_text(json.dumps({k: v for k, v in json.loads(record.read_text()).items() if k != "layer_norm"}))
+    with pytest.raises(ValueError, match=r"layer_norm was unset \(the setting is newer than the run; only its "
+                                         r"default can continue it\), now true"):
+        cql_cmd.main(base + ["--layer-norm", "--log-dir", str(tmp_path / "cut"), "--resume"])
+    capsys.readouterr()
+    assert cql_cmd.main(base + ["--log-dir", str(tmp_path / "cut"), "--resume"])["final"] == again["final"]
+    assert "predates the setting(s) layer_norm: continuing with their defaults (layer_norm=false)" \
+        in capsys.readouterr().out
     # nor may the data change under the same file name (regenerated, or relabelled)
     ds = datasets.load(own)
     datasets.save(own, ds.replace(rewards=np.asarray(ds.rewards) + 1.0))

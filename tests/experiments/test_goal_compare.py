@@ -136,6 +136,47 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     # the wall clock after each chunk, measured, rising, and within the whole run's
     wall = row["wall_s_after_chunk"]
     assert len(wall) == 2 and 0 < wall[0] < wall[1] <= row["wall_s_incl_compile"]
+    # with a log dir the program checkpoints, and a killed one resumes to the rows an uninterrupted run gives
+    _a_killed_run_resumes_from_its_checkpoint_to_the_same_rows(rows, base, settings, str(tmp_path / "raq"))
+
+
+def _a_killed_run_resumes_from_its_checkpoint_to_the_same_rows(whole, base, settings, log_dir):
+    import shutil
+
+    class Killed(Exception):
+        pass
+    saved = []
+
+    def killed_after_the_last_chunk(rows):
+        saved.append(rows)
+        if len(saved) == 2:
+            raise Killed
+    kw = dict(seeds=2, iterations=40, chunk=20, settings=settings)
+    with pytest.raises(Killed):  # killed in the last chunk's host work, after its checkpoint
+        gc.run_variant("raq", base, on_partial=killed_after_the_last_chunk, log_dir=log_dir, checkpoint_every_s=0,
+                       **kw)
+    shutil.rmtree(os.path.join(log_dir, "checkpoints", "40"))  # and say that checkpoint was lost: resume from 20
+    resumed = gc.run_variant("raq", base, log_dir=log_dir, checkpoint_every_s=0, earlier=saved[-1], **kw)
+    assert list(resumed) == list(whole)
+    for name, row in whole.items():
+        again = resumed[name]
+        assert again["env_steps"] == row["env_steps"] and not again["partial"] and again["traces"] == 1
+        assert again["curves"] == row["curves"], name  # bit-identical on the CPU, per seed and per chunk
+        assert again["queries_used"] == row["queries_used"]  # the active queries' counters were restored too
+        assert again["resumed_at_env_steps"] == 80 and "resumed_at_env_steps" not in row
+        wall = again["wall_s_after_chunk"]
+        assert wall[0] == saved[-1][name]["wall_s_after_chunk"][0] and wall[0] < wall[1]
+    # a rerun after the end (its results file lost) trains nothing and rebuilds the same rows from the logs
+    for name, row in gc.run_variant("raq", base, log_dir=log_dir, earlier=resumed, **kw).items():
+        assert row["curves"] == whole[name]["curves"] and row["traces"] == 0 and row["resumed_at_env_steps"] == 160
+        assert row["wall_s_after_chunk"] == resumed[name]["wall_s_after_chunk"]
+    # nor does a checkpoint continue under other settings
+    with pytest.raises(ValueError, match="started with other settings .*eval_envs was 16, now 8"):
+        gc.run_variant("raq", base, log_dir=log_dir, eval_envs=8, **kw)
+    # nor without the per-run values logged before the checkpoint: the rows would lack their first chunks
+    os.remove(os.path.join(log_dir, "run_history.npz"))
+    with pytest.raises(ValueError, match=r"run_history.npz\) are missing, so the resumed rows would lack"):
+        gc.run_variant("raq", base, log_dir=log_dir, **kw)
 
 
 def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):

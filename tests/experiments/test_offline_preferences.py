@@ -215,6 +215,12 @@ def test_a_ranking_file_trains_on_whole_rankings_and_its_note_counts_rankings(da
     assert "--reward-stop-on chooses a validation checkpoint" in capsys.readouterr().err
     assert op.small_validation_note({"val_pairs": 60, "val_rankings": 10, "best_update": 20}) is not None
     assert op.small_validation_note({"val_pairs": 150, "val_rankings": 50, "best_update": 20}) is None
+    # a file of no usable answers (a labelling session of only "can't tell"s) is refused before any training
+    empty_path = str(tmp_path / "empty.h5")
+    preference_data.save_rankings(empty_path, RankingBatch(segments=segments, order=order, weight=jnp.zeros(40)))
+    with pytest.raises(datasets.DatasetError, match="empty.h5: holds no answered queries"):
+        op.main(["--env", "point_mass", "--backend", "jax", "--dataset-path", path, "--preferences", empty_path,
+                 "--segment-length", "4", "--reward-only", "--no-progress", "--log-dir", str(tmp_path / "rm-empty")])
 
 
 def test_reward_only_stops_after_the_reward_model(dataset, tmp_path, capsys):

@@ -101,14 +101,33 @@ def test_missing_field_and_bad_metadata(tmp_path):
 
 
 def test_d4rl_hdf5_without_next_observations_loads(tmp_path):
-    path = str(tmp_path / "hopper-medium-v2.hdf5")
-    ds = _ds()
+    # s' is the next row's observation, except after a time limit (rows 9 and 14) and at the file's unfinished
+    # end (row 19), where the next row starts another episode: those rows are dropped (as D4RL's
+    # qlearning_dataset does) and the row before each one ends its episode by a time limit instead
+    path = str(tmp_path / "hopper-medium-v0.hdf5")
+    terminals, timeouts = np.zeros(20, bool), np.zeros(20, bool)
+    terminals[4], timeouts[[9, 14]] = True, True
+    ds = _ds(terminals=terminals, timeouts=timeouts)
     with h5py.File(path, "w") as f:
         for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
             f[k] = ds.arrays()[k]
     back = datasets.load(path, SPEC)
-    np.testing.assert_array_equal(back.next_observations[:-1], ds.observations[1:])
-    assert back.timeouts[-1] and back.metadata["source"] == "d4rl-hdf5"
+    kept = np.array([i for i in range(20) if i not in (9, 14, 19)])
+    np.testing.assert_array_equal(back.observations, ds.observations[kept])
+    np.testing.assert_array_equal(back.next_observations, ds.observations[kept + 1])  # every s' is the true one
+    np.testing.assert_array_equal(np.flatnonzero(back.terminals), [4])
+    np.testing.assert_array_equal(back.observations[np.flatnonzero(back.timeouts)], ds.observations[[8, 13, 18]])
+    r = ds.rewards.astype(np.float64)
+    np.testing.assert_allclose(back.episode_returns(), [r[0:5].sum(), r[5:9].sum(), r[10:14].sum(), r[15:19].sum()],
+                               rtol=1e-6)
+    assert back.metadata == {"source": "d4rl-hdf5", "rows_dropped_without_successor": 3}
+    # a file whose every episode is one step cut by a time limit has nothing left, and says so
+    with h5py.File(path, "w") as f:
+        for k in ("observations", "actions", "rewards", "terminals"):
+            f[k] = ds.arrays()[k][:2]
+        f["timeouts"] = np.ones(2, bool)
+    with pytest.raises(DatasetError, match="no row has a known successor"):
+        datasets.load(path, SPEC)
 
 
 def test_minari_folder_loads(tmp_path):

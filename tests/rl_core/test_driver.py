@@ -41,6 +41,51 @@ def test_per_run_evaluation_of_a_vmapped_carry_lands_in_the_run_history():
     assert "eval/scalar" in res.history[1] and "eval/scalar" not in res.run_history[1]  # scalars: history only
 
 
+def test_a_resumed_vmapped_run_returns_the_per_run_values_of_the_chunks_before_its_checkpoint(tmp_path):
+    import shutil
+    step = jax.vmap(_counter_step)
+    carry = {"key": jax.random.split(jax.random.PRNGKey(0), 3), "x": jnp.arange(3.0)}
+    cfg = dict(num_iterations=40, chunk_size=10, eval_every_chunks=2, progress=False, tensorboard=False,
+               checkpoint_every_s=0)
+    eval_fn = lambda c: {"x_now": c["x"]}  # noqa: E731
+    whole = driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "whole"), **cfg), eval_fn=eval_fn)
+    driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "cut"), **cfg), eval_fn=eval_fn)
+    shutil.rmtree(tmp_path / "cut" / "checkpoints" / "40")  # killed after the last chunk's logs, before its save
+    resumed = driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "cut"), resume=True, **cfg),
+                         eval_fn=eval_fn)
+    assert resumed.start_iteration == 30
+    for runs in (resumed.run_history, driver.run(step, carry, driver.DriverConfig(  # finished: runs no chunk
+            log_dir=str(tmp_path / "cut"), resume=True, **cfg), eval_fn=eval_fn).run_history):
+        assert [r["iteration"] for r in runs] == [10, 20, 30, 40]
+        assert [sorted(r) for r in runs] == [sorted(r) for r in whole.run_history]  # eval/x_now every 2nd chunk
+        for a, b in zip(whole.run_history, runs):
+            for k in a:
+                np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    (tmp_path / "cut" / "run_history.npz").write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(ValueError, match=r"run_history.npz is not a readable per-run history"):
+        driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "cut"), resume=True, **cfg),
+                   eval_fn=eval_fn)
+    # a run continued from a carry changed on the host (start_iteration) returns only its own chunks, as its
+    # history does, but the file keeps the whole run's, for a later --resume
+    (tmp_path / "cut" / "run_history.npz").unlink()
+    shutil.rmtree(tmp_path / "cut" / "checkpoints")
+    first = driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "cut"), **{**cfg, "num_iterations": 20}),
+                       eval_fn=eval_fn)
+    second = driver.run(step, first.carry, driver.DriverConfig(log_dir=str(tmp_path / "cut"), **cfg), eval_fn=eval_fn,
+                        start_iteration=20)
+    assert [r["iteration"] for r in second.run_history] == [30, 40]
+    from rl_core.logging import read_run_history
+    kept = read_run_history(str(tmp_path / "cut" / "run_history.npz"))
+    assert [r["iteration"] for r in kept] == [10, 20, 30, 40]
+    for a, b in zip(whole.run_history, kept):
+        for k in a:
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    # a fresh run in a folder without checkpoints keeps the old file aside, as it keeps the old CSV
+    shutil.rmtree(tmp_path / "whole" / "checkpoints")
+    driver.run(step, carry, driver.DriverConfig(log_dir=str(tmp_path / "whole"), **cfg), eval_fn=eval_fn)
+    assert (tmp_path / "whole" / "run_history.npz.old").exists()
+
+
 def test_nan_stops_the_run_naming_metric_and_iteration():
     def step(c):
         c = c + 1
@@ -158,6 +203,22 @@ def test_a_resumed_run_must_have_the_settings_its_fresh_start_recorded(tmp_path,
     (tmp_path / driver.SETTINGS_FILE).unlink()
     driver.run(_counter_step, carry, driver.DriverConfig(num_iterations=30, settings=settings, resume=True, **cfg))
     assert "without checking its settings" in capsys.readouterr().out
+
+
+def test_a_setting_newer_than_the_record_continues_only_at_its_default(tmp_path, capsys):
+    driver.record_settings(str(tmp_path), {"scale": 2.0})
+    defaults = {"scale": 1.0, "clip": None, "width": 64}
+    driver.check_settings(str(tmp_path), {"scale": 2.0, "width": 64}, defaults)  # --width added since, left alone
+    assert "predates the setting(s) width: continuing with their defaults (width=64)" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"\(width was unset \(the setting is newer than the run; only its default "
+                                         r"can continue it\), now 32\)"):
+        driver.check_settings(str(tmp_path), {"scale": 2.0, "width": 32}, defaults)
+    # without defaults (or for a setting the defaults do not name) a newer setting is refused, as is a recorded
+    # one that differs even when it is the default
+    for settings, d in (({"scale": 2.0, "width": 64}, None), ({"scale": 2.0, "depth": 2}, defaults),
+                        ({"scale": 1.0}, defaults)):
+        with pytest.raises(ValueError, match="started with other settings"):
+            driver.check_settings(str(tmp_path), settings, d)
 
 
 def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):

@@ -89,6 +89,15 @@ def test_bad_rankings_wrong_format_and_corrupt_files_fail_clearly(tmp_path):
     _write_raw(path, ranks, kind="rankings")
     with pytest.raises(DatasetError, match="order.*permutation"):
         pd.load(path)
+    _write_raw(path, {**ranks, "order": np.zeros((2, 1), np.int32), "obs": ranks["obs"][:, :1],
+                      "actions": ranks["actions"][:, :1], "next_obs": ranks["next_obs"][:, :1]}, kind="rankings")
+    with pytest.raises(DatasetError, match="ranks 1 segment.*at least 2"):
+        pd.load(path)
+    _write_raw(path, _raw_pairs())
+    with h5py.File(path, "a") as f:
+        f.create_group("notes")  # an entry the format does not have, and not an array
+    with pytest.raises(DatasetError, match="field 'notes' is an HDF5 group"):
+        pd.load(path)
     _write_raw(path, _raw_pairs(), fmt="something-else")
     with pytest.raises(DatasetError, match="format"):
         pd.load(path)
