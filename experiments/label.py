@@ -7,6 +7,8 @@ Answers go to the append-only answer log (`--answers`, default `<queries>.answer
 `rl_core.preference_queries`) as they are given, each flushed and fsynced before the page moves
 on. After every answer the usable ones are also exported to an `rl-preferences-v1` file
 (`--export`, default `<queries>.preferences.h5`, written atomically). Training loads that file.
+Until one answer is usable (not "can't tell") no file is written; a restart writes one the log
+has answers for but a crash left unwritten.
 
 Pairs: buttons or keys ← / A (left), → / D (right), ↓ / S (equal), X (can't tell).
 Rankings: click the clips from best to worst (or press 1..k), Backspace undoes, Enter submits, X
@@ -54,7 +56,7 @@ function el(tag, attrs, text) { const e = document.createElement(tag); Object.as
   if (text) e.textContent = text; return e; }
 async function load() { const r = await fetch('/api/state'); state = await r.json(); ranking = []; render(); }
 function render() {
-  document.getElementById('progress').textContent = `Answered ${state.answered} of ${state.total}`;
+  document.getElementById('progress').textContent = `Answered ${state.answered} of ${state.total} (${state.exported} usable, exported)`;
   const clips = document.getElementById('clips'), buttons = document.getElementById('buttons');
   clips.innerHTML = ''; buttons.innerHTML = '';
   const q = state.query;
@@ -142,7 +144,11 @@ def create_app(queries_path: str, answers_path: str | None = None, export_path: 
             query = {"id": int(queries.query_ids[i]), "index": i,
                      "clips": [f"/clips/{i}/{s}.gif" for s in range(queries.slots)]}
         return {"kind": queries.kind, "total": len(queries), "answered": len(log.answers), "query": query,
-                "width": width, "height": height}
+                "width": width, "height": height, "exported": exported["rows"]}
+
+    exported = {"rows": pq.usable_count(queries, log.answers)}
+    if exported["rows"] and not os.path.exists(export_path):  # answers logged, their export lost to a crash
+        pq.export(queries, log.answers, export_path)
 
     @app.get("/")
     def index():
@@ -161,7 +167,7 @@ def create_app(queries_path: str, answers_path: str | None = None, export_path: 
             log.record(body)
         except pq.AnswerError as e:
             return jsonify({"error": str(e)}), 400
-        pq.export(queries, log.answers, export_path)
+        exported["rows"] = pq.export(queries, log.answers, export_path)
         return jsonify(state())
 
     @app.get("/clips/<int:index>/<int:slot>.gif")

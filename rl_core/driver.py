@@ -209,8 +209,11 @@ def check_settings(log_dir: str, settings: dict, defaults: dict | None = None) -
     def shown(d: dict, k: str) -> str:
         if k in d:
             return json.dumps(d[k])
-        return "unset (the setting is newer than the run; only its default can continue it)" \
-            if d is recorded and defaults.get(k) is not None else "unset"
+        if d is recorded:
+            return "unset (the setting is newer than the run; only its default can continue it)" \
+                if defaults.get(k) is not None else "unset"
+        return "unset (this version of the command has no such setting: continue the run with the version " \
+            "that started it)"
     diffs = [f"{k} was {shown(recorded, k)}, now {shown(now, k)}" for k in sorted(set(recorded) | set(now))
              if k not in newer and (k not in recorded or k not in now or recorded[k] != now[k])]
     if diffs:

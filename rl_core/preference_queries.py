@@ -327,9 +327,17 @@ def to_preferences(queries: QuerySet, answers: dict[int, dict]) -> PreferenceBat
     return queries.batch.replace(order=jnp.asarray(order, jnp.int32), weight=jnp.asarray(weight))
 
 
+def usable_count(queries: QuerySet, answers: dict[int, dict]) -> int:
+    """How many of `answers` can train a reward model (not "can't tell")."""
+    return int(np.sum(np.asarray(to_preferences(queries, answers).weight) > 0))
+
+
 def export(queries: QuerySet, answers: dict[int, dict], out_path: str) -> int:
-    """Write the usable answers as an `rl-preferences-v1` file (atomically); returns its row count."""
+    """Write the usable answers as an `rl-preferences-v1` file (atomically); returns its row count.
+    With none usable it writes nothing and returns 0: a file without rows trains nothing."""
     batch = to_preferences(queries, answers)
+    if not np.any(np.asarray(batch.weight) > 0):
+        return 0
     meta = {**queries.metadata, "labelled_by": "human", "queries_sha256": queries.sha256}
     if queries.kind == "pairs":
         preference_data.save_pairs(out_path, batch, meta)

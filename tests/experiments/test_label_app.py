@@ -74,6 +74,20 @@ def test_api_validates_answers_and_serves_only_query_clips(tmp_path):
     assert np.asarray(exported.label).tolist() == [0.0]
 
 
+def test_export_waits_for_a_usable_answer_and_is_rewritten_after_a_crash(tmp_path):
+    qpath, out = tmp_path / "q.h5", tmp_path / "q.preferences.h5"
+    write_pairs(qpath)
+    client = create_app(str(qpath)).test_client()
+    state = client.post("/api/answer", json={"query_id": 0, "answer": "cant_tell"}).get_json()
+    assert state["answered"] == 1 and state["exported"] == 0 and not out.exists()  # nothing to train on yet
+    state = client.post("/api/answer", json={"query_id": 10, "answer": "left"}).get_json()
+    assert state["exported"] == 1 and np.asarray(preference_data.load(str(out))[0].label).tolist() == [1.0]
+    out.unlink()  # as if the process died between logging the answer and exporting it
+    state = create_app(str(qpath)).test_client().get("/api/state").get_json()
+    assert state["answered"] == 2 and state["exported"] == 1
+    assert np.asarray(preference_data.load(str(out))[0].label).tolist() == [1.0]
+
+
 @pytest.fixture
 def browser():
     if CHROMIUM is None:

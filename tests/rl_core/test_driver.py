@@ -219,6 +219,10 @@ def test_a_setting_newer_than_the_record_continues_only_at_its_default(tmp_path,
                         ({"scale": 1.0}, defaults)):
         with pytest.raises(ValueError, match="started with other settings"):
             driver.check_settings(str(tmp_path), settings, d)
+    # a setting the command no longer has is refused, saying which version can continue the run
+    with pytest.raises(ValueError, match=r"scale was 2.0, now unset \(this version of the command has no such "
+                                         r"setting: continue the run with the version that started it\)"):
+        driver.check_settings(str(tmp_path), {}, defaults)
 
 
 def test_checkpoint_round_trip_with_zero_size_leaves_of_an_mjx_state(tmp_path):
