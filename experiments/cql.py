@@ -209,6 +209,9 @@ def load_or_generate(args, spec) -> datasets.OfflineDataset:
     if args.dataset_path:
         return datasets.load(args.dataset_path, spec)
     path = os.path.join(args.data_dir, f"{args.env}-{args.dataset}.h5")
+    if not os.path.exists(path) and jax.process_count() > 1:  # each process would generate into the same files
+        raise ValueError(f"{path} not found: with --distributed the dataset must exist; generate it first with "
+                         f"python -m experiments.collect --env {args.env} --out {args.data_dir}, or pass --dataset-path")
     if not os.path.exists(path):
         from experiments import collect
         print(f"{path} not found: generating datasets for {args.env} with SAC", flush=True)
@@ -263,6 +266,7 @@ def resume_settings(args, ds: datasets.OfflineDataset) -> dict:
 
 def main(argv=None) -> dict:
     args = parse(argv)
+    sweep.initialize_distributed(args.distributed)  # before anything touches a device
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
     ds, scale = scale_rewards(args, load_or_generate(args, env1.spec))
     check_backend(args, ds)
@@ -299,7 +303,8 @@ def main(argv=None) -> dict:
                "per_seed_curve": per_seed_curve(result.history, score, args.seeds)}
     if eval_fn.last_per_run is not None:  # the last evaluation, one value per seed
         summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
-    write_report(args, result.history, summary)
+    if jax.process_index() == 0:  # of several processes, one writes (they share --log-dir)
+        write_report(args, result.history, summary)
     return summary
 
 
@@ -348,7 +353,6 @@ def place_runs(args, carry, vmapped_step, num_runs: int):
     axis padded to a multiple of D (copies of the last run, dropped from every report), each
     device holding its slice, and the step `shard_map`ped so that no device touches another's runs.
     """
-    sweep.initialize_distributed(args.distributed)
     devices = sweep.select_devices(args.devices)
     n = len(devices)
     if n == 1:
@@ -387,7 +391,7 @@ def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, rewa
     def eval_fn(carry):
         # the key depends on the agents' update count only, so a resumed run evaluates exactly as an
         # uninterrupted one would
-        updates = int(np.asarray(carry.agent.step).reshape(-1)[0])
+        updates = int(sweep.first_local_value(carry.agent.step))
         per_run = sweep.gather_runs(eval_runs(carry.agent, jax.random.fold_in(jax.random.PRNGKey(10_000), updates)))
         if num_runs is not None:  # drop the padding runs of a sharded sweep
             per_run = {k: np.asarray(v)[:num_runs] for k, v in per_run.items()}

@@ -64,6 +64,7 @@ def main(argv=None) -> dict:
     if not grid_specs:
         raise SystemExit("experiments.sweep needs at least one --grid name=v1,v2,...")
     args = cql_cmd.parse(rest)
+    sweep.initialize_distributed(args.distributed)  # before anything touches a device
     if "--log-dir" not in rest:
         args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{args.dataset}")
     grid = parse_grid(grid_specs)
@@ -130,7 +131,8 @@ def main(argv=None) -> dict:
                "updates": args.steps, "grid": list(grid), "configs": rows, "runs": len(index),
                "compiled_step_traces": result.trace_count,
                "device": jax.devices()[0].device_kind}
-    write(args, rows, score, summary)
+    if jax.process_index() == 0:  # of several processes, one writes (they share --log-dir)
+        write(args, rows, score, summary)
     return summary
 
 

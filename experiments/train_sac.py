@@ -29,7 +29,6 @@ def build(args):
     agent = make_sac(SACConfig(hidden_sizes=tuple(args.hidden)))
     online = OnlineConfig(batch_size=args.batch_size, buffer_rows=max(args.steps // args.num_envs, 1),
                           warmup_steps=args.warmup, updates_per_step=args.updates_per_step)
-    initialize_distributed(getattr(args, "distributed", False))
     devices = select_devices(getattr(args, "devices", 1))
     if len(devices) == 1:
         init, step = make_online_step(env, agent, online)
@@ -76,6 +75,7 @@ def parse(argv=None):
 def train(args):
     """Run training for parsed `args`; returns (final evaluation dict, final carry, agent)."""
 
+    initialize_distributed(getattr(args, "distributed", False))  # before anything touches a device
     env, eval_env, agent, init, step = build(args)
     hparams = SACHparams(actor_lr=args.lr, critic_lr=args.lr, alpha_lr=args.lr)
     carry = init(jax.random.PRNGKey(args.seed), hparams)

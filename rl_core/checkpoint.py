@@ -42,8 +42,9 @@ class Checkpointer:
         return out
 
     def save(self, step: int, carry: Any) -> None:
-        """Write `carry` as the checkpoint of iteration `step` (blocking)."""
-        payload = self._payload([np.asarray(x) for x in jax.tree.leaves(carry)])
+        """Write `carry` as the checkpoint of iteration `step` (blocking). With several processes every
+        one calls it: each leaf is gathered whole (`_host_value`) and orbax's primary process writes it."""
+        payload = self._payload([_host_value(x) for x in jax.tree.leaves(carry)])
         self._manager.save(step, args=ocp.args.StandardSave(payload), force=True)
         self._manager.wait_until_finished()
 
@@ -53,8 +54,8 @@ class Checkpointer:
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
         leaves, treedef = jax.tree.flatten(template)
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
-                                self._payload(leaves))
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.dtype(x.dtype) if hasattr(x, "dtype")
+                                                         else np.asarray(x).dtype), self._payload(leaves))
         try:
             restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises several types for structure/shape mismatches
@@ -71,3 +72,11 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _host_value(x) -> np.ndarray:
+    """The whole value of a leaf on this host, also for an array spread over several processes' devices."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl_core.checkpoint import Checkpointer
-from rl_core.logging import RUN_HISTORY_FILE, MetricLogger, read_metrics, read_run_history, write_json, \
+from rl_core.logging import METRICS_FILE, RUN_HISTORY_FILE, MetricLogger, read_metrics, read_run_history, write_json, \
     write_run_history
 from rl_core.sweep import gather_runs
 
@@ -177,8 +177,10 @@ def _normalised(settings: dict) -> dict:
 
 
 def record_settings(log_dir: str, settings: dict) -> None:
-    """Write a fresh run's settings to `<log_dir>/SETTINGS_FILE` (atomically), for `check_settings`."""
-    write_json(os.path.join(log_dir, SETTINGS_FILE), _normalised(settings))
+    """Write a fresh run's settings to `<log_dir>/SETTINGS_FILE` (atomically), for `check_settings`; of
+    several processes, process 0 writes."""
+    if jax.process_index() == 0:
+        write_json(os.path.join(log_dir, SETTINGS_FILE), _normalised(settings))
 
 
 def check_settings(log_dir: str, settings: dict, defaults: dict | None = None) -> None:
@@ -271,9 +273,10 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
 
     multi_host = jax.process_count() > 1
     if multi_host and config.log_dir:  # the metrics are gathered to every process; one of them writes
-        print("multi-host run: process 0 writes the logs; checkpoints (and so --resume) are not supported yet "
-              "with several processes", flush=True)
-    ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir and not multi_host else None
+        print(f"multi-host run (process {jax.process_index()} of {jax.process_count()}): process 0 writes the "
+              "logs; every process takes part in the checkpoints, so --log-dir must be one folder all of them "
+              "share", flush=True)
+    ckpt = Checkpointer(os.path.join(config.log_dir, "checkpoints")) if config.log_dir else None
     start = 0
     if ckpt is not None and not config.resume and not start_iteration and ckpt.latest_step() is not None:
         # a fresh run would collide with (and then replace) an earlier run's checkpoints, and it would
@@ -300,14 +303,17 @@ def run(step_fn: Callable[[Any], tuple[Any, dict]], carry: Any, config: DriverCo
 
     history: list[dict] = []
     run_history: list[dict] = []
-    run_history_path = os.path.join(config.log_dir, RUN_HISTORY_FILE) if logger is not None else None
+    run_history_path = os.path.join(config.log_dir, RUN_HISTORY_FILE) if config.log_dir else None
+    if logger is not None and not continuing and os.path.exists(run_history_path):
+        os.replace(run_history_path, run_history_path + ".old")  # as the logger keeps an old run's CSV
+    if multi_host and config.log_dir:  # the others read the logs only once process 0 has trimmed or moved them
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices("rl_core.driver.run: logs opened")
     earlier_runs: list[dict] = []  # per-run rows before `start` that the file keeps but this result does not
     if run_history_path is not None and continuing and start:
         earlier_runs = read_run_history(run_history_path, upto=start)
-    elif run_history_path is not None and not continuing and os.path.exists(run_history_path):
-        os.replace(run_history_path, run_history_path + ".old")  # as the logger keeps an old run's CSV
-    if config.resume and start and logger is not None:  # the rows of the chunks before the checkpoint
-        history = read_metrics(logger.path, upto=start)
+    if config.resume and start and config.log_dir:  # the rows of the chunks before the checkpoint
+        history = read_metrics(os.path.join(config.log_dir, METRICS_FILE), upto=start)
         run_history, earlier_runs = earlier_runs, []
     first_chunk = start // chunk
     last_save = time.perf_counter()

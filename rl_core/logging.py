@@ -46,12 +46,15 @@ def read_metrics(path: str, upto: int | None = None) -> list[dict]:
     return out
 
 
+METRICS_FILE = "metrics.csv"
+
+
 class MetricLogger:
     """Append scalar metrics to `<dir>/metrics.csv` and a TensorBoard event file."""
 
     def __init__(self, directory: str, tensorboard: bool = True, resume_from: int | None = None):
         os.makedirs(directory, exist_ok=True)
-        self.path = os.path.join(directory, "metrics.csv")
+        self.path = os.path.join(directory, METRICS_FILE)
         self._fields: list[str] | None = None
         if resume_from is not None and os.path.exists(self.path):
             self._truncate_after(resume_from)

@@ -6,6 +6,7 @@ Deliberately left out: recurrent and convolutional encoders.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Sequence
 
 import flax.linen as nn
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
-def orthogonal_init(scale: float = jnp.sqrt(2.0)):
+def orthogonal_init(scale: float = math.sqrt(2.0)):
     """Orthogonal kernel initialiser with the given gain."""
     return nn.initializers.orthogonal(scale)
 

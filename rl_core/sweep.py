@@ -11,6 +11,7 @@ static ones change the program and need a separate compile.
 from __future__ import annotations
 
 import itertools
+import os
 from typing import Any, Callable, Sequence
 
 import jax
@@ -193,6 +194,14 @@ def sharded_step(step: Callable, mesh: jax.sharding.Mesh, example_carry: Any, sh
     return shard_map_unchecked(step, mesh, in_specs=(specs,), out_specs=(specs, P(axis)))
 
 
+def first_local_value(x: Any):
+    """The first element of `x` that this process holds, e.g. a counter every run shares (a sharded
+    array of several hosts cannot be read whole on one)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        x = x.addressable_shards[0].data
+    return np.asarray(x).reshape(-1)[0]
+
+
 def gather_runs(tree: Any) -> Any:
     """Host copies of (possibly sharded, possibly multi-host) arrays, for logging and reports."""
     if jax.process_count() > 1:
@@ -201,8 +210,27 @@ def gather_runs(tree: Any) -> Any:
     return jax.device_get(tree)
 
 
+DISTRIBUTED_ENV = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+
+
 def initialize_distributed(enabled: bool) -> None:
-    """`jax.distributed.initialize()` for multi-host runs (coordinator, process count and id from the
-    cluster environment, e.g. SLURM, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID)."""
-    if enabled:
-        jax.distributed.initialize()
+    """`jax.distributed.initialize()` for multi-host runs. The coordinator address, process count and
+    process id come from the environment variables JAX_COORDINATOR_ADDRESS (host:port of process 0),
+    JAX_NUM_PROCESSES and JAX_PROCESS_ID where set (JAX itself reads only the first, so the other two
+    are passed on here), and otherwise from the cluster JAX detects (SLURM, Open MPI, ...)."""
+    if not enabled or getattr(jax.distributed, "is_initialized", lambda: False)():
+        return
+    kwargs = {}
+    for name, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
+        text = os.environ.get(name)
+        if text is not None:
+            try:
+                kwargs[arg] = int(text)
+            except ValueError:
+                raise ValueError(f"--distributed: the environment variable {name} must be an integer, "
+                                 f"got {text!r}") from None
+    n, i = kwargs.get("num_processes"), kwargs.get("process_id")
+    if n is not None and n < 1 or i is not None and not 0 <= i < (n if n is not None else i + 1):
+        raise ValueError(f"--distributed: JAX_PROCESS_ID ({i}) must be in [0, JAX_NUM_PROCESSES) and "
+                         f"JAX_NUM_PROCESSES ({n}) at least 1")
+    jax.distributed.initialize(**kwargs)

@@ -17,3 +17,59 @@ def test_sharded_sweeps_match_unsharded_and_keep_each_shard_on_its_device(tmp_pa
                           env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     assert f"sharding checks passed: {part}" in proc.stdout
+
+
+def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
+    # `experiments.sweep --distributed` as two processes of 2 virtual CPU devices each (JAX's CPU
+    # collectives), killed after its first chunk and resumed from the checkpoint both processes wrote,
+    # against the same sweep in this one process
+    import json
+    import socket
+
+    import jax
+    import numpy as np
+
+    import envs
+    from envs.collection import collect_dataset, uniform_policy
+    from experiments import sweep as sweep_cmd
+    from rl_core import datasets
+    env = envs.make("point_mass", 4, backend="jax", max_episode_steps=50)
+    ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
+                         {"env": "point_mass", "ref_min_score": -50.0, "ref_max_score": 0.0})
+    datasets.save(str(tmp_path / "point_mass.h5"), ds)
+    args = ["--env", "point_mass", "--backend", "jax", "--seeds", "2", "--eval-every", "30", "--eval-episodes", "2",
+            "--episode-length", "50", "--hidden", "16", "16", "--num-sampled-actions", "2", "--batch-size", "32",
+            "--no-progress", "--dataset-path", str(tmp_path / "point_mass.h5"), "--grid", "cql_alpha=0,5"]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    multi = str(tmp_path / "multi")
+
+    def two_processes(extra):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        procs = [subprocess.Popen([sys.executable, "-m", "experiments.sweep", *args, "--distributed", "--log-dir", multi,
+                                   *extra], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                  env={**os.environ, "JAX_PLATFORMS": "cpu",
+                                       "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+                                       "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
+                                       "JAX_PROCESS_ID": str(i)}) for i in range(2)]
+        outs = [p.communicate(timeout=600)[0] for p in procs]
+        for i, (p, out) in enumerate(zip(procs, outs)):
+            assert p.returncode == 0, f"process {i}:\n{out[-4000:]}"
+            assert f"(process {i} of 2)" in out and "4 runs over 4 devices (1 per device)" in out
+        return outs
+    two_processes(["--steps", "30"])
+    assert os.listdir(os.path.join(multi, "checkpoints")) == ["30"]
+    outs = two_processes(["--steps", "60", "--resume"])
+    assert "runs (2 configurations x 2 seeds) in one program" in outs[0]
+    assert "in one program" not in outs[1]  # process 0 reports
+    one = sweep_cmd.main(args + ["--steps", "60", "--devices", "1", "--log-dir", str(tmp_path / "one")])
+    with open(os.path.join(multi, "sweep.json")) as f:
+        got = json.load(f)
+    for r1, r2 in zip(one["configs"], got["configs"]):
+        for k in ("normalized_score_mean", "q_s0"):
+            np.testing.assert_allclose(r2[k], r1[k], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(r2["per_seed_curve"]["normalized_score"], r1["per_seed_curve"]["normalized_score"],
+                                   rtol=1e-4, atol=1e-4)  # the first chunk's evaluation from the log, resumed
+        for k, v in r1["training"].items():
+            np.testing.assert_allclose(r2["training"][k]["per_seed"], v["per_seed"], rtol=1e-3, atol=1e-4)

@@ -67,3 +67,15 @@ def test_vmap_runs_keeps_schedule_conds_and_matches_separate_runs():
     assert "case" in hlo  # a real conditional, not a select over both branches
     with pytest.raises(ValueError, match="differs across runs"):
         share(init.replace(iteration=jnp.arange(3)))
+
+
+def test_initialize_distributed_names_a_bad_process_variable(monkeypatch):
+    # checked before jax.distributed.initialize runs, so nothing is initialised here
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "two")
+    with pytest.raises(ValueError, match="JAX_NUM_PROCESSES must be an integer, got 'two'"):
+        sweep.initialize_distributed(True)
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "2")
+    with pytest.raises(ValueError, match=r"JAX_PROCESS_ID \(2\) must be in \[0, JAX_NUM_PROCESSES\)"):
+        sweep.initialize_distributed(True)
+    sweep.initialize_distributed(False)  # off: the variables are not read
