@@ -47,13 +47,19 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        procs = [subprocess.Popen([sys.executable, "-m", "experiments.sweep", *args, "--distributed", "--log-dir", multi,
-                                   *extra], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        command = [sys.executable, "-m", "experiments.sweep", *args, "--distributed", "--log-dir", multi, *extra]
+        logs = [open(tmp_path / f"process{i}.log", "w+") for i in range(2)]  # files: a full pipe could stall one
+        procs = [subprocess.Popen(command, cwd=root, stdout=logs[i], stderr=subprocess.STDOUT,
                                   env={**os.environ, "JAX_PLATFORMS": "cpu",
                                        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
                                        "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
                                        "JAX_PROCESS_ID": str(i)}) for i in range(2)]
-        outs = [p.communicate(timeout=600)[0] for p in procs]
+        outs = []
+        for p, log in zip(procs, logs):
+            p.wait(timeout=600)
+            log.seek(0)
+            outs.append(log.read())
+            log.close()
         for i, (p, out) in enumerate(zip(procs, outs)):
             assert p.returncode == 0, f"process {i}:\n{out[-4000:]}"
             assert f"(process {i} of 2)" in out and "4 runs over 4 devices (1 per device)" in out
