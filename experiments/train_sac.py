@@ -97,8 +97,9 @@ def train(args):
     chunk = min(args.chunk, iterations)  # the driver runs whole chunks, so it may pass `iterations`
     final.update(env=args.env, backend=args.backend, env_steps=-(-iterations // chunk) * chunk * args.num_envs,
                  device=str(jax.devices()[0].device_kind), compiled_step_traces=result.trace_count)
-    os.makedirs(args.log_dir, exist_ok=True)
-    write_json(os.path.join(args.log_dir, "final_eval.json"), final)
+    if jax.process_index() == 0:  # of several processes, one writes (they share --log-dir)
+        os.makedirs(args.log_dir, exist_ok=True)
+        write_json(os.path.join(args.log_dir, "final_eval.json"), final)
     return final, result.carry, agent
 
 
