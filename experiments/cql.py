@@ -211,7 +211,7 @@ def load_or_generate(args, spec) -> datasets.OfflineDataset:
     path = os.path.join(args.data_dir, f"{args.env}-{args.dataset}.h5")
     if not os.path.exists(path) and jax.process_count() > 1:  # each process would generate into the same files
         raise ValueError(f"{path} not found: with --distributed the dataset must exist; generate it first with "
-                         f"python -m experiments.collect --env {args.env} --out {args.data_dir}, "
+                         f"python -m experiments.collect --env {args.env} --backend {args.backend} --out {args.data_dir}, "
                          "or pass --dataset-path")
     if not os.path.exists(path):
         from experiments import collect
