@@ -110,7 +110,8 @@ def parse(argv=None):
     p.add_argument("--devices", type=int, default=0,
                    help="split the runs (seeds, or configurations x seeds) over this many devices; 0 = all")
     p.add_argument("--distributed", action="store_true",
-                   help="multi-host: call jax.distributed.initialize() first (cluster settings from the environment)")
+                   help="multi-host: call jax.distributed.initialize() first (JAX_COORDINATOR_ADDRESS, "
+                        "JAX_NUM_PROCESSES and JAX_PROCESS_ID, or the cluster's own variables; see the README)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--collect-sac-steps", type=int, default=1_000_000, help="when generating the dataset")
     p.add_argument("--collect-size", type=int, default=1_000_000, help="when generating the dataset")

@@ -62,7 +62,8 @@ def parse(argv=None):
                    help="split --num-envs over this many devices (0 = all), averaging gradients; the batch size "
                         "is per device")
     p.add_argument("--distributed", action="store_true",
-                   help="multi-host: call jax.distributed.initialize() first (cluster settings from the environment)")
+                   help="multi-host: call jax.distributed.initialize() first (JAX_COORDINATOR_ADDRESS, "
+                        "JAX_NUM_PROCESSES and JAX_PROCESS_ID, or the cluster's own variables; see the README)")
     args = p.parse_args(argv)
     driver.check_flags(p, args, at_least={"num_envs": 1, "episode_length": 1, "updates_per_step": 1, "batch_size": 1,
                                           "warmup": 0, "hidden": 1, "eval_envs": 1, "chunk": 1, "devices": 0},

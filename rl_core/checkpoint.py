@@ -16,6 +16,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from rl_core.sweep import host_value
+
 
 class CheckpointError(RuntimeError):
     """A checkpoint could not be restored into the requested structure."""
@@ -43,8 +45,8 @@ class Checkpointer:
 
     def save(self, step: int, carry: Any) -> None:
         """Write `carry` as the checkpoint of iteration `step` (blocking). With several processes every
-        one calls it: each leaf is gathered whole (`_host_value`) and orbax's primary process writes it."""
-        payload = self._payload([_host_value(x) for x in jax.tree.leaves(carry)])
+        one calls it: each leaf is gathered whole (`sweep.host_value`) and orbax's primary process writes it."""
+        payload = self._payload([host_value(x) for x in jax.tree.leaves(carry)])
         self._manager.save(step, args=ocp.args.StandardSave(payload), force=True)
         self._manager.wait_until_finished()
 
@@ -73,10 +75,3 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.close()
 
-
-def _host_value(x) -> np.ndarray:
-    """The whole value of a leaf on this host, also for an array spread over several processes' devices."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        from jax.experimental import multihost_utils
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)

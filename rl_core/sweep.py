@@ -202,11 +202,20 @@ def first_local_value(x: Any):
     return np.asarray(x).reshape(-1)[0]
 
 
+def host_value(x: Any) -> np.ndarray:
+    """The whole value of one array on this host, also of one spread over several processes' devices
+    (gathered from them); a value the host already has (NumPy, a scalar) is returned as it is, never
+    concatenated with the other processes' copies."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(jax.device_get(x))
+
+
 def gather_runs(tree: Any) -> Any:
     """Host copies of (possibly sharded, possibly multi-host) arrays, for logging and reports."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-        return multihost_utils.process_allgather(tree, tiled=True)
+        return jax.tree.map(host_value, tree)
     return jax.device_get(tree)
 
 

@@ -79,3 +79,10 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
                                    rtol=1e-4, atol=1e-4)  # the first chunk's evaluation from the log, resumed
         for k, v in r1["training"].items():
             np.testing.assert_allclose(r2["training"][k]["per_seed"], v["per_seed"], rtol=1e-3, atol=1e-4)
+    # the per-run history holds the same values (no process's copy of a host value taken for a run)
+    from rl_core.logging import read_run_history
+    rows1, rows2 = (read_run_history(os.path.join(d, "run_history.npz")) for d in (str(tmp_path / "one"), multi))
+    assert [sorted(r) for r in rows2] == [sorted(r) for r in rows1]
+    for a, b in zip(rows1, rows2):
+        for k in a:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-3, atol=1e-4)
