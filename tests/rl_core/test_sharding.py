@@ -25,6 +25,7 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
     # against the same sweep in this one process
     import json
     import socket
+    import time
 
     import jax
     import numpy as np
@@ -54,9 +55,16 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
                                        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
                                        "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
                                        "JAX_PROCESS_ID": str(i)}) for i in range(2)]
+        deadline = time.monotonic() + 600
+        while any(p.poll() is None for p in procs):  # one that fails would leave the other waiting for it
+            if time.monotonic() > deadline or any(p.returncode not in (None, 0) for p in procs):
+                for p in procs:
+                    p.kill()
+                    p.wait()
+                break
+            time.sleep(0.5)
         outs = []
-        for p, log in zip(procs, logs):
-            p.wait(timeout=600)
+        for log in logs:
             log.seek(0)
             outs.append(log.read())
             log.close()
