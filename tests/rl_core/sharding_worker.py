@@ -1,6 +1,5 @@
 """Run by test_sharding.py in a fresh process with 8 virtual CPU devices
 (XLA_FLAGS=--xla_force_host_platform_device_count=8); every check is an assert."""
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -51,30 +50,6 @@ def check_sharded_equals_unsharded(runs, devices):
     for k in plain.history[-1]:
         if k != "iterations_per_s" and padded == runs:
             np.testing.assert_allclose(res.history[-1][k], plain.history[-1][k], rtol=2e-5, atol=2e-6)
-
-
-def check_sweep_command(tmp):
-    from experiments import sweep as sweep_cmd
-    from tests.experiments.test_cql_command import TINY
-    import envs
-    from envs.collection import collect_dataset, uniform_policy
-    from rl_core import datasets
-    # the closed-form point mass: what is checked is the sharding, and Brax would only add compiling
-    # (110 s against 60 s for this check on the 2-core machine)
-    env = envs.make("point_mass", 4, backend="jax", max_episode_steps=50)
-    ds = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(0), 400,
-                         {"env": "point_mass", "ref_min_score": -50.0, "ref_max_score": 0.0})
-    path = f"{tmp}/point_mass.h5"
-    datasets.save(path, ds)
-    tiny = list(TINY)
-    tiny[tiny.index("--env") + 1], tiny[tiny.index("--backend") + 1] = "point_mass", "jax"
-    args = tiny + ["--dataset-path", path, "--grid", "cql_alpha=0,5"]
-    one = sweep_cmd.main(args + ["--devices", "1", "--log-dir", f"{tmp}/one"])
-    # 4 runs over 8 devices would leave devices idle; over 3 devices: 2 padding runs
-    three = sweep_cmd.main(args + ["--devices", "3", "--log-dir", f"{tmp}/three"])
-    for r1, r3 in zip(one["configs"], three["configs"]):
-        for k in ("normalized_score_mean", "q_s0"):
-            np.testing.assert_allclose(r3[k], r1[k], rtol=1e-4, atol=1e-4)
 
 
 def check_gradient_averaging():
@@ -137,13 +112,9 @@ def check_data_parallel_online():
     assert int(np.asarray(c.agent.step)) == 2 * (20 - 7)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # the sweep command's sharding is checked in test_sharding itself
     assert len(jax.devices()) == 8, jax.devices()
-    part = sys.argv[2]
-    if part == "core":
-        check_sharded_equals_unsharded(runs=8, devices=8)
-        check_gradient_averaging()
-        check_data_parallel_online()
-    else:  # the sweep command, with padding (4 runs over 3 devices)
-        check_sweep_command(sys.argv[1])
-    print(f"sharding checks passed: {part}")
+    check_sharded_equals_unsharded(runs=8, devices=8)
+    check_gradient_averaging()
+    check_data_parallel_online()
+    print("sharding checks passed")

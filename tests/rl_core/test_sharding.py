@@ -1,28 +1,26 @@
 """Sweeps sharded over devices: same results as on one device, each device holding only its runs.
-The checks run in a fresh process with 8 virtual CPU devices (the flag must precede JAX's start)."""
+The checks run in fresh processes with virtual CPU devices (the flag must precede JAX's start)."""
 import os
 import subprocess
 import sys
 
-import pytest
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-@pytest.mark.parametrize("part", ["core", "command"])
-def test_sharded_sweeps_match_unsharded_and_keep_each_shard_on_its_device(tmp_path, part):
-    # core: sharded vmapped CQL equals unsharded, shard placement, gradient averaging, data-parallel
-    # online SAC; command: `experiments.sweep --devices 3` (with padding) equals `--devices 1`
+def test_sharded_sweeps_match_unsharded_and_keep_each_shard_on_its_device(tmp_path):
+    # sharded vmapped CQL equals unsharded, shard placement, gradient averaging, data-parallel online SAC
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    proc = subprocess.run([sys.executable, "-m", "tests.rl_core.sharding_worker", str(tmp_path), part], cwd=root,
+    proc = subprocess.run([sys.executable, "-m", "tests.rl_core.sharding_worker"], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    assert f"sharding checks passed: {part}" in proc.stdout
+    assert "sharding checks passed" in proc.stdout
 
 
-def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
-    # `experiments.sweep --distributed` as two processes of 2 virtual CPU devices each (JAX's CPU
-    # collectives), killed after its first chunk and resumed from the checkpoint both processes wrote,
-    # against the same sweep in this one process
+def test_the_sweep_command_over_devices_and_over_two_processes_matches_one_process(tmp_path):
+    # the same `experiments.sweep` three ways against one device in this process: `--devices 3` of 8
+    # virtual CPU devices (4 runs, so 2 padding runs), and `--distributed` as two processes of 2
+    # virtual devices each (JAX's CPU collectives), killed after its first chunk and resumed from the
+    # checkpoint both processes wrote
     import json
     import socket
     import time
@@ -41,7 +39,6 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
     args = ["--env", "point_mass", "--backend", "jax", "--seeds", "2", "--eval-every", "30", "--eval-episodes", "2",
             "--episode-length", "50", "--hidden", "16", "16", "--num-sampled-actions", "2", "--batch-size", "32",
             "--no-progress", "--dataset-path", str(tmp_path / "point_mass.h5"), "--grid", "cql_alpha=0,5"]
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     multi = str(tmp_path / "multi")
 
     def two_processes(extra):
@@ -50,7 +47,7 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
             port = s.getsockname()[1]
         command = [sys.executable, "-m", "experiments.sweep", *args, "--distributed", "--log-dir", multi, *extra]
         logs = [open(tmp_path / f"process{i}.log", "w+") for i in range(2)]  # files: a full pipe could stall one
-        procs = [subprocess.Popen(command, cwd=root, stdout=logs[i], stderr=subprocess.STDOUT,
+        procs = [subprocess.Popen(command, cwd=ROOT, stdout=logs[i], stderr=subprocess.STDOUT,
                                   env={**os.environ, "JAX_PLATFORMS": "cpu",
                                        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
                                        "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
@@ -78,6 +75,16 @@ def test_a_sweep_over_two_processes_matches_one_process_and_resumes(tmp_path):
     assert "runs (2 configurations x 2 seeds) in one program" in outs[0]
     assert "in one program" not in outs[1]  # process 0 reports
     one = sweep_cmd.main(args + ["--steps", "60", "--devices", "1", "--log-dir", str(tmp_path / "one")])
+    three = subprocess.run([sys.executable, "-m", "experiments.sweep", *args, "--steps", "60", "--devices", "3",
+                            "--log-dir", str(tmp_path / "three")], cwd=ROOT, capture_output=True, text=True,
+                           timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu",
+                                             "XLA_FLAGS": "--xla_force_host_platform_device_count=8"})
+    assert three.returncode == 0, three.stdout[-3000:] + three.stderr[-5000:]
+    assert "4 runs over 3 devices (2 per device, 2 padding runs)" in three.stdout
+    with open(tmp_path / "three" / "sweep.json") as f:
+        for r1, r3 in zip(one["configs"], json.load(f)["configs"]):
+            for k in ("normalized_score_mean", "q_s0"):
+                np.testing.assert_allclose(r3[k], r1[k], rtol=1e-4, atol=1e-4)
     with open(os.path.join(multi, "sweep.json")) as f:
         got = json.load(f)
     for r1, r2 in zip(one["configs"], got["configs"]):
