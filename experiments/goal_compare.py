@@ -13,8 +13,10 @@ and, on request, `adversarial-logit`: the adversarial classifier with the logit 
 instead of log D (not run by default).
 Writes <out>/<task>-results.json (per-chunk mean and std over seeds of the true success rate and
 the classifier reward, plus wall-clock), a PNG plot of both curves, and a markdown table, and
-checks the issue's targets: adversarial >= 80% of the oracle's final success rate, and the naive
-run's classifier reward rising while its true success stays below the adversarial run's. When the
+checks the issue's targets: adversarial >= 80% of the oracle's final success rate, the naive
+run's classifier reward rising while its true success stays below the adversarial run's, and the
+speed target (the adversarial run's success first >= 0.8 within 300 s of its start, compilation
+included; with several seeds in one program that wall clock is an upper bound on one seed's). When the
 oracle was cut short by a time limit, a longer row is taken at the oracle's last step (the same
 budget); a row cut before the oracle's end keeps its own final value, and the line says where the
 oracle was then. The naive check takes both runs at the shorter one's last step. Rows logged at
@@ -310,6 +312,37 @@ def against_oracle(row: dict, oracle: dict, key: str, chunks: int) -> tuple[floa
                    f"{row['env_steps'][-1]}"), False
 
 
+SOLVED_SUCCESS, SOLVED_SECONDS = 0.8, 300.0  # the issue's speed target: >= 80% success within 5 min, compile included
+
+
+def solved_in_time(row: dict) -> str:
+    """The speed target's line for one row: the first chunk whose success (mean over seeds) reaches
+    SOLVED_SUCCESS, and the wall clock from the start to the end of that chunk, or the best chunk when
+    none does. The wall clock is the whole program's, so with several seeds vmapped in it the time
+    is an upper bound on one seed's."""
+    k = success_key(row)
+    success = row["curves"][k]["mean"]
+    walls = row.get("wall_s_after_chunk") or []
+    where = (f"({row['seeds']} seed(s) in one program, {row.get('num_envs', '?')} envs, "
+             f"{row.get('device', 'unknown device')}) [{k}]")
+    timed = len(walls) == len(success) and all(t is not None for t in walls)
+    first = next((i for i, v in enumerate(success) if v >= SOLVED_SUCCESS), None)
+    if first is None:
+        best = int(np.argmax(success))
+        at = (lambda i: f", {walls[i]:.0f} s") if timed else (lambda i: "")
+        return (f"FAIL solved in {SOLVED_SECONDS:.0f} s: adversarial success never reached {SOLVED_SUCCESS:.2f} in "
+                f"{row['env_steps'][-1]} env steps{at(-1)}; best chunk {success[best]:.3f} at "
+                f"{row['env_steps'][best]} env steps{at(best)} {where}")
+    if not timed:
+        return (f"NO VERDICT solved in {SOLVED_SECONDS:.0f} s: success {success[first]:.3f} >= {SOLVED_SUCCESS:.2f} first "
+                f"at {row['env_steps'][first]} env steps, but this row has no wall clock for every chunk (files "
+                f"before the forty-eighth session, or a resumed run that lacks some) {where}")
+    ok = walls[first] <= SOLVED_SECONDS
+    return (f"{'PASS' if ok else 'FAIL'} solved in {SOLVED_SECONDS:.0f} s: adversarial success {success[first]:.3f} "
+            f">= {SOLVED_SUCCESS:.2f} first at {row['env_steps'][first]} env steps, {walls[first]:.0f} s from the "
+            f"start, compilation included {where}")
+
+
 def check_targets(rows: dict, chunks: int) -> list[str]:
     lines = []
     if "oracle" in rows and "adversarial" in rows:
@@ -342,6 +375,8 @@ def check_targets(rows: dict, chunks: int) -> list[str]:
             lines.append(f"{'PASS' if ok else 'FAIL'} naive exploitation: classifier reward {np.mean(cr[:chunks]):.2f} "
                          f"-> {np.mean(cr[-chunks:]):.2f} ({'rises' if rising else 'does not rise'}), success "
                          f"{n:.3f} vs adversarial {a:.3f} [{k}]" + at + fooled)
+    if "adversarial" in rows:
+        lines.append(solved_in_time(rows["adversarial"]))
     if "oracle" in rows:
         for name, row in rows.items():
             k = success_key(rows["oracle"], row)

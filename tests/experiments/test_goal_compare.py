@@ -69,6 +69,27 @@ def test_targets_use_the_deterministic_evaluation_when_both_rows_have_it():
     assert line.startswith("PASS adversarial success 0.800") and line.endswith("[eval/success_rate]")
 
 
+def test_the_speed_target_takes_the_first_chunk_at_80_percent_and_its_wall_clock():
+    adv = _row([0.3, 0.85, 0.9], [-1, -1, -1])
+    adv.update(wall_s_after_chunk=[100.0, 250.0, 400.0], num_envs=8, device="cpu")
+    assert gc.solved_in_time(adv) == ("PASS solved in 300 s: adversarial success 0.850 >= 0.80 first at 2 env steps, "
+                                      "250 s from the start, compilation included (2 seed(s) in one program, 8 envs, "
+                                      "cpu) [true_success_rate]")
+    adv["wall_s_after_chunk"] = [100.0, 301.0, 400.0]
+    assert gc.solved_in_time(adv).startswith("FAIL solved in 300 s: adversarial success 0.850 >= 0.80 first at 2")
+    adv["curves"]["true_success_rate"]["mean"] = [0.3, 0.7, 0.5]
+    assert gc.solved_in_time(adv).startswith("FAIL solved in 300 s: adversarial success never reached 0.80 in 3 env "
+                                             "steps, 400 s; best chunk 0.700 at 2 env steps, 301 s (")
+    del adv["wall_s_after_chunk"]  # older files: a run that never got there still fails, one that did is not timed
+    assert gc.solved_in_time(adv).startswith("FAIL solved in 300 s: adversarial success never reached 0.80 in 3 env "
+                                             "steps; best chunk 0.700 at 2 env steps (")
+    adv["curves"]["true_success_rate"]["mean"] = [0.3, 0.8, 0.5]
+    assert gc.solved_in_time(adv).startswith("NO VERDICT solved in 300 s: success 0.800 >= 0.80 first at 2 env steps")
+    # it follows the oracle and naive checks (swept rows, when there are any, come after it)
+    assert gc.check_targets({"oracle": _row([0.1, 0.9, 0.9], [0, 0, 0]), "adversarial": adv}, 1)[-1].startswith(
+        "NO VERDICT solved in 300 s")
+
+
 def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(tmp_path):
     base = GoalConfig(task="point_mass", backend="jax", num_envs=4, hidden_sizes=(16,), classifier_hidden=(16,), buffer_rows=40,
                       warmup_steps=5, sac_batch_size=16, classifier_batch_size=16, pretrain_steps=5,
