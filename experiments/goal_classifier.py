@@ -9,7 +9,8 @@ policy visited (balanced 50/50; ablated, the share of positives follows the pool
 success examples against every visited state or the negative window); with active queries, the
 highest-reward states of this step are checked with the task's true predicate under a query
 budget and true successes join the positives; then SAC updates whose reward is recomputed by the
-current classifier on each batch.
+current classifier on each batch (minus `action_cost` times the batch action's squared norm, when
+that is set: off by default, as in VICE).
 
 Modes: "oracle" (SAC on the environment's own reward), "naive" (classifier pre-trained on success
 examples against initial states, then frozen), "adversarial", "raq" (adversarial + active
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 from typing import NamedTuple
 
@@ -68,6 +70,10 @@ class GoalConfig(NamedTuple):
     # W > 0 from the last W vector steps only (W * num_envs states), the current policy's states
     negative_window: int = 0
     classifier_reward: str = "log_d"  # SAC's reward: "log_d", log D(s) (VICE), or "logit" (AIRL's log D - log(1-D))
+    # a control cost on the classifier's reward: SAC's reward is that reward - action_cost * |a|^2 (0: none, VICE's
+    # choice). The oracle ignores it: the environment's own reward has its own control cost (Brax reacher 1,
+    # pusher 0.1), which the classifier's does not, so classifier policies may act with large actions
+    action_cost: float = 0.0
     query_every: int = 50
     queries_per_round: int = 4
     query_budget: int = 100
@@ -147,6 +153,14 @@ def loop_classifier(config: GoalConfig, obs_dim: int) -> GoalClassifier:
     return ignoring(clf, config.classifier_ignore, obs_dim)
 
 
+def classifier_sac_reward(config: GoalConfig, clf: GoalClassifier, clf_state, batch) -> jax.Array:
+    """SAC's reward in the classifier modes: the classifier's reward of s', minus `action_cost` |a|^2."""
+    reward = clf.reward(clf_state, batch.next_obs)
+    if config.action_cost:  # 0 leaves the program as it was
+        reward = reward - config.action_cost * jnp.sum(jnp.square(batch.action), -1)
+    return reward
+
+
 def make_goal_rl(config: GoalConfig):
     """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task)."""
     if config.mode not in MODES:
@@ -154,6 +168,8 @@ def make_goal_rl(config: GoalConfig):
     for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "buffer_rows"):
         if getattr(config, f) <= 0:
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
+    if not (config.action_cost >= 0 and math.isfinite(config.action_cost)):
+        raise ValueError(f"action_cost must be a finite number >= 0, got {config.action_cost}")
     if config.negative_window < 0:
         raise ValueError(f"negative_window must be 0 (every visited state) or positive, got {config.negative_window}")
     if config.negative_window > config.buffer_rows:
@@ -236,7 +252,7 @@ def make_goal_rl(config: GoalConfig):
             def one(s, k):
                 batch = buffer.sample(buf, k, config.sac_batch_size)
                 if config.mode != "oracle":
-                    batch = batch.replace(reward=clf.reward(clf_state, batch.next_obs))
+                    batch = batch.replace(reward=classifier_sac_reward(config, clf, clf_state, batch))
                 return sac.update(s, batch)
             s, m = jax.lax.scan(one, sac_state, jax.random.split(k_upd, config.updates_per_step))
             return s, m["critic_loss"].mean()
@@ -320,6 +336,8 @@ def main(argv=None) -> dict:
                    help="SAC's reward: log D(s), VICE's choice and always <= 0, or the logit log D - log(1 - D)")
     p.add_argument("--negative-window", type=int, default=0,
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
+    p.add_argument("--action-cost", type=float, default=0.0,
+                   help="SAC's reward is the classifier's minus this times |a|^2 (0: none; the oracle mode ignores it)")
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate (--no-regularisation sets it to 0)")
     p.add_argument("--classifier-ignore", nargs="+", default=[], metavar="DIM",
@@ -342,11 +360,13 @@ def main(argv=None) -> dict:
     driver.check_flags(p, args, at_least={
         "iterations": 1, "num_envs": 1, "negative_window": 0, "classifier_dropout": 0, "hidden": 1,
         "updates_per_step": 1, "classifier_every": 1, "classifier_steps": 1, "episode_length": 1, "chunk": 1,
-        "eval_envs": 0})
+        "eval_envs": 0, "action_cost": 0})
+    if not math.isfinite(args.action_cost):
+        p.error(f"--action-cost must be a finite number, got {args.action_cost}")
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
-                        negative_window=args.negative_window,
+                        negative_window=args.negative_window, action_cost=args.action_cost,
                         classifier_dropout=args.classifier_dropout,
                         classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task),
                         hidden_sizes=tuple(args.hidden),

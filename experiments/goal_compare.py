@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import time
 
@@ -63,7 +64,7 @@ from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
 VARIANTS = {
-    "oracle": dict(mode="oracle"),
+    "oracle": dict(mode="oracle", action_cost=0.0),  # its environment reward has its own control cost
     "naive": dict(mode="naive"),
     "adversarial": dict(mode="adversarial"),
     "no-balance": dict(mode="adversarial", balanced=False),
@@ -426,6 +427,8 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
                    for k in (EVAL, "eval/final_success"))
         label = f"{name} (partial: killed before the end)" if r.get("partial") else name
+        cost = r.get("goal_config", {}).get("action_cost", 0.0)
+        label += f" (action cost {cost:g})" if cost else ""
         er = r["curves"].get("env_reward")
         task_r = "n/a" if er is None else \
             f"{np.mean(er['mean'][:chunks]):.3f} -> {final(r, 'env_reward', chunks)[0]:.3f}"
@@ -459,6 +462,10 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-steps", type=int, default=10)
     p.add_argument("--negative-window", type=int, default=0,
                    help="classifier negatives from the last W vector steps only (0: every visited state)")
+    p.add_argument("--action-cost", type=float, default=0.0,
+                   help="every classifier variant's SAC reward is the classifier's minus this times |a|^2 (0: none, "
+                        "VICE's choice); the oracle's row does not use it, so it is shared; other rows are not "
+                        "renamed: give each cost its own --out")
     p.add_argument("--classifier-dropout", type=float, default=0.0,
                    help="the classifier's dropout rate, for every variant but no-regularisation; a static "
                         "setting, so it is not a --sweep name (rows are not renamed: give each rate its own --out)")
@@ -490,7 +497,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     driver.check_flags(p, args, at_least={
         "num_envs": 1, "updates_per_step": 1, "hidden": 1, "classifier_every": 1, "classifier_steps": 1,
-        "negative_window": 0, "classifier_dropout": 0, "chunks": 1, "final_chunks": 1})
+        "negative_window": 0, "classifier_dropout": 0, "chunks": 1, "final_chunks": 1, "action_cost": 0})
+    if not math.isfinite(args.action_cost):
+        p.error(f"--action-cost must be a finite number, got {args.action_cost}")
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.task}-results.json")
     if args.merge:
@@ -519,6 +528,7 @@ def main(argv=None) -> dict:
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
                       classifier_dropout=args.classifier_dropout, episode_length=args.episode_length,
+                      action_cost=args.action_cost,
                       classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task))
     try:
         settings = parse_sweep(args.sweep)

@@ -131,6 +131,39 @@ def test_a_negative_window_reaches_the_loop():
     assert recent.history[-1]["classifier_reward"] != pytest.approx(full.history[-1]["classifier_reward"])
 
 
+def test_an_action_cost_comes_off_the_classifier_reward_in_the_classifier_modes_only():
+    import jax.numpy as jnp
+    import numpy as np
+
+    from agents.goal_classifier import ClassifierConfig, make_goal_classifier
+    from experiments import goal_compare as gc
+    from experiments.goal_classifier import classifier_sac_reward
+    from rl_core.types import Transition
+    clf = make_goal_classifier(ClassifierConfig(hidden_sizes=(16,), batch_size=16))
+    state = clf.init(jax.random.PRNGKey(0), 4)
+    k_o, k_a = jax.random.split(jax.random.PRNGKey(1))
+    batch = Transition(obs=jnp.zeros((6, 4)), action=jax.random.uniform(k_a, (6, 2), minval=-1, maxval=1),
+                       reward=jnp.zeros(6), next_obs=jax.random.normal(k_o, (6, 4)),
+                       terminated=jnp.zeros(6, bool), truncated=jnp.zeros(6, bool))
+    r_clf = np.asarray(clf.reward(state, batch.next_obs))
+    a = np.asarray(batch.action)
+    np.testing.assert_allclose(classifier_sac_reward(FAST, clf, state, batch), r_clf)
+    np.testing.assert_allclose(classifier_sac_reward(FAST._replace(action_cost=0.3), clf, state, batch),
+                               r_clf - 0.3 * (a ** 2).sum(1), rtol=1e-6)
+    # it reaches the loop: from iteration 5 (the end of the warm-up) SAC trains on another reward
+    config = FAST._replace(mode="adversarial")
+    plain, costly = _run(config, iterations=20), _run(config._replace(action_cost=1.0), iterations=20)
+    assert costly.trace_count == 1
+    assert plain.history[-1]["critic_loss"] != pytest.approx(costly.history[-1]["critic_loss"], rel=1e-2)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="action_cost must be a finite number >= 0"):
+            make_goal_rl(FAST._replace(action_cost=bad))
+    # goal_compare's oracle row ignores the cost, so one oracle row serves every cost
+    base = FAST._replace(action_cost=0.1)
+    assert gc.variant_config("oracle", base)[0].action_cost == 0.0
+    assert gc.variant_config("adversarial", base)[0].action_cost == 0.1
+
+
 def test_the_command_refuses_a_used_log_dir_and_a_killed_run_resumes_to_the_same_result(tmp_path):
     import os
     import shutil
