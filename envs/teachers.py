@@ -96,6 +96,28 @@ def discounted_returns(rewards: jax.Array, gamma) -> jax.Array:
     return jnp.sum(rewards * w, axis=-1)
 
 
+@struct.dataclass
+class CarriedTeacher:
+    """TeacherParams as finite numbers, for a loop's carry (whose finiteness the driver checks after
+    every chunk): each field's value with its infinities as 0, and where it was +inf or -inf (1.0/0.0).
+    The oracle's beta = inf and the default skip_threshold = -inf come back exactly; a NaN stays NaN."""
+    value: TeacherParams
+    pos_inf: TeacherParams
+    neg_inf: TeacherParams
+
+    def params(self) -> TeacherParams:
+        return jax.tree.map(lambda v, p, n: jnp.where(p > 0, jnp.inf, jnp.where(n > 0, -jnp.inf, v)),
+                            self.value, self.pos_inf, self.neg_inf)
+
+
+def carry_teacher(params: TeacherParams) -> CarriedTeacher:
+    """`params` (float or [runs] leaves) as a CarriedTeacher of float32 arrays."""
+    x = jax.tree.map(lambda v: jnp.asarray(v, jnp.float32), params)
+    return CarriedTeacher(value=jax.tree.map(lambda v: jnp.where(jnp.isinf(v), 0.0, v), x),
+                          pos_inf=jax.tree.map(lambda v: (v == jnp.inf).astype(jnp.float32), x),
+                          neg_inf=jax.tree.map(lambda v: (v == -jnp.inf).astype(jnp.float32), x))
+
+
 def label_from_returns(key: jax.Array, params: TeacherParams, ret_a: jax.Array, ret_b: jax.Array):
     """(label, answered) for segment returns, steps 2-5 of the module docstring."""
     k_pref, k_flip = jax.random.split(key)

@@ -123,6 +123,9 @@ class PrefCarry:
     feedback: dict  # metrics of the last feedback round
     render: jax.Array | None = None  # [buffer_rows, num_envs, D] states to draw frames from (human teacher only)
     rounds_done: jax.Array | None = None  # [] feedback rounds learned from via `ingest` (human teacher only)
+    # the synthetic teacher's parameters, when `init` was given them (a teacher ablation vmapped in one
+    # program); None: the teacher `make_preference_loop` was built with
+    teacher: teachers_lib.CarriedTeacher | None = None
 
 
 def _segments_of(seg_batch) -> Segment:
@@ -210,8 +213,12 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                            reward=jnp.zeros((config.budget, h)))
         return PreferenceBatch(a=seg(), b=seg(), label=jnp.zeros(config.budget), weight=jnp.zeros(config.budget))
 
-    def init(key, sac_hp=SACHparams(), rm_hp=None) -> PrefCarry:
-        """rm_hp=None: PreferenceHparams with the environment's default shift (`default_reward_shift`)."""
+    def init(key, sac_hp=SACHparams(), rm_hp=None, teacher_params=None) -> PrefCarry:
+        """rm_hp=None: PreferenceHparams with the environment's default shift (`default_reward_shift`).
+        `teacher_params` (TeacherParams, traced): this run's synthetic teacher, carried, so that runs
+        vmapped over a stack of them ask different teachers in one program; None: the loop's own."""
+        if teacher_params is not None and (labeller is not None or human):
+            raise ValueError("teacher_params sets a synthetic teacher: this loop asks an AI labeller or a person")
         if rm_hp is None:
             rm_hp = PreferenceHparams(reward_shift=default_reward_shift(config.env))
         k_sac, k_rm, k_env, key = jax.random.split(key, 4)
@@ -233,7 +240,8 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          last_learned_return=zeros, feedback=feedback,
                          render=(jnp.zeros((config.buffer_rows, config.num_envs, render_size))
                                  if human and not ranking else None),  # rankings draw their own rollouts
-                         rounds_done=jnp.zeros((), jnp.int32) if human else None)
+                         rounds_done=jnp.zeros((), jnp.int32) if human else None,
+                         teacher=None if teacher_params is None else teachers_lib.carry_teacher(teacher_params))
 
     def sample_pairs(buf, key, n, with_rows=False):
         k_a, k_b = jax.random.split(key)
@@ -245,10 +253,13 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
             return pairs, (sa.start_row, sa.env_index), (sb.start_row, sb.env_index)
         return pairs
 
-    def label(key, pairs: PreferenceBatch):
+    def teacher_of(c: PrefCarry) -> teachers_lib.TeacherParams:
+        return teacher if c.teacher is None else c.teacher.params()
+
+    def label(key, pairs: PreferenceBatch, params: teachers_lib.TeacherParams):
         if labeller is not None:
             return labeller.label(key, pairs.a, pairs.b)
-        return teachers_lib.teacher_label(key, teacher, pairs.a.reward, pairs.b.reward)
+        return teachers_lib.teacher_label(key, params, pairs.a.reward, pairs.b.reward)
 
     def select(c: PrefCarry, buf, key, with_rows=False):
         k_pool, k_sel = jax.random.split(key)
@@ -327,11 +338,11 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         k_sel, k_lab, k_learn = jax.random.split(key, 3)
         if ranking:
             asked, _ = select_ranked(c, k_sel)
-            order = teachers_lib.teacher_rank(k_lab, teacher, asked.segments.reward)
+            order = teachers_lib.teacher_rank(k_lab, teacher_of(c), asked.segments.reward)
             pairs = rankings_to_pairs(asked.replace(order=order))
             return learn_from(c, buf, k_learn, pairs, pairs.label, pairs.weight > 0)
         asked, _, _ = select(c, buf, k_sel)
-        lab, answered = label(k_lab, asked)
+        lab, answered = label(k_lab, asked, teacher_of(c))
         return learn_from(c, buf, k_learn, asked, lab, jnp.logical_and(answered, asked.weight > 0))
 
     def round_key(c: PrefCarry, r, salt):
@@ -405,7 +416,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          stored=stored,
                          queries_used=used, key=key, iteration=c.iteration + 1, last_return=last_return,
                          learned_return=jnp.where(info.done, 0.0, ep_learned), last_learned_return=last_learned,
-                         feedback=fb, render=render, rounds_done=c.rounds_done), metrics
+                         feedback=fb, render=render, rounds_done=c.rounds_done, teacher=c.teacher), metrics
 
     return PrefLoop(init, step, env, rm, propose, ingest, q)
 

@@ -87,7 +87,8 @@ case $part in
     # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
     # the total is about the sum of the runs' GPU time; compilation overlaps)
     # PREF_RUNS="halfcheetah:budget=1000:--feedback-span=0.9 walker2d:true-reward" names each run (env:entry[:flags],
-    # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair
+    # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair; entries joined by + run in one process,
+    # e.g. "hopper:teacher=stochastic+teacher=mistake:--vmap-teachers" (the synthetic teachers vmapped in one program)
     common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
     runs=${PREF_RUNS:-$(for env in ${PREF_ENVS:-hopper halfcheetah}; do
       for e in ${PREF_ENTRIES:-true-reward budget=1000}; do echo "$env:$e"; done; done)}
@@ -95,7 +96,7 @@ case $part in
       IFS=: read -r env e flags <<< "$run"
       tag=$(echo "${env}_${e}_${flags}" | tr -c 'A-Za-z0-9_.=\n-' '_' | sed 's/_*$//')
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${PREF_LIMIT:-520} python -m experiments.bench.preference_bench \
-        --envs $env $common ${flags//,/ } --only $e --results "$OUT/pref/$tag.json" > "$OUT/pref_$tag.raw.log" 2>&1 &
+        --envs $env $common ${flags//,/ } --only ${e//+/ } --results "$OUT/pref/$tag.json" > "$OUT/pref_$tag.raw.log" 2>&1 &
     done
     wait
     for f in "$OUT"/pref_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/pref.log"

@@ -18,6 +18,9 @@ to the true-reward baseline, the reward model's held-out accuracy, queries used 
 the target line checks ≥ 70% of the baseline with 1000 oracle queries on at least two
 environments. Each entry records the wall
 clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 queries < 10 min).
+With `--vmap-teachers` an environment's synthetic teachers run as one program (teachers x seeds
+vmapped, each run's TeacherParams in its carry) instead of one program each; the rows are the same
+entries, with the wall clock and throughput of the shared program and `program` naming it.
 """
 from __future__ import annotations
 
@@ -36,7 +39,13 @@ from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, write_json
 
 
-def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
+def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> list[dict]:
+    """Entries of one kind that differ only in traced values, vmapped together in one program (values
+    x seeds runs): synthetic teachers (their TeacherParams ride in each run's carry), or one entry of
+    any kind. One row per value; `on_partial(rows)` after every chunk."""
+    if len(values) > 1 and (kind != "teacher" or "ai" in values):
+        raise ValueError(f"only synthetic teachers vmap together in one program, not {kind}={values}")
+    value = values[0]
     iterations = max(10, args.steps // args.num_envs // 10 * 10)  # ten whole chunks, so exactly this many run
     warmup = max(1, 5000 // args.num_envs)
     budget = value if kind == "budget" else max(args.budgets)
@@ -60,29 +69,43 @@ def run_entry(env: str, kind: str, value, args, on_partial=None) -> dict:
     else:
         teacher = make_teacher(value if kind == "teacher" else "oracle")
     init, step, _, _ = make_preference_rl(cfg, teacher, labeller)
-    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+    n, seeds = len(values), args.seeds
+    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(seeds)] * n)  # run j * seeds + i: value j, seed i
     rm_hp = PreferenceHparams(reward_shift=knobs.get("reward_shift", 0.0))
 
-    def row(run_history, partial):
-        wall, last = time.perf_counter() - t0, run_history[-1]
-        ret, steps = np.asarray(last["true_return"]), int(last["iteration"]) * args.num_envs
-        return {"env": env, "kind": kind, "value": value, **{k: knobs.get(k) for k in KNOBS},
-                "seeds": args.seeds, "env_steps": steps,
-                "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
-                "true_return_curve": [float(np.mean(r["true_return"])) for r in run_history],
-                "heldout_accuracy": float(np.mean(last["heldout_accuracy"])),
-                "queries_used": float(np.mean(last["queries_used_total"])),
-                "labels_stored": float(np.mean(last["labels_stored_total"])), "wall_s": wall,
-                "labeller_agreement": float(np.mean(last["labeller_agreement"])), "ai_labeller": ai,
-                "env_steps_per_s": steps * args.seeds / wall, "device": jax.devices()[0].device_kind,
-                "partial": partial}
+    def rows_of(run_history, partial):
+        wall = time.perf_counter() - t0
+        steps = int(run_history[-1]["iteration"]) * args.num_envs
+        out = []
+        for j, v in enumerate(values):
+            def mean(r, k):
+                return float(np.mean(np.asarray(r[k])[j * seeds:(j + 1) * seeds]))
+            last, ret = run_history[-1], np.asarray(run_history[-1]["true_return"])[j * seeds:(j + 1) * seeds]
+            out.append({"env": env, "kind": kind, "value": v, **{k: knobs.get(k) for k in KNOBS},
+                        "seeds": seeds, "env_steps": steps,
+                        "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
+                        "true_return_curve": [mean(r, "true_return") for r in run_history],
+                        "heldout_accuracy": mean(last, "heldout_accuracy"),
+                        "queries_used": mean(last, "queries_used_total"),
+                        "labels_stored": mean(last, "labels_stored_total"), "wall_s": wall,
+                        "labeller_agreement": mean(last, "labeller_agreement"), "ai_labeller": ai,
+                        # the whole program's throughput; `program` names the entries it ran together
+                        "env_steps_per_s": steps * seeds * n / wall, "device": jax.devices()[0].device_kind,
+                        "partial": partial, **({"program": f"{kind}={'+'.join(map(str, values))}"} if n > 1 else {})})
+        return out
 
-    carry = sweep.share(jax.jit(jax.vmap(lambda k: init(k, SACHparams(), rm_hp)))(keys))
-    hook = None if on_partial is None else (lambda h, rh: on_partial(row(rh, True)))
+    if n > 1:
+        params = jax.tree.map(lambda *x: jax.numpy.stack([jax.numpy.asarray(y, jax.numpy.float32) for y in x]),
+                              *[make_teacher(v) for v in values for _ in range(seeds)])
+        carry = jax.jit(jax.vmap(lambda k, t: init(k, SACHparams(), rm_hp, teacher_params=t)))(keys, params)
+    else:
+        carry = jax.jit(jax.vmap(lambda k: init(k, SACHparams(), rm_hp)))(keys)
+    carry = sweep.share(carry)
+    hook = None if on_partial is None else (lambda h, rh: on_partial(rows_of(rh, True)))
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(num_iterations=iterations,
                                                                 chunk_size=max(1, iterations // 10), progress=False),
                      on_chunk=hook)
-    return row(res.run_history, False)
+    return rows_of(res.run_history, False)
 
 
 # settings of the learned-reward entries, with the values rows written before they existed had; the
@@ -152,6 +175,9 @@ def main(argv=None):
     p.add_argument("--queries-per-round", type=int, default=50)
     p.add_argument("--budgets", type=int, nargs="+", default=[100, 500, 1000])
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal", "ai"])
+    p.add_argument("--vmap-teachers", action="store_true",
+                   help="run an environment's synthetic teachers (all of --teachers but 'ai') as one program, "
+                        "teachers x seeds vmapped, instead of one program each (the rows are the same entries)")
     p.add_argument("--ai-labels", type=int, default=5000, help="oracle labels the 'ai' teacher's labeller learns from")
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
     p.add_argument("--reward-shift", type=float, default=None,
@@ -188,25 +214,39 @@ def main(argv=None):
             p.error(f"--only: no such entry {sorted(unknown)}; entries are KIND=VALUE from the plan "
                     f"(true-reward, budget=<--budgets>, teacher=<--teachers>, selection=<--selections>)")
         plan = [e for e in plan if (e[1], str(e[2])) in wanted]
-    for env, kind, value in plan:
+    def finished(env, kind, value):
         learned = kind != "true-reward"
         key = entry_key({"env": env, "kind": kind, "value": value, **(settings(env, args) if learned else {})})
-        if any(entry_key(r) == key and not r.get("partial") for r in rows):
-            continue
+        return any(entry_key(r) == key and not r.get("partial") for r in rows)
 
-        def save(row):
-            rows[:] = [r for r in rows if entry_key(r) != key] + [row]
+    # jobs: (env, kind, values), one program each; with --vmap-teachers an environment's synthetic teachers
+    # are one job, vmapped together
+    jobs = []
+    for env, kind, value in plan:
+        if finished(env, kind, value):
+            continue
+        together = args.vmap_teachers and kind == "teacher" and value != "ai"
+        if together and jobs and jobs[-1][0] == env and jobs[-1][1] == kind and jobs[-1][3]:
+            jobs[-1][2].append(value)
+        else:
+            jobs.append((env, kind, [value], together))
+    for env, kind, values, _ in jobs:
+        def save(new):
+            keys = {entry_key(r) for r in new}
+            rows[:] = [r for r in rows if entry_key(r) not in keys] + list(new)
             write_json(args.results, rows)
 
-        def save_partial(row):
-            save(row)
-            print(f"  {env} {kind}={value}: {row['env_steps']} steps, true return {row['true_return_mean']:.1f}, "
-                  f"{row['wall_s']:.0f}s", flush=True)
+        def save_partial(new):
+            save(new)
+            for row in new:
+                print(f"  {env} {kind}={row['value']}: {row['env_steps']} steps, true return "
+                      f"{row['true_return_mean']:.1f}, {row['wall_s']:.0f}s", flush=True)
 
-        row = run_entry(env, kind, value, args, on_partial=save_partial)
-        save(row)
-        print(f"[{row['device']}] {env} {kind}={value}: true return {row['true_return_mean']:.1f} ± "
-              f"{row['true_return_std']:.1f}, {row['wall_s']:.0f}s", flush=True)
+        new = run_entries(env, kind, values, args, on_partial=save_partial)
+        save(new)
+        for row in new:
+            print(f"[{row['device']}] {env} {kind}={row['value']}: true return {row['true_return_mean']:.1f} ± "
+                  f"{row['true_return_std']:.1f}, {row['wall_s']:.0f}s", flush=True)
     print(table(rows, max(args.budgets)))
     return rows
 

@@ -164,3 +164,25 @@ def test_critic_labeller_scores_the_implied_reward_or_the_advantage_by_hand():
     np.testing.assert_array_equal(adv.label(jax.random.PRNGKey(0), seg, ref0)[0], [0.0, 1.0])
     with pytest.raises(ValueError, match="score must be one of"):
         T.critic_labeller(q_fn, v_fn, score="value")
+
+
+def test_a_carried_teacher_is_finite_and_gives_its_parameters_back():
+    # a loop's carry is checked for NaN and inf after every chunk; the oracle's beta is inf
+    params = jax.tree.map(lambda *x: jnp.stack(x), T.TeacherParams(), T.TeacherParams(beta=0.5, skip_threshold=2.0),
+                          T.make_teacher("skip"))
+    carried = T.carry_teacher(params)
+    assert all(bool(jnp.isfinite(leaf).all()) for leaf in jax.tree.leaves(carried))
+    back = carried.params()
+    for name in ("beta", "gamma", "eps", "skip_threshold", "equal_threshold", "skip_fraction", "equal_fraction"):
+        np.testing.assert_array_equal(getattr(back, name), np.asarray(getattr(params, name), np.float32), name)
+    assert float(back.beta[0]) == np.inf and float(back.skip_threshold[0]) == -np.inf
+    # a NaN is not hidden: it stays NaN, for the driver's check to catch
+    assert bool(jnp.isnan(T.carry_teacher(T.TeacherParams(eps=float("nan"))).value.eps))
+    # and labels from the carried parameters are the original's
+    ra, rb = jax.random.normal(jax.random.PRNGKey(0), (2, 64, 5))
+    for i in range(3):
+        one = jax.tree.map(lambda x: x[i], params)
+        a = T.teacher_label(jax.random.PRNGKey(1), one, ra, rb)
+        b = T.teacher_label(jax.random.PRNGKey(1), jax.tree.map(lambda x: x[i], back), ra, rb)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])

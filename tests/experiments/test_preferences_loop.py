@@ -81,6 +81,34 @@ def test_validation_queries_are_measured_and_never_trained_on():
     assert any(jax.tree.leaves(diff))
 
 
+def test_a_teacher_ablation_vmaps_over_teacher_parameters_in_one_program():
+    from envs import teachers as T
+    from rl_core import sweep
+    loop = make_preference_loop(PrefLoopConfig(**{**SMALL, "backend": "jax"}))
+    # the oracle and a teacher that flips every decided label, one seed each, the same key
+    params = jax.tree.map(lambda *x: jax.numpy.stack(x), T.TeacherParams(), T.TeacherParams(eps=1.0))
+    keys = jax.numpy.stack([jax.random.PRNGKey(0)] * 2)
+    carry = sweep.share(jax.jit(jax.vmap(lambda k, t: loop.init(k, teacher_params=t)))(keys, params))
+    res = driver.run(sweep.vmap_runs(loop.step), carry,
+                     driver.DriverConfig(num_iterations=40, chunk_size=40, progress=False))
+    assert res.trace_count == 1
+    c = res.carry
+    # one round (iteration 30), before SAC's first update: both runs were asked the same 8 pairs
+    assert np.asarray(c.stored).tolist() == [8, 8]
+    np.testing.assert_array_equal(np.asarray(c.store.a.reward)[0], np.asarray(c.store.a.reward)[1])
+    oracle, flipped = np.asarray(c.store.label)[:, :8]
+    decided = oracle != 0.5
+    assert decided.any()
+    np.testing.assert_array_equal(flipped[decided], 1.0 - oracle[decided])
+    np.testing.assert_array_equal(flipped[~decided], oracle[~decided])
+    agreement = np.asarray(c.feedback["labeller_agreement"])  # the last round's, per run
+    assert agreement[0] == 1.0 and agreement[1] == pytest.approx(1.0 - decided.mean())
+    with pytest.raises(ValueError, match="teacher_params sets a synthetic teacher: this loop asks an AI labeller"):
+        labeller = T.Labeller(lambda key, a, b, *rest: (jax.numpy.zeros(a.reward.shape[0]),) * 2)
+        make_preference_loop(PrefLoopConfig(**{**SMALL, "backend": "jax"}), None, labeller).init(
+            jax.random.PRNGKey(0), teacher_params=T.TeacherParams())
+
+
 def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
     # k = 3 rollouts per ranking (3 pairs each); 8 pairs per round -> 2 rankings = 6 pairs a round
     config = PrefLoopConfig(**{**SMALL, "ranking_k": 3, "budget": 18, "backend": "jax"})
