@@ -276,11 +276,21 @@ def rankings_to_pairs(batch: RankingBatch) -> PreferenceBatch:
 
 
 def query_scores(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: PreferenceBatch,
-                 method: str = "disagreement") -> jax.Array:
-    """Scores [n] of candidate pairs, higher = more worth asking (see `select_queries`)."""
+                 method="disagreement") -> jax.Array:
+    """Scores [n] of candidate pairs, higher = more worth asking (see `select_queries`). `method` is a
+    name of SELECTIONS, or an int array indexing SELECTIONS (traced, so runs vmapped over it select
+    differently in one program; every method's score is then computed and one is taken, with the
+    same values as the named method gives)."""
+    n = candidates.label.shape[0]
+    if not isinstance(method, str):
+        u = jax.random.uniform(key, (n,))
+        p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
+        pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
+        entropy = -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm))
+        scores = {"uniform": u, "disagreement": p.std(0) + 1e-6 * u, "entropy": entropy + 1e-6 * u}
+        return jnp.stack([scores[m] for m in SELECTIONS])[jnp.asarray(method, jnp.int32)]
     if method not in SELECTIONS:
         raise ValueError(f"query selection must be one of {SELECTIONS}, got {method!r}")
-    n = candidates.label.shape[0]
     if method == "uniform":
         return jax.random.uniform(key, (n,))
     p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
@@ -293,7 +303,7 @@ def query_scores(model: RewardModel, state: PreferenceState, key: jax.Array, can
 
 
 def select_queries(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: PreferenceBatch,
-                   num_queries: int, method: str = "disagreement") -> jax.Array:
+                   num_queries: int, method="disagreement") -> jax.Array:
     """Indices [num_queries] of the candidate pairs to ask about, best first.
 
     "uniform": a random subset; "disagreement": largest std over members of P_m(a ≻ b);
@@ -309,7 +319,7 @@ def select_queries(model: RewardModel, state: PreferenceState, key: jax.Array, c
 
 
 def select_rankings(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: RankingBatch,
-                    num_queries: int, method: str = "disagreement") -> jax.Array:
+                    num_queries: int, method="disagreement") -> jax.Array:
     """Indices [num_queries] of candidate ranking queries (groups of k), by the mean score of their
     k(k-1)/2 pairs under `method`."""
     g, k = candidates.order.shape

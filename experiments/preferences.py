@@ -59,7 +59,7 @@ from flax import struct
 
 import envs
 import envs.registry
-from agents.preference import (PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
+from agents.preference import (SELECTIONS, PreferenceConfig, PreferenceHparams, make_reward_model, rankings_to_pairs,
                                select_queries, select_rankings, take, true_order_accuracy)
 from envs.collection import same_start_rollouts
 from agents.sac import SACConfig, SACHparams, load_critic, make_sac
@@ -126,6 +126,9 @@ class PrefCarry:
     # the synthetic teacher's parameters, when `init` was given them (a teacher ablation vmapped in one
     # program); None: the teacher `make_preference_loop` was built with
     teacher: teachers_lib.CarriedTeacher | None = None
+    # [] int32 index into agents.preference.SELECTIONS, when `init` was given one (a query-selection
+    # ablation vmapped in one program); None: `config.selection`
+    selection: jax.Array | None = None
 
 
 def _segments_of(seg_batch) -> Segment:
@@ -213,12 +216,16 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                            reward=jnp.zeros((config.budget, h)))
         return PreferenceBatch(a=seg(), b=seg(), label=jnp.zeros(config.budget), weight=jnp.zeros(config.budget))
 
-    def init(key, sac_hp=SACHparams(), rm_hp=None, teacher_params=None) -> PrefCarry:
+    def init(key, sac_hp=SACHparams(), rm_hp=None, teacher_params=None, selection=None) -> PrefCarry:
         """rm_hp=None: PreferenceHparams with the environment's default shift (`default_reward_shift`).
         `teacher_params` (TeacherParams, traced): this run's synthetic teacher, carried, so that runs
-        vmapped over a stack of them ask different teachers in one program; None: the loop's own."""
+        vmapped over a stack of them ask different teachers in one program; None: the loop's own.
+        `selection` (an index into SELECTIONS, traced, or a name): this run's query selection, carried
+        likewise; None: `config.selection`."""
         if teacher_params is not None and (labeller is not None or human):
             raise ValueError("teacher_params sets a synthetic teacher: this loop asks an AI labeller or a person")
+        if isinstance(selection, str) and selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS} (or an index into them), got {selection!r}")
         if rm_hp is None:
             rm_hp = PreferenceHparams(reward_shift=default_reward_shift(config.env))
         k_sac, k_rm, k_env, key = jax.random.split(key, 4)
@@ -241,7 +248,9 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          render=(jnp.zeros((config.buffer_rows, config.num_envs, render_size))
                                  if human and not ranking else None),  # rankings draw their own rollouts
                          rounds_done=jnp.zeros((), jnp.int32) if human else None,
-                         teacher=None if teacher_params is None else teachers_lib.carry_teacher(teacher_params))
+                         teacher=None if teacher_params is None else teachers_lib.carry_teacher(teacher_params),
+                         selection=None if selection is None else jnp.asarray(
+                             SELECTIONS.index(selection) if isinstance(selection, str) else selection, jnp.int32))
 
     def sample_pairs(buf, key, n, with_rows=False):
         k_a, k_b = jax.random.split(key)
@@ -252,6 +261,9 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
         if with_rows:
             return pairs, (sa.start_row, sa.env_index), (sb.start_row, sb.env_index)
         return pairs
+
+    def selection_of(c: PrefCarry):
+        return config.selection if c.selection is None else c.selection
 
     def teacher_of(c: PrefCarry) -> teachers_lib.TeacherParams:
         return teacher if c.teacher is None else c.teacher.params()
@@ -264,7 +276,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
     def select(c: PrefCarry, buf, key, with_rows=False):
         k_pool, k_sel = jax.random.split(key)
         pool, rows_a, rows_b = sample_pairs(buf, k_pool, q * config.pool_factor, with_rows=True)
-        idx = select_queries(rm, c.rm, k_sel, pool, q, config.selection)
+        idx = select_queries(rm, c.rm, k_sel, pool, q, selection_of(c))
         return take(pool, idx), take(rows_a, idx), take(rows_b, idx)
 
     def validation_queries(c: PrefCarry, n: int) -> jax.Array:
@@ -331,7 +343,7 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                                           render_states_one if with_render else None)
         pool = RankingBatch(segments=segs, order=jnp.broadcast_to(jnp.arange(config.ranking_k), segs.reward.shape[:2]),
                             weight=jnp.ones(segs.reward.shape[0]))
-        idx = select_rankings(rm, c.rm, k_sel, pool, groups, config.selection)
+        idx = select_rankings(rm, c.rm, k_sel, pool, groups, selection_of(c))
         return take(pool, idx), (drawn[idx] if drawn is not None else None)
 
     def feedback_round(c: PrefCarry, buf, key):
@@ -416,7 +428,8 @@ def make_preference_loop(config: PrefLoopConfig, teacher: teachers_lib.TeacherPa
                          stored=stored,
                          queries_used=used, key=key, iteration=c.iteration + 1, last_return=last_return,
                          learned_return=jnp.where(info.done, 0.0, ep_learned), last_learned_return=last_learned,
-                         feedback=fb, render=render, rounds_done=c.rounds_done, teacher=c.teacher), metrics
+                         feedback=fb, render=render, rounds_done=c.rounds_done, teacher=c.teacher,
+                         selection=c.selection), metrics
 
     return PrefLoop(init, step, env, rm, propose, ingest, q)
 

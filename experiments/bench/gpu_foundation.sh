@@ -88,7 +88,7 @@ case $part in
     # the total is about the sum of the runs' GPU time; compilation overlaps)
     # PREF_RUNS="halfcheetah:budget=1000:--feedback-span=0.9 walker2d:true-reward" names each run (env:entry[:flags],
     # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair; entries joined by + run in one process,
-    # e.g. "hopper:teacher=stochastic+teacher=mistake:--vmap-teachers" (the synthetic teachers vmapped in one program)
+    # e.g. "hopper:teacher=stochastic+teacher=mistake:--vmap-ablations" (the synthetic teachers vmapped in one program)
     common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
     runs=${PREF_RUNS:-$(for env in ${PREF_ENVS:-hopper halfcheetah}; do
       for e in ${PREF_ENTRIES:-true-reward budget=1000}; do echo "$env:$e"; done; done)}

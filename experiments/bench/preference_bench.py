@@ -18,9 +18,10 @@ to the true-reward baseline, the reward model's held-out accuracy, queries used 
 the target line checks ≥ 70% of the baseline with 1000 oracle queries on at least two
 environments. Each entry records the wall
 clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 queries < 10 min).
-With `--vmap-teachers` an environment's synthetic teachers run as one program (teachers x seeds
-vmapped, each run's TeacherParams in its carry) instead of one program each; the rows are the same
-entries, with the wall clock and throughput of the shared program and `program` naming it.
+With `--vmap-ablations` an environment's synthetic teachers run as one program (teachers x seeds
+vmapped, each run's TeacherParams in its carry), and its query selections as another (each run's
+selection index in its carry), instead of one program each; the rows are the same entries, with
+the wall clock and throughput of the shared program and `program` naming it.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 
-from agents.preference import PreferenceHparams
+from agents.preference import SELECTIONS, PreferenceHparams
 from agents.sac import SACHparams
 from experiments.preferences import (PrefLoopConfig, default_reward_shift, make_preference_rl, make_teacher,
                                      train_ai_labeller)
@@ -41,10 +42,12 @@ from rl_core.logging import merge_results, read_json, write_json
 
 def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> list[dict]:
     """Entries of one kind that differ only in traced values, vmapped together in one program (values
-    x seeds runs): synthetic teachers (their TeacherParams ride in each run's carry), or one entry of
-    any kind. One row per value; `on_partial(rows)` after every chunk."""
-    if len(values) > 1 and (kind != "teacher" or "ai" in values):
-        raise ValueError(f"only synthetic teachers vmap together in one program, not {kind}={values}")
+    x seeds runs): synthetic teachers (their TeacherParams ride in each run's carry), query selections
+    (their index likewise), or one entry of any kind. One row per value; `on_partial(rows)` after
+    every chunk."""
+    if len(values) > 1 and not (kind == "selection" or kind == "teacher" and "ai" not in values):
+        raise ValueError(f"only synthetic teachers or query selections vmap together in one program, not "
+                         f"{kind}={values}")
     value = values[0]
     iterations = max(10, args.steps // args.num_envs // 10 * 10)  # ten whole chunks, so exactly this many run
     warmup = max(1, 5000 // args.num_envs)
@@ -94,10 +97,13 @@ def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> lis
                         "partial": partial, **({"program": f"{kind}={'+'.join(map(str, values))}"} if n > 1 else {})})
         return out
 
-    if n > 1:
+    if n > 1 and kind == "teacher":
         params = jax.tree.map(lambda *x: jax.numpy.stack([jax.numpy.asarray(y, jax.numpy.float32) for y in x]),
                               *[make_teacher(v) for v in values for _ in range(seeds)])
         carry = jax.jit(jax.vmap(lambda k, t: init(k, SACHparams(), rm_hp, teacher_params=t)))(keys, params)
+    elif n > 1:
+        index = jax.numpy.asarray([SELECTIONS.index(v) for v in values for _ in range(seeds)], jax.numpy.int32)
+        carry = jax.jit(jax.vmap(lambda k, i: init(k, SACHparams(), rm_hp, selection=i)))(keys, index)
     else:
         carry = jax.jit(jax.vmap(lambda k: init(k, SACHparams(), rm_hp)))(keys)
     carry = sweep.share(carry)
@@ -175,9 +181,10 @@ def main(argv=None):
     p.add_argument("--queries-per-round", type=int, default=50)
     p.add_argument("--budgets", type=int, nargs="+", default=[100, 500, 1000])
     p.add_argument("--teachers", nargs="+", default=["stochastic", "myopic", "mistake", "skip", "equal", "ai"])
-    p.add_argument("--vmap-teachers", action="store_true",
+    p.add_argument("--vmap-ablations", action="store_true",
                    help="run an environment's synthetic teachers (all of --teachers but 'ai') as one program, "
-                        "teachers x seeds vmapped, instead of one program each (the rows are the same entries)")
+                        "teachers x seeds vmapped, and its --selections as another, instead of one program each "
+                        "(the rows are the same entries)")
     p.add_argument("--ai-labels", type=int, default=5000, help="oracle labels the 'ai' teacher's labeller learns from")
     p.add_argument("--selections", nargs="+", default=["uniform", "entropy"])
     p.add_argument("--reward-shift", type=float, default=None,
@@ -219,13 +226,13 @@ def main(argv=None):
         key = entry_key({"env": env, "kind": kind, "value": value, **(settings(env, args) if learned else {})})
         return any(entry_key(r) == key and not r.get("partial") for r in rows)
 
-    # jobs: (env, kind, values), one program each; with --vmap-teachers an environment's synthetic teachers
-    # are one job, vmapped together
+    # jobs: (env, kind, values, together), one program each; with --vmap-ablations an environment's
+    # synthetic teachers are one job, vmapped together, and its selections another
     jobs = []
     for env, kind, value in plan:
         if finished(env, kind, value):
             continue
-        together = args.vmap_teachers and kind == "teacher" and value != "ai"
+        together = args.vmap_ablations and (kind == "teacher" and value != "ai" or kind == "selection")
         if together and jobs and jobs[-1][0] == env and jobs[-1][1] == kind and jobs[-1][3]:
             jobs[-1][2].append(value)
         else:

@@ -111,6 +111,14 @@ def test_disagreement_selection_picks_largest_ensemble_spread():
         select_queries(rm, state, jax.random.PRNGKey(5), cand, 8, "largest")
     with pytest.raises(ValueError, match="candidate pool"):
         select_queries(rm, state, jax.random.PRNGKey(5), cand, 65, "uniform")
+    # a traced index into SELECTIONS (for runs vmapped over the method) gives each named method's picks
+    from agents.preference import SELECTIONS, query_scores
+    by_index = jax.jit(jax.vmap(lambda m: select_queries(rm, state, jax.random.PRNGKey(5), cand, 8, m)))(
+        jnp.arange(len(SELECTIONS)))
+    for i, name in enumerate(SELECTIONS):
+        np.testing.assert_array_equal(by_index[i], select_queries(rm, state, jax.random.PRNGKey(5), cand, 8, name))
+        np.testing.assert_array_equal(query_scores(rm, state, jax.random.PRNGKey(6), cand, jnp.asarray(i)),
+                                      query_scores(rm, state, jax.random.PRNGKey(6), cand, name))
 
 
 def test_evaluate_is_the_weighted_member_mean_nll_and_takes_no_step():

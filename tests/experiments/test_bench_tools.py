@@ -185,12 +185,14 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
     import jax.numpy as jnp
     from flax import struct
 
-    from experiments.bench import preference_bench as pb
+    from agents.preference import SELECTIONS
     from envs import teachers as T
+    from experiments.bench import preference_bench as pb
 
     @struct.dataclass
     class Carry:
         eps: jax.Array
+        sel: jax.Array
         seed: jax.Array
         iteration: jax.Array
 
@@ -199,13 +201,14 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
     def fake_loop(cfg, teacher, labeller):
         built.append(cfg)
 
-        def init(key, sac_hp, rm_hp, teacher_params=None):
+        def init(key, sac_hp, rm_hp, teacher_params=None, selection=None):
             eps = (teacher if teacher_params is None else T.carry_teacher(teacher_params).params()).eps
-            return Carry(eps=jnp.asarray(eps, jnp.float32), seed=jax.random.key_data(key)[-1].astype(jnp.float32),
-                         iteration=jnp.zeros((), jnp.int32))
+            sel = SELECTIONS.index(cfg.selection) if selection is None else selection
+            return Carry(eps=jnp.asarray(eps, jnp.float32), sel=jnp.asarray(sel, jnp.float32),
+                         seed=jax.random.key_data(key)[-1].astype(jnp.float32), iteration=jnp.zeros((), jnp.int32))
 
         def step(c):
-            m = {"true_return": 100 * c.eps + c.seed, "heldout_accuracy": c.eps, "queries_used_total": c.seed,
+            m = {"true_return": 100 * c.eps + 10 * c.sel + c.seed, "heldout_accuracy": c.eps, "queries_used_total": c.seed,
                  "labels_stored_total": c.seed, "labeller_agreement": 1 - c.eps}
             return c.replace(iteration=c.iteration + 1), m
         return init, step, None, None
@@ -215,25 +218,31 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
     common = ["--envs", "point_mass", "--backend", "jax", "--steps", "200", "--num-envs", "10", "--seeds", "3",
               "--budgets", "20", "--queries-per-round", "10", "--results", str(tmp_path / "r.json")]
     rows = pb.main(common + ["--teachers", "mistake", "skip", "equal", "ai", "--only", "teacher=mistake",
-                             "teacher=skip", "teacher=equal", "--vmap-teachers"])
+                             "teacher=skip", "teacher=equal", "--vmap-ablations"])
     assert len(built) == 1  # one program for the three
     by = {r["value"]: r for r in rows}
     for name, eps in (("mistake", 0.1), ("skip", 0.3), ("equal", 0.5)):
         r = by[name]
-        # seeds 0, 1, 2 (PRNGKey(i)'s last word is i) of this teacher only
-        assert r["true_return_mean"] == pytest.approx(100 * eps + 1) and r["true_return_std"] == pytest.approx(
+        # seeds 0, 1, 2 (PRNGKey(i)'s last word is i) of this teacher only, selecting by disagreement (index 1)
+        assert r["true_return_mean"] == pytest.approx(100 * eps + 10 + 1) and r["true_return_std"] == pytest.approx(
             np.std([0, 1, 2]))
         assert r["heldout_accuracy"] == pytest.approx(eps) and r["labeller_agreement"] == pytest.approx(1 - eps)
         assert r["program"] == "teacher=mistake+skip+equal" and r["seeds"] == 3 and not r["partial"]
-    # a rerun skips the finished entries: only the true-reward, budget and selection entries run, one program each
+    # a rerun skips the finished entries: only the true-reward and budget entries run, one program each, and
+    # the two selections together in a third
     built.clear()
-    pb.main(common + ["--teachers", "mistake", "skip", "equal", "--selections", "entropy", "--vmap-teachers"])
+    rows = pb.main(common + ["--teachers", "mistake", "skip", "equal", "--selections", "uniform", "entropy",
+                             "--vmap-ablations"])
     assert [(c.true_reward, c.selection) for c in built] == [(True, "disagreement"), (False, "disagreement"),
-                                                             (False, "entropy")]
+                                                             (False, "uniform")]
+    by = {r["value"]: r for r in rows if r["kind"] == "selection"}
+    assert by["uniform"]["true_return_mean"] == pytest.approx(0 + 1) and by["entropy"]["true_return_mean"] == \
+        pytest.approx(10 * SELECTIONS.index("entropy") + 1)
+    assert by["entropy"]["program"] == "selection=uniform+entropy"
     # without the flag a teacher is its own program, and its row names no `program`
     built.clear()
     rows = pb.main(common[:-2] + ["--results", str(tmp_path / "s.json"), "--teachers", "skip", "--only",
                                   "teacher=skip"])
-    assert len(built) == 1 and "program" not in rows[0] and rows[0]["true_return_mean"] == pytest.approx(31.0)
-    with pytest.raises(ValueError, match="only synthetic teachers vmap together"):
+    assert len(built) == 1 and "program" not in rows[0] and rows[0]["true_return_mean"] == pytest.approx(41.0)
+    with pytest.raises(ValueError, match="only synthetic teachers or query selections vmap together"):
         pb.run_entries("point_mass", "budget", [100, 500], None)

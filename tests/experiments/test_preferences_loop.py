@@ -84,29 +84,39 @@ def test_validation_queries_are_measured_and_never_trained_on():
 def test_a_teacher_ablation_vmaps_over_teacher_parameters_in_one_program():
     from envs import teachers as T
     from rl_core import sweep
+    from agents.preference import SELECTIONS
     loop = make_preference_loop(PrefLoopConfig(**{**SMALL, "backend": "jax"}))
-    # the oracle and a teacher that flips every decided label, one seed each, the same key
-    params = jax.tree.map(lambda *x: jax.numpy.stack(x), T.TeacherParams(), T.TeacherParams(eps=1.0))
-    keys = jax.numpy.stack([jax.random.PRNGKey(0)] * 2)
-    carry = sweep.share(jax.jit(jax.vmap(lambda k, t: loop.init(k, teacher_params=t)))(keys, params))
+    # the same key for three runs: the oracle and a teacher that flips every decided label, both selecting
+    # by disagreement, and the oracle selecting uniformly (the query selection rides in the carry too)
+    params = jax.tree.map(lambda *x: jax.numpy.stack(x), T.TeacherParams(), T.TeacherParams(eps=1.0),
+                          T.TeacherParams())
+    select = jax.numpy.asarray([SELECTIONS.index(m) for m in ("disagreement", "disagreement", "uniform")])
+    keys = jax.numpy.stack([jax.random.PRNGKey(0)] * 3)
+    carry = sweep.share(jax.jit(jax.vmap(lambda k, t, m: loop.init(k, teacher_params=t, selection=m)))(
+        keys, params, select))
     res = driver.run(sweep.vmap_runs(loop.step), carry,
                      driver.DriverConfig(num_iterations=40, chunk_size=40, progress=False))
     assert res.trace_count == 1
     c = res.carry
-    # one round (iteration 30), before SAC's first update: both runs were asked the same 8 pairs
-    assert np.asarray(c.stored).tolist() == [8, 8]
-    np.testing.assert_array_equal(np.asarray(c.store.a.reward)[0], np.asarray(c.store.a.reward)[1])
-    oracle, flipped = np.asarray(c.store.label)[:, :8]
+    # one round (iteration 30), before SAC's first update: the first two runs were asked the same 8 pairs,
+    # the uniformly selecting one others from the same pool
+    assert np.asarray(c.stored).tolist() == [8, 8, 8]
+    asked = np.asarray(c.store.a.reward)
+    np.testing.assert_array_equal(asked[0], asked[1])
+    assert not np.array_equal(asked[0, :8], asked[2, :8])
+    oracle, flipped = np.asarray(c.store.label)[:2, :8]
     decided = oracle != 0.5
     assert decided.any()
     np.testing.assert_array_equal(flipped[decided], 1.0 - oracle[decided])
     np.testing.assert_array_equal(flipped[~decided], oracle[~decided])
     agreement = np.asarray(c.feedback["labeller_agreement"])  # the last round's, per run
-    assert agreement[0] == 1.0 and agreement[1] == pytest.approx(1.0 - decided.mean())
+    assert agreement[0] == agreement[2] == 1.0 and agreement[1] == pytest.approx(1.0 - decided.mean())
     with pytest.raises(ValueError, match="teacher_params sets a synthetic teacher: this loop asks an AI labeller"):
         labeller = T.Labeller(lambda key, a, b, *rest: (jax.numpy.zeros(a.reward.shape[0]),) * 2)
         make_preference_loop(PrefLoopConfig(**{**SMALL, "backend": "jax"}), None, labeller).init(
             jax.random.PRNGKey(0), teacher_params=T.TeacherParams())
+    with pytest.raises(ValueError, match="selection must be one of"):
+        loop.init(jax.random.PRNGKey(0), selection="random")
 
 
 def test_ranking_queries_come_from_one_start_state_and_become_all_their_pairs():
