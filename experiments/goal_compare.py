@@ -335,8 +335,8 @@ def solved_in_time(row: dict) -> str:
                 f"{row['env_steps'][-1]} env steps{at(-1)}; best chunk {success[best]:.3f} at "
                 f"{row['env_steps'][best]} env steps{at(best)} {where}")
     if not timed:
-        return (f"NO VERDICT solved in {SOLVED_SECONDS:.0f} s: success {success[first]:.3f} >= {SOLVED_SUCCESS:.2f} first "
-                f"at {row['env_steps'][first]} env steps, but this row has no wall clock for every chunk (files "
+        return (f"NO VERDICT solved in {SOLVED_SECONDS:.0f} s: success {success[first]:.3f} >= {SOLVED_SUCCESS:.2f} "
+                f"first at {row['env_steps'][first]} env steps, but this row has no wall clock for every chunk (files "
                 f"before the forty-eighth session, or a resumed run that lacks some) {where}")
     ok = walls[first] <= SOLVED_SECONDS
     return (f"{'PASS' if ok else 'FAIL'} solved in {SOLVED_SECONDS:.0f} s: adversarial success {success[first]:.3f} "

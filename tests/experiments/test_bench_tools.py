@@ -208,8 +208,8 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
                          seed=jax.random.key_data(key)[-1].astype(jnp.float32), iteration=jnp.zeros((), jnp.int32))
 
         def step(c):
-            m = {"true_return": 100 * c.eps + 10 * c.sel + c.seed, "heldout_accuracy": c.eps, "queries_used_total": c.seed,
-                 "labels_stored_total": c.seed, "labeller_agreement": 1 - c.eps}
+            m = {"true_return": 100 * c.eps + 10 * c.sel + c.seed, "heldout_accuracy": c.eps,
+                 "queries_used_total": c.seed, "labels_stored_total": c.seed, "labeller_agreement": 1 - c.eps}
             return c.replace(iteration=c.iteration + 1), m
         return init, step, None, None
     monkeypatch.setattr(pb, "make_preference_rl", fake_loop)
