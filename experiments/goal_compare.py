@@ -157,6 +157,24 @@ def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seed
             refuse(k, row[k], getattr(config, k))
 
 
+def check_same_setting(name: str, new: tuple, kept: tuple) -> None:
+    """Two finished rows of one name from the files being merged must share their settings (the loop's
+    configuration, seeds, env steps, evaluation size): the merge keeps one row per name, so rows of
+    other settings (another --classifier-ignore, --action-cost, ...) would otherwise be dropped unseen."""
+    (f_new, a), (f_kept, b) = new, kept
+    was = {**config_record(GoalConfig()), **b.get("goal_config", {})}
+    now = {**config_record(GoalConfig()), **a.get("goal_config", {})}
+    fields = [(k, was.get(k), now.get(k)) for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
+    fields += [(k, b.get(k), a.get(k)) for k in ("seeds", "eval_envs") if b.get(k) != a.get(k)]
+    if b.get("env_steps", [None])[-1] != a.get("env_steps", [None])[-1]:
+        fields.append(("env_steps", b.get("env_steps", [None])[-1], a.get("env_steps", [None])[-1]))
+    if fields:
+        k, x, y = fields[0]
+        raise ValueError(f"--merge: the finished row {name!r} has {k}={x!r} in {f_kept} and {k}={y!r} in {f_new}; "
+                         "the merge keeps one row per name, so merge rows of one setting at a time (into their own "
+                         "--out)")
+
+
 def row_name(name: str, setting: dict) -> str:
     """`adversarial` or, for a swept setting, `adversarial[grad_penalty=0.0001]`."""
     return name if not setting else f"{name}[{','.join(f'{k}={v:g}' for k, v in setting.items())}]"
@@ -503,11 +521,13 @@ def main(argv=None) -> dict:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.task}-results.json")
     if args.merge:
-        found = []
+        found, complete = [], {}
         for f in args.merge:
             for name, row in read_json(f).items():
                 if row.get("task", args.task) != args.task:
                     raise ValueError(f"{f}: variant {name!r} is for task {row.get('task')!r}, not --task {args.task!r}")
+                if not row.get("partial", False):
+                    check_same_setting(name, (f, row), complete.setdefault(name, (f, row)))
                 found.append((name, row))
         merged = merge_results(found)
         rows = {n: merged[n] for v in VARIANTS for n in merged if n.partition("[")[0] == v}

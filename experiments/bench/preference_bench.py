@@ -205,8 +205,18 @@ def main(argv=None):
     if not 0.0 < args.feedback_span <= 1.0:
         p.error(f"--feedback-span must lie in (0, 1], got {args.feedback_span}")
     if args.merge:
-        rows = list(merge_results((entry_key(r), r)
-                                  for f in args.merge for r in read_json(f)).values())
+        found, complete = [], {}
+        for f in args.merge:
+            for r in read_json(f):
+                if not r.get("partial"):  # finished rows of one entry must be of one budget: one is kept
+                    f0, r0 = complete.setdefault(entry_key(r), (f, r))
+                    for k in ("env_steps", "seeds"):
+                        if r0.get(k) != r.get(k):
+                            raise ValueError(f"--merge: the finished entry {r['env']} {label(r)} has {k}={r0.get(k)} "
+                                             f"in {f0} and {k}={r.get(k)} in {f}; the merge keeps one row per entry, "
+                                             "so merge rows of one budget at a time")
+                found.append((entry_key(r), r))
+        rows = list(merge_results(found).values())
         write_json(args.results, rows)
         print(table(rows, max(args.budgets)))
         return rows

@@ -84,6 +84,12 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     # the baseline is one entry whatever the learned-reward settings were
     assert pb.entry_key({**entry("true-reward", "sac", 1.0), "reward_shift": None}) == \
         pb.entry_key(entry("true-reward", "sac", 2.0))
+    # finished rows of one entry at other budgets: refused, not one dropped unseen
+    d = tmp_path / "d.json"
+    d.write_text(json.dumps([{**entry("budget", 1000, 700.0), "env_steps": 200}]))
+    with pytest.raises(ValueError, match="the finished entry hopper budget=1000 has env_steps=100 in .*b.json and "
+                                         "env_steps=200 in .*d.json"):
+        pb.main(["--merge", str(b), str(d), "--results", str(tmp_path / "all3.json")])
     with pytest.raises(SystemExit):
         pb.main(["--envs", "hopper", "--only", "budget=30", "--results", str(tmp_path / "x.json")])
     assert "no such entry [('budget', '30')]" in capsys.readouterr().err

@@ -214,6 +214,18 @@ def test_merge_prefers_complete_rows_and_rejects_another_task(tmp_path):
     c.write_text(json.dumps({"oracle": {**done, "task": "pusher"}}))
     with pytest.raises(ValueError, match="task 'pusher'"):
         gc.main(["--task", "reacher", "--out", str(out), "--merge", str(c)])
+    # two finished rows of one name and other settings would lose one unseen: refused, naming the setting
+    # (the same row in two files merges)
+    d, e = tmp_path / "d.json", tmp_path / "e.json"
+    d.write_text(json.dumps({"oracle": {**done, "goal_config": {"classifier_ignore": [6, 7]}}}))
+    e.write_text(json.dumps({"oracle": {**done, "goal_config": {"classifier_ignore": []}}}))
+    with pytest.raises(ValueError, match=r"'oracle' has classifier_ignore=\[6, 7\] in .*d.json and "
+                                         r"classifier_ignore=\[\] in .*e.json"):
+        gc.main(["--task", "reacher", "--out", str(out), "--merge", str(d), str(e)])
+    e.write_text(json.dumps({"oracle": {**done, "seeds": 5, "goal_config": {"classifier_ignore": [6, 7]}}}))
+    with pytest.raises(ValueError, match="'oracle' has seeds=2 in .* and seeds=5 in"):
+        gc.main(["--task", "reacher", "--out", str(out), "--merge", str(d), str(e)])
+    assert list(gc.main(["--task", "reacher", "--out", str(out), "--merge", str(d), str(d), str(a)])) == ["oracle"]
 
 
 def test_a_finished_row_is_reused_only_with_the_settings_it_was_run_with(tmp_path):
