@@ -113,6 +113,12 @@ def config_record(config: GoalConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in config._asdict().items()}
 
 
+def recorded_config(row: dict) -> dict:
+    """A row's `goal_config`, a field added to GoalConfig after the row was written at its default
+    (the run had it at that value then)."""
+    return {**config_record(GoalConfig()), **row.get("goal_config", {})}
+
+
 def variant_config(name: str, base: GoalConfig) -> tuple[GoalConfig, bool]:
     """The loop configuration of variant `name` on `base`, and whether its classifier is regularised."""
     spec = dict(VARIANTS[name])
@@ -146,8 +152,7 @@ def check_finished_row(path: str, name: str, row: dict, config: GoalConfig, seed
         refuse("eval_envs", row["eval_envs"], eval_envs)
     if "goal_config" in row:
         want = config_record(config)
-        # a field added to GoalConfig after the row was written ran at its default then
-        was = {**config_record(GoalConfig()), **row["goal_config"]}
+        was = recorded_config(row)
         for k in sorted(set(want) | set(was)):
             if was.get(k) != want.get(k):
                 refuse(k, was.get(k), want.get(k))
@@ -162,8 +167,7 @@ def check_same_setting(name: str, new: tuple, kept: tuple) -> None:
     configuration, seeds, env steps, evaluation size): the merge keeps one row per name, so rows of
     other settings (another --classifier-ignore, --action-cost, ...) would otherwise be dropped unseen."""
     (f_new, a), (f_kept, b) = new, kept
-    was = {**config_record(GoalConfig()), **b.get("goal_config", {})}
-    now = {**config_record(GoalConfig()), **a.get("goal_config", {})}
+    was, now = recorded_config(b), recorded_config(a)
     fields = [(k, was.get(k), now.get(k)) for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
     fields += [(k, b.get(k), a.get(k)) for k in ("seeds", "eval_envs") if b.get(k) != a.get(k)]
     if b.get("env_steps", [None])[-1] != a.get("env_steps", [None])[-1]:
