@@ -146,19 +146,28 @@ def queries(r: dict) -> str:
     return f"{shown:.0f}" if kept is None or kept >= shown else f"{shown:.0f} ({kept:.0f} answered)"
 
 
+CONTROLS = {"teacher": "oracle", "selection": "disagreement"}  # the budget entries' teacher and selection
+
+
 def table(rows: list, top_budget: int) -> str:
     base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
-    lines = ["| env | run | true return | vs true reward | held-out acc. | labels agree with oracle | queries | env steps "
-             "| wall (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    # the control of an ablation program that ran one (teacher=oracle, selection=disagreement): same seeds, same program
+    control = {(r["env"], r["program"]): r["true_return_mean"] for r in rows
+               if "program" in r and r["value"] == CONTROLS.get(r["kind"])}
+    lines = ["| env | run | true return | vs true reward | vs the program's control | held-out acc. "
+             "| labels agree with oracle | queries | env steps | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         # a ratio of returns means "fraction of the baseline" only when the baseline return is positive
         ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"], 0.0) > 0 else float("nan")
+        c = control.get((r["env"], r.get("program")), 0.0)
+        vs_control = f"{r['true_return_mean'] / c:.2f}" if c > 0 else ""
         cut = " (partial: killed before the end)" if r.get("partial") else ""
         # the true-reward run has no reward model and asks no teacher: its accuracy columns are empty
         acc, agree = ("", "") if r["kind"] == "true-reward" else \
             (f"{r['heldout_accuracy']:.3f}", f"{r.get('labeller_agreement', float('nan')):.2f}")
         lines.append(f"| {r['env']} | {label(r)}{cut} | {r['true_return_mean']:.1f} ± "
-                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {acc} | {agree} | {queries(r)} "
+                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {vs_control} | {acc} | {agree} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
     passing = [r for r in rows if r["kind"] == "budget" and r["value"] == top_budget
                and base.get(r["env"], 0.0) > 0 and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
@@ -198,7 +207,9 @@ def main(argv=None):
     p.add_argument("--results", default="runs/preference_bench/results.json")
     p.add_argument("--only", nargs="+", metavar="KIND=VALUE",
                    help="run only these entries, e.g. true-reward budget=1000 teacher=mistake (one process each "
-                        "can then share a GPU; merge their results files with --merge)")
+                        "can then share a GPU; merge their results files with --merge); teacher=oracle and "
+                        "selection=disagreement (the budget entries' settings) are entries too, so with "
+                        "--vmap-ablations the ablation's program holds its own control")
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
                    help="train nothing: merge these results files into --results and print the table")
     args = p.parse_args(argv)
@@ -221,9 +232,15 @@ def main(argv=None):
         print(table(rows, max(args.budgets)))
         return rows
     rows = read_json(args.results, [])
+    # the budget entries' teacher (oracle) and selection (disagreement) are also teacher and selection
+    # entries when --only names them, so an ablation program can hold its own control
+    teachers, selections = list(args.teachers), list(args.selections)
+    for kind, values in (("teacher", teachers), ("selection", selections)):
+        if f"{kind}={CONTROLS[kind]}" in (args.only or []) and CONTROLS[kind] not in values:
+            values.insert(0, CONTROLS[kind])
     plan = [(e, "true-reward", "sac") for e in args.envs] + [(e, "budget", b) for e in args.envs for b in args.budgets] \
-        + [(e, "teacher", t) for e in args.envs for t in args.teachers] \
-        + [(e, "selection", s) for e in args.envs for s in args.selections]
+        + [(e, "teacher", t) for e in args.envs for t in teachers] \
+        + [(e, "selection", s) for e in args.envs for s in selections]
     if args.only:
         wanted = {tuple(o.split("=", 1)) if "=" in o else (o, "sac") for o in args.only}
         unknown = wanted - {(k, str(v)) for _, k, v in plan}

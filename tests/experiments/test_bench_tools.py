@@ -59,8 +59,8 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     rows = pb.main(["--merge", str(a), str(b), "--results", str(tmp_path / "all.json")])
     assert sorted((r["kind"], r["true_return_mean"]) for r in rows) == [("budget", 800.0), ("true-reward", 1000.0)]
     out = capsys.readouterr().out
-    assert "| 0.80 | 0.900 |" in out  # 800 / 1000 of the true-reward run, and its reward model's accuracy
-    assert "| true-reward=sac | 1000.0 ± 1.0 | 1.00 |  |  |" in out  # no reward model: no accuracy
+    assert "| 0.80 |  | 0.900 |" in out  # 800 / 1000 of the true-reward run (no control), its reward model's accuracy
+    assert "| true-reward=sac | 1000.0 ± 1.0 | 1.00 |  |  |  |" in out  # no reward model: no accuracy
     assert json.loads((tmp_path / "all.json").read_text()) == rows
     # a partial (killed) budget run never counts towards the target
     assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith("[]")
@@ -224,21 +224,24 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
     common = ["--envs", "point_mass", "--backend", "jax", "--steps", "200", "--num-envs", "10", "--seeds", "3",
               "--budgets", "20", "--queries-per-round", "10", "--results", str(tmp_path / "r.json")]
     rows = pb.main(common + ["--teachers", "mistake", "skip", "equal", "ai", "--only", "teacher=mistake",
-                             "teacher=skip", "teacher=equal", "--vmap-ablations"])
-    assert len(built) == 1  # one program for the three
+                             "teacher=skip", "teacher=equal", "teacher=oracle", "--vmap-ablations"])
+    assert len(built) == 1  # one program for the three and their control, the oracle teacher
     by = {r["value"]: r for r in rows}
-    for name, eps in (("mistake", 0.1), ("skip", 0.3), ("equal", 0.5)):
+    for name, eps in (("oracle", 0.0), ("mistake", 0.1), ("skip", 0.3), ("equal", 0.5)):
         r = by[name]
         # seeds 0, 1, 2 (PRNGKey(i)'s last word is i) of this teacher only, selecting by disagreement (index 1)
         assert r["true_return_mean"] == pytest.approx(100 * eps + 10 + 1) and r["true_return_std"] == pytest.approx(
             np.std([0, 1, 2]))
         assert r["heldout_accuracy"] == pytest.approx(eps) and r["labeller_agreement"] == pytest.approx(1 - eps)
-        assert r["program"] == "teacher=mistake+skip+equal" and r["seeds"] == 3 and not r["partial"]
+        assert r["program"] == "teacher=oracle+mistake+skip+equal" and r["seeds"] == 3 and not r["partial"]
+    # the table sets each teacher against the oracle teacher of its own program: (100 eps + 11) / 11
+    lines = {line.split(" | ")[1]: line.split(" | ") for line in pb.table(rows, 20).splitlines() if "teacher=" in line}
+    assert float(lines["teacher=mistake"][4]) == pytest.approx(21 / 11, abs=0.005) and lines["teacher=oracle"][4] == "1.00"
     # a rerun skips the finished entries: only the true-reward and budget entries run, one program each, and
     # the two selections together in a third
     built.clear()
     rows = pb.main(common + ["--teachers", "mistake", "skip", "equal", "--selections", "uniform", "entropy",
-                             "--vmap-ablations"])
+                             "--vmap-ablations"])  # teacher=oracle is finished; selection=disagreement not asked for
     assert [(c.true_reward, c.selection) for c in built] == [(True, "disagreement"), (False, "disagreement"),
                                                              (False, "uniform")]
     by = {r["value"]: r for r in rows if r["kind"] == "selection"}
