@@ -96,8 +96,15 @@ def balanced_batch(key, positives: jax.Array, negatives: jax.Array, batch_size: 
     probability n_pos / (n_pos + n_neg_pool), so labels follow the pool sizes, as a uniform draw
     from the union of the two pools would. `negative_pool_size` is the size of the pool that
     `negatives` is itself a uniform sample of (the compiled loop hands over a batch-sized sample of
-    every visited state); by default it is the valid rows of `negatives`.
+    every visited state); by default it is the valid rows of `negatives`. `balanced` may be a traced
+    boolean: the batch is then the one that value would draw (from the same key).
     """
+    if not isinstance(balanced, bool):  # traced (runs of one program that differ in it): both batches, one kept
+        xb, yb = balanced_batch(key, positives, negatives, batch_size, True, num_positives, num_negatives,
+                                negative_pool_size)
+        xu, yu = balanced_batch(key, positives, negatives, batch_size, False, num_positives, num_negatives,
+                                negative_pool_size)
+        return jnp.where(balanced, xb, xu), jnp.where(balanced, yb, yu)
     k_pos, k_neg, k_all = jax.random.split(key, 3)
     n_pos = positives.shape[0] if num_positives is None else jnp.maximum(num_positives, 1)
     n_neg = negatives.shape[0] if num_negatives is None else jnp.maximum(num_negatives, 1)
@@ -161,11 +168,13 @@ def make_goal_classifier(config: ClassifierConfig = ClassifierConfig()) -> GoalC
 
     def update(state: ClassifierState, positives: jax.Array, negatives: jax.Array,
                num_positives: jax.Array | None = None, num_negatives: jax.Array | None = None,
-               negative_pool_size: jax.Array | None = None):
+               negative_pool_size: jax.Array | None = None, balanced: jax.Array | None = None):
         """One step on a (balanced) batch drawn from the two pools (optionally only their first rows;
-        `negative_pool_size`: see `balanced_batch`, used only when unbalanced)."""
+        `negative_pool_size`: see `balanced_batch`, used only when unbalanced). `balanced`, a traced
+        boolean, overrides `config.balanced` (runs of one program that differ in it)."""
         key, k_batch, k_mix, k_drop = jax.random.split(state.key, 4)
-        x, y = balanced_batch(k_batch, positives, negatives, config.batch_size, config.balanced,
+        x, y = balanced_batch(k_batch, positives, negatives, config.batch_size,
+                              config.balanced if balanced is None else balanced,
                               num_positives, num_negatives, negative_pool_size)
         xm, ym = mixup(k_mix, x, y, state.hparams.mixup_alpha)
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, xm, ym, k_drop)

@@ -41,6 +41,24 @@ from rl_core.buffer import make_trajectory_buffer
 from rl_core.logging import write_json
 
 MODES = ("oracle", "naive", "adversarial", "raq")
+# every mode's code in one program; each run's `GoalVariant` (in its carry) picks its mode and batch balancing
+MIXED = "mixed"
+
+
+@struct.dataclass
+class GoalVariant:
+    """What a run of a "mixed" program is: `mode`, an index into MODES, and `balanced`, its classifier's
+    batches (both traced, so runs of every mode vmap together and each computes what its own mode's
+    program would: the classifier trains in every run and is kept in adversarial and raq runs only,
+    only raq runs spend queries, and oracle runs learn from the environment's reward)."""
+    mode: jax.Array
+    balanced: jax.Array
+
+
+def goal_variant(mode: str, balanced: bool = True) -> GoalVariant:
+    if mode not in MODES:
+        raise ValueError(f"a run's mode must be one of {MODES}, got {mode!r}")
+    return GoalVariant(mode=jnp.asarray(MODES.index(mode), jnp.int32), balanced=jnp.asarray(bool(balanced)))
 
 
 class GoalConfig(NamedTuple):
@@ -92,6 +110,7 @@ class GoalCarry:
     key: jax.Array
     iteration: jax.Array
     clf_metrics: dict  # metrics of the last classifier training round (logged every step)
+    variant: GoalVariant | None = None  # a "mixed" program's run: its mode and balancing (else None)
 
 
 def check_ignored(dims: tuple, obs_dim: int, field: str = "classifier_ignore") -> None:
@@ -110,7 +129,7 @@ def ignoring(clf: GoalClassifier, dims, obs_dim: int) -> GoalClassifier:
         return clf
     keep = jnp.ones(obs_dim).at[jnp.asarray(dims)].set(0.0)
     return GoalClassifier(init=clf.init,
-                          update=lambda s, pos, neg, *a: clf.update(s, pos * keep, neg * keep, *a),
+                          update=lambda s, pos, neg, *a, **kw: clf.update(s, pos * keep, neg * keep, *a, **kw),
                           reward=lambda s, obs: clf.reward(s, obs * keep),
                           logits=lambda s, obs: clf.logits(s, obs * keep))
 
@@ -162,9 +181,15 @@ def classifier_sac_reward(config: GoalConfig, clf: GoalClassifier, clf_state, ba
 
 
 def make_goal_rl(config: GoalConfig):
-    """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task)."""
-    if config.mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {config.mode!r}")
+    """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task).
+
+    With `config.mode == MIXED` every mode is compiled in and `init(..., variant=goal_variant(mode,
+    balanced))` says what each run is, so runs of different modes vmap into one program; each run's
+    values are those of its own mode's program (`config.balanced` is then unused, and raq runs have
+    `config.query_budget`)."""
+    if config.mode not in MODES + (MIXED,):
+        raise ValueError(f"mode must be one of {MODES} (or {MIXED!r}, every mode in one program), got {config.mode!r}")
+    mixed = config.mode == MIXED
     for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "buffer_rows"):
         if getattr(config, f) <= 0:
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
@@ -182,9 +207,12 @@ def make_goal_rl(config: GoalConfig):
     sac = make_sac(SACConfig(hidden_sizes=config.hidden_sizes))
     clf = loop_classifier(config, obs_dim)
     buffer = make_trajectory_buffer(config.buffer_rows, config.num_envs)
-    capacity = config.num_success_examples + (config.query_budget if config.mode == "raq" else 0)
+    capacity = config.num_success_examples + (config.query_budget if config.mode in ("raq", MIXED) else 0)
 
-    def init(key, sac_hp=SACHparams(), clf_hp=ClassifierHparams()) -> GoalCarry:
+    def init(key, sac_hp=SACHparams(), clf_hp=ClassifierHparams(), variant: GoalVariant | None = None) -> GoalCarry:
+        if (variant is None) == mixed:
+            raise ValueError(f"init's variant= (a GoalVariant) is for mode={MIXED!r} programs, and one of those needs it;"
+                             f" this program's mode is {config.mode!r}")
         k_sac, k_clf, k_env, k_ex, k_neg, k_pre, k_held, key = jax.random.split(key, 8)
         examples = task.sample_success_examples(k_ex, config.num_success_examples)
         check_examples(examples, obs_dim)
@@ -192,13 +220,15 @@ def make_goal_rl(config: GoalConfig):
         env_state = env.reset(k_env)
         initial = envs.make(task.env_name, 256, backend=config.backend).reset(k_neg).obs  # initial-state negatives
         clf_state = clf.init(k_clf, obs_dim, clf_hp)
-        clf_state, _ = jax.lax.scan(lambda c, _: clf.update(c, examples, initial), clf_state, None,
+        by = {} if variant is None else {"balanced": variant.balanced}  # the pre-training batches too
+        clf_state, _ = jax.lax.scan(lambda c, _: clf.update(c, examples, initial, **by), clf_state, None,
                                     length=config.pretrain_steps)
         tr = jax.tree.map(lambda x: x[0], env.step(env_state, jnp.zeros((config.num_envs, env.spec.action_size)))[1])
         return GoalCarry(sac=sac.init(k_sac, env.spec, sac_hp), clf=clf_state, env=env_state, buffer=buffer.init(tr),
                          positives=positives, num_positives=jnp.asarray(config.num_success_examples, jnp.int32),
                          queries_used=jnp.zeros((), jnp.int32), key=key, iteration=jnp.zeros((), jnp.int32),
-                         clf_metrics={"positive_fraction": jnp.float32(0.5), "classifier_loss": jnp.float32(0.0)})
+                         clf_metrics={"positive_fraction": jnp.float32(0.5), "classifier_loss": jnp.float32(0.0)},
+                         variant=variant)
 
     held_out = task.sample_success_examples(jax.random.PRNGKey(12345), 200)  # fixed, never trained on
 
@@ -213,7 +243,11 @@ def make_goal_rl(config: GoalConfig):
         clf_state, positives, num_pos, used = c.clf, c.positives, c.num_positives, c.queries_used
 
         clf_metrics = c.clf_metrics
-        if config.mode in ("adversarial", "raq"):
+        v = c.variant
+        # mixed: a run keeps its retrained classifier, spends queries, learns from the environment's reward
+        keeps = None if v is None else (v.mode == MODES.index("adversarial")) | (v.mode == MODES.index("raq"))
+        budget = config.query_budget if v is None else jnp.where(v.mode == MODES.index("raq"), config.query_budget, 0)
+        if config.mode in ("adversarial", "raq", MIXED):
             def train_clf(state):
                 def one(s, k):
                     if config.negative_window:  # the last negative_window vector steps only
@@ -224,20 +258,24 @@ def make_goal_rl(config: GoalConfig):
                         negatives = buffer.sample(buf, k, config.classifier_batch_size).next_obs
                         pool = buffer.size(buf)
                     # `negatives` is a uniform sample of `pool` states; unbalanced batches label by the pool sizes
-                    s, m = clf.update(s, positives, negatives, num_pos, None, pool)
+                    s, m = clf.update(s, positives, negatives, num_pos, None, pool,
+                                      **({} if v is None else {"balanced": v.balanced}))
                     return s, m
                 s, m = jax.lax.scan(one, state, jax.random.split(k_clf, config.classifier_steps))
-                return s, {"positive_fraction": m["positive_fraction"].mean(), "classifier_loss": m["loss"].mean()}
+                m = {"positive_fraction": m["positive_fraction"].mean(), "classifier_loss": m["loss"].mean()}
+                if keeps is not None:  # a naive or oracle run of a mixed program keeps what it had
+                    s, m = jax.tree.map(lambda new, old: jnp.where(keeps, new, old), (s, m), (state, clf_metrics))
+                return s, m
             clf_state, clf_metrics = jax.lax.cond(c.iteration % config.classifier_every == 0, train_clf,
                                                   lambda s: (s, clf_metrics), clf_state)
 
-        if config.mode == "raq":  # VICE-RAQ: query the true predicate on the most rewarded visited states
+        if config.mode in ("raq", MIXED):  # VICE-RAQ: query the true predicate on the most rewarded visited states
             def query(args):
                 positives, num_pos, used = args
                 r = clf.reward(clf_state, tr.next_obs)
                 _, idx = jax.lax.top_k(r, min(config.queries_per_round, config.num_envs))
                 cand = tr.next_obs[idx]
-                allowed = jnp.arange(idx.shape[0]) < (config.query_budget - used)
+                allowed = jnp.arange(idx.shape[0]) < (budget - used)
                 good = jnp.logical_and(allowed, task.success(cand))
                 slot = jnp.where(good, num_pos + jnp.cumsum(good) - 1, capacity)  # out of range = dropped
                 positives = positives.at[slot].set(cand, mode="drop")
@@ -251,7 +289,10 @@ def make_goal_rl(config: GoalConfig):
         def learn(sac_state):
             def one(s, k):
                 batch = buffer.sample(buf, k, config.sac_batch_size)
-                if config.mode != "oracle":
+                if config.mode == MIXED:
+                    batch = batch.replace(reward=jnp.where(v.mode == MODES.index("oracle"), batch.reward,
+                                                           classifier_sac_reward(config, clf, clf_state, batch)))
+                elif config.mode != "oracle":
                     batch = batch.replace(reward=classifier_sac_reward(config, clf, clf_state, batch))
                 return sac.update(s, batch)
             s, m = jax.lax.scan(one, sac_state, jax.random.split(k_upd, config.updates_per_step))
@@ -272,7 +313,7 @@ def make_goal_rl(config: GoalConfig):
             "action_sq": jnp.sum(jnp.square(action), -1).mean(), **clf_metrics}
         return GoalCarry(sac=sac_state, clf=clf_state, env=env_state, buffer=buf, positives=positives,
                          num_positives=num_pos, queries_used=used, key=key, iteration=c.iteration + 1,
-                         clf_metrics=clf_metrics), metrics
+                         clf_metrics=clf_metrics, variant=v), metrics
 
     return init, step, env, task
 

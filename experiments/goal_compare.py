@@ -59,7 +59,8 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, ignore_arg, make_goal_eval_fn, make_goal_rl, unregularised
+from experiments.goal_classifier import (MIXED, GoalConfig, goal_variant, ignore_arg, make_goal_eval_fn, make_goal_rl,
+                                         unregularised)
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -201,12 +202,47 @@ def parse_sweep(specs: list[str]) -> list[dict]:
     return sweep.grid(**values) if values else [{}]
 
 
-def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
+def program_config(configs: list[GoalConfig]) -> GoalConfig:
+    """The "mixed" loop configuration that runs variants of these configurations in one program: they
+    may differ only in what each run's GoalVariant carries (mode, balancing) and in the oracle's action
+    cost (it learns from the environment's reward, never from the classifier's). Else a ValueError
+    names the field (e.g. adversarial-logit's classifier_reward: it needs its own program)."""
+    cost = next((c.action_cost for c in configs if c.mode != "oracle"), configs[0].action_cost)
+    program = configs[0]._replace(mode=MIXED, balanced=True, action_cost=cost)
+    for c in configs:
+        other = c._replace(mode=MIXED, balanced=True, action_cost=cost if c.mode == "oracle" else c.action_cost)
+        for k in GoalConfig._fields:
+            if getattr(other, k) != getattr(program, k):
+                raise ValueError(f"variants of one program must share {k}: {getattr(program, k)!r} against "
+                                 f"{getattr(other, k)!r} (mode {c.mode!r})")
+    return program
+
+
+def group_variants(names: list[str], base: GoalConfig) -> list[list[str]]:
+    """The variants in as few programs as `program_config` allows, in the given order (a variant
+    joins the first program it can share)."""
+    jobs: list[list[str]] = []
+    for name in names:
+        for job in jobs:
+            try:
+                program_config([variant_config(n, base)[0] for n in job + [name]])
+            except ValueError:
+                continue
+            job.append(name)
+            break
+        else:
+            jobs.append([name])
+    return jobs
+
+
+def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
                 on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16,
                 log_dir: str | None = None, checkpoint_every_s: float | None = None,
                 earlier: dict | None = None) -> dict:
     """One variant, its seeds (and classifier `settings`, overrides of ClassifierHparams) vmapped in
-    one program. Returns {row_name: row}. `on_partial(rows)` gets the curves so far after every
+    one program; or, with `name` a list of variants, all of them in one "mixed" program
+    (`program_config`), each run's mode and balancing in its carry, their rows named `program` (the
+    oracle, whose classifier is unused, runs once, not per setting). Returns {row_name: row}. `on_partial(rows)` gets the curves so far after every
     chunk (each row marked `"partial": True`), so a killed run still leaves its finished chunks
     behind. A partial row's `"traces"` is -1: the compile count is known only once the run ends.
     After every chunk each run's deterministic policy plays one episode in `eval_envs` fresh
@@ -218,14 +254,26 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
     match what the checkpoint's run recorded. `earlier`: the killed process's partial rows ({row_name: row}),
     whose `wall_s_after_chunk` the resumed rows continue (a chunk whose time it lacks gets None); a resumed
     row records `resumed_at_env_steps`, and its wall times add both processes' up to the checkpoint."""
-    config, regularise = variant_config(name, base)
+    names = [name] if isinstance(name, str) else list(name)
     settings = settings or [{}]
-    base_hp = ClassifierHparams() if regularise else unregularised(config)[1]
-    hps = [dataclasses.replace(base_hp, **s) for s in settings]  # a swept weight overrides the zero
+    groups = []  # (variant, setting, its loop configuration, its classifier hparams), in run order
+    for n in names:
+        config_n, regularise = variant_config(n, base)
+        base_hp = ClassifierHparams() if regularise else unregularised(config_n)[1]
+        for s in ([{}] if len(names) > 1 and VARIANTS[n]["mode"] == "oracle" else settings):
+            groups.append((n, s, config_n, dataclasses.replace(base_hp, **s)))  # a swept weight overrides the zero
+    hps = [g[3] for g in groups]
     clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
+    config = groups[0][2] if len(names) == 1 else program_config([g[2] for g in groups])
     init, step, env, _ = make_goal_rl(config)
     t0 = time.perf_counter()
-    carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp))
+    if len(names) == 1:
+        carry = jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp)
+    else:
+        variants = jax.tree.map(lambda *x: jax.numpy.stack(x), *[goal_variant(c.mode, c.balanced)
+                                                                 for _, _, c, _ in groups for _ in range(seeds)])
+        carry = jax.jit(jax.vmap(lambda k, h, v: init(k, SACHparams(), h, variant=v)))(keys, clf_hp, variants)
+    carry = sweep.share(carry)
 
     chunk_wall = []  # measured when each chunk's host work (its evaluation included) is done
     # a resumed run: the chunks before its checkpoint, and the killed process's time up to there
@@ -245,16 +293,18 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
                              f"({driver.RUN_HISTORY_FILE}) are missing, so the resumed rows would lack their first "
                              "chunks; move the folder away to rerun this variant from the start")
         out = {}
-        for i, s in enumerate(settings):  # runs are setting-major: setting i holds runs [i*seeds, (i+1)*seeds)
+        for i, (n, s, config_n, hp) in enumerate(groups):  # group-major: group i holds runs [i*seeds, (i+1)*seeds)
             part = [{k: (np.asarray(v)[i * seeds:(i + 1) * seeds] if np.ndim(v) else v) for k, v in r.items()}
                     for r in run_history]
-            row = _row(name, config, seeds, part, resumed["offset"] + time.perf_counter() - t0,
-                       chunk_wall[:len(part)], traces, partial, len(settings) * seeds)
-            row["classifier_hparams"] = dataclasses.asdict(hps[i])
+            row = _row(n, config_n, seeds, part, resumed["offset"] + time.perf_counter() - t0,
+                       chunk_wall[:len(part)], traces, partial, len(groups) * seeds)
+            row["classifier_hparams"] = dataclasses.asdict(hp)
             row["eval_envs"] = eval_envs
+            if len(names) > 1:
+                row["program"] = "+".join(names)
             if resumed["chunks"]:
                 row["resumed_at_env_steps"] = row["env_steps"][resumed["chunks"] - 1]
-            out[row_name(name, s)] = row
+            out[row_name(n, s)] = row
         return out
 
     eval_fn = make_goal_eval_fn(config, eval_envs, vmapped=True)
@@ -266,7 +316,8 @@ def run_variant(name: str, base: GoalConfig, seeds: int, iterations: int, chunk:
             on_partial(rows_of(run_history, -1, True))
 
     run_settings = {"goal_config": config_record(config), "seeds": seeds, "seed0": seed0, "iterations": iterations,
-                    "chunk": chunk, "eval_envs": eval_envs, "classifier_hparams": [dataclasses.asdict(h) for h in hps]}
+                    "chunk": chunk, "eval_envs": eval_envs, "classifier_hparams": [dataclasses.asdict(h) for h in hps],
+                    **({"variants": names} if len(names) > 1 else {})}
     res = driver.run(sweep.vmap_runs(step), carry, driver.DriverConfig(
         num_iterations=iterations, chunk_size=chunk, progress=False, eval_every_chunks=int(eval_fn is not None),
         log_dir=log_dir, resume=log_dir is not None, tensorboard=False, checkpoint_every_s=checkpoint_every_s,
@@ -513,6 +564,12 @@ def main(argv=None) -> dict:
     p.add_argument("--no-checkpoints", action="store_true",
                    help="train without checkpoints (a cut row reruns from the start), e.g. on a machine that keeps "
                         "nothing between calls, where the end-of-run save would only cost time")
+    p.add_argument("--vmap-variants", action="store_true",
+                   help="run the variants in as few programs as their static settings allow (all six of the "
+                        "issue's in one: each run's mode and batch balancing ride in its carry, and "
+                        "no-regularisation's settings are traced), instead of one program each; the rows are "
+                        "the same, each naming its `program`, and the program checkpoints under "
+                        "<checkpoint-dir>/<task>/<variant+variant+...>")
     p.add_argument("--merge", nargs="+", metavar="RESULTS_JSON",
                    help="train nothing: merge these <task>-results.json files (e.g. one per variant, run as "
                         "separate processes) into --out and write the report")
@@ -560,15 +617,21 @@ def main(argv=None) -> dict:
         p.error(str(e))
     rows = read_json(path, {})
     checkpoints = args.checkpoint_dir or os.path.join(args.out, "runs")
+
+    def row_names(name):  # the oracle never uses its classifier: one row, not one per setting
+        return [row_name(name, s) for s in ([{}] if VARIANTS[name]["mode"] == "oracle" else settings)]
+
+    pending = []
     for name in args.variants:
-        # the oracle never uses its classifier: one row, not one per setting
-        v_settings = [{}] if VARIANTS[name]["mode"] == "oracle" else settings
-        names = [row_name(name, s) for s in v_settings]
-        if all(n in rows and not rows[n].get("partial", False) for n in names):
-            for n in names:
+        if all(n in rows and not rows[n].get("partial", False) for n in row_names(name)):
+            for n in row_names(name):
                 check_finished_row(path, n, rows[n], variant_config(name, base)[0], args.seeds, iterations,
                                    args.eval_envs)
-            continue
+        else:
+            pending.append(name)
+    for job in group_variants(pending, base) if args.vmap_variants else [[n] for n in pending]:
+        names = [n for v in job for n in row_names(v)]
+        v_settings = [{}] if len(job) == 1 and VARIANTS[job[0]]["mode"] == "oracle" else settings
 
         def save_partial(new_rows):
             rows.update(new_rows)
@@ -580,9 +643,9 @@ def main(argv=None) -> dict:
                       f"{row['curves']['classifier_reward']['mean'][-1]:.2f}, {row['wall_s_incl_compile']:.0f}s",
                       flush=True)
 
-        done = run_variant(name, base, args.seeds, iterations, chunk, on_partial=save_partial, settings=v_settings,
-                           eval_envs=args.eval_envs,
-                           log_dir=None if args.no_checkpoints else os.path.join(checkpoints, args.task, name),
+        done = run_variant(job[0] if len(job) == 1 else job, base, args.seeds, iterations, chunk,
+                           on_partial=save_partial, settings=v_settings, eval_envs=args.eval_envs,
+                           log_dir=None if args.no_checkpoints else os.path.join(checkpoints, args.task, "+".join(job)),
                            checkpoint_every_s=60 * args.checkpoint_minutes,
                            earlier={n: rows[n] for n in names if n in rows})
         rows.update(done)

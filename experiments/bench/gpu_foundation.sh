@@ -70,12 +70,15 @@ case $part in
     # variant cut by the limit still reports its finished chunks (marked partial); merged at the end.
     # GOAL_SWEEP="grad_penalty=0,1e-4" vmaps classifier settings with the seeds (the oracle runs once);
     # GOAL_FLAGS="--classifier-dropout 0.1" passes other goal_compare flags to every variant; no checkpoints:
-    # the device keeps nothing between calls, and one would not fit in what $OUT brings back
+    # the device keeps nothing between calls, and one would not fit in what $OUT brings back.
+    # Variants joined by + run in one process as one vmapped program (--vmap-variants), e.g.
+    # GOAL_VARIANTS="oracle+naive+adversarial+no-balance+no-regularisation+raq"
     task=${GOAL_TASK:-reacher}
     for v in ${GOAL_VARIANTS:-oracle adversarial naive no-balance no-regularisation raq}; do
+      vmap=""; [[ $v == *+* ]] && vmap="--vmap-variants"
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${GOAL_LIMIT:-520} python -m experiments.goal_compare --task $task \
         --seeds ${GOAL_SEEDS:-3} --num-envs ${GOAL_ENVS:-256} --steps ${GOAL_STEPS:-1024000} --updates-per-step ${GOAL_UPDATES:-16} \
-        --variants $v ${GOAL_SWEEP:+--sweep $GOAL_SWEEP} ${GOAL_FLAGS:-} --no-checkpoints --out "$OUT/goal_$task/$v" > "$OUT/goal_${task}_$v.raw.log" 2>&1 &
+        --variants ${v//+/ } $vmap ${GOAL_SWEEP:+--sweep $GOAL_SWEEP} ${GOAL_FLAGS:-} --no-checkpoints --out "$OUT/goal_$task/$v" > "$OUT/goal_${task}_$v.raw.log" 2>&1 &
     done
     wait
     for f in "$OUT"/goal_${task}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/goal_$task.log"

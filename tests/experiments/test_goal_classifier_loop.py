@@ -68,6 +68,16 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(FAST._replace(classifier_ignore=(2, 2)))
     with pytest.raises(ValueError, match="hides all 8 observation dimensions"):
         make_goal_rl(FAST._replace(classifier_ignore=tuple(range(8))))
+    # a mixed program's runs say what they are; other programs' runs are their program's mode
+    from experiments.goal_classifier import goal_variant
+    init, *_ = make_goal_rl(FAST._replace(mode="mixed"))
+    with pytest.raises(ValueError, match="variant= .* is for mode='mixed' programs, and one of those needs it"):
+        init(jax.random.PRNGKey(0))
+    init, *_ = make_goal_rl(FAST)
+    with pytest.raises(ValueError, match="this program's mode is 'adversarial'"):
+        init(jax.random.PRNGKey(0), variant=goal_variant("naive"))
+    with pytest.raises(ValueError, match="a run's mode must be one of"):
+        goal_variant("mixed")
 
 
 def test_ignored_dimensions_never_reach_the_classifier():

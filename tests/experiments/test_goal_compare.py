@@ -290,3 +290,38 @@ def test_a_bad_episode_length_is_a_usage_error(capsys):
     with pytest.raises(SystemExit) as e:
         gc.main(["--task", "point_mass", "--episode-length", "0"])
     assert e.value.code == 2 and "--episode-length must be positive, got 0" in capsys.readouterr().err
+
+
+def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_rows(tmp_path):
+    import numpy as np
+
+    common = ["--task", "point_mass", "--backend", "jax", "--seeds", "2", "--steps", "320", "--num-envs", "4",
+              "--hidden", "16", "--updates-per-step", "2", "--classifier-every", "3", "--classifier-steps", "2",
+              "--chunks", "2", "--eval-envs", "0", "--no-checkpoints", "--action-cost", "0.1"]
+    mixed = gc.main(common + ["--out", str(tmp_path / "mixed"), "--vmap-variants"])  # the issue's six
+    assert list(mixed) == list(gc.DEFAULT_VARIANTS)
+    for row in mixed.values():  # one program: 6 variants x 2 seeds, compiled once
+        assert row["program"] == "+".join(gc.DEFAULT_VARIANTS) and row["runs_in_program"] == 12
+        assert row["traces"] == 1 and not row["partial"]
+    # each row records its own variant's configuration, so reuse and merge checks treat it as a separate run's
+    assert mixed["no-balance"]["goal_config"]["balanced"] is False and mixed["raq"]["goal_config"]["mode"] == "raq"
+    assert mixed["oracle"]["goal_config"]["action_cost"] == 0.0 and mixed["naive"]["goal_config"]["action_cost"] == 0.1
+    assert mixed["no-regularisation"]["classifier_hparams"]["mixup_alpha"] == 0.0
+    # the variants' own programs give the same runs: a frozen classifier, unbalanced batches (pre-training
+    # too), active queries (the oracle's environment reward is the fourth traced choice)
+    alone = gc.main(common + ["--out", str(tmp_path / "alone"), "--variants", "naive", "no-balance", "raq"])
+    for name, row in alone.items():
+        assert "program" not in row and row["runs_in_program"] == 2
+        for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "positive_fraction"):
+            np.testing.assert_allclose(mixed[name]["curves"][k]["per_run"], row["curves"][k]["per_run"], atol=1e-4,
+                                       err_msg=f"{name} {k}")
+    assert mixed["raq"]["queries_used"] == alone["raq"]["queries_used"] > 0 and mixed["adversarial"]["queries_used"] == 0
+    # a variant with another static setting gets its own program; one that cannot share says why
+    base = GoalConfig(task="point_mass")
+    assert gc.group_variants(["oracle", "adversarial-logit", "adversarial", "naive"], base) == [
+        ["oracle", "adversarial", "naive"], ["adversarial-logit"]]
+    assert gc.group_variants(["adversarial", "no-regularisation"], base._replace(classifier_dropout=0.1)) == [
+        ["adversarial"], ["no-regularisation"]]
+    with pytest.raises(ValueError, match="must share classifier_dropout: 0.1 against 0.0"):
+        gc.program_config([gc.variant_config(n, base._replace(classifier_dropout=0.1))[0]
+                           for n in ("adversarial", "no-regularisation")])
