@@ -307,9 +307,12 @@ def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_r
     assert mixed["no-balance"]["goal_config"]["balanced"] is False and mixed["raq"]["goal_config"]["mode"] == "raq"
     assert mixed["oracle"]["goal_config"]["action_cost"] == 0.0 and mixed["naive"]["goal_config"]["action_cost"] == 0.1
     assert mixed["no-regularisation"]["classifier_hparams"]["mixup_alpha"] == 0.0
-    # the variants' own programs give the same runs: a frozen classifier, unbalanced batches (pre-training
-    # too), active queries (the oracle's environment reward is the fourth traced choice)
-    alone = gc.main(common + ["--out", str(tmp_path / "alone"), "--variants", "naive", "no-balance", "raq"])
+    # the naive and oracle runs keep their pre-trained classifier (the same, from the same seeds), which
+    # the adversarial run retrains
+    held = {n: mixed[n]["curves"]["heldout_positive_accuracy"]["per_run"] for n in ("oracle", "naive", "adversarial")}
+    assert held["oracle"] == held["naive"] != held["adversarial"]
+    # the variants' own programs give the same runs: unbalanced batches (pre-training too), active queries
+    alone = gc.main(common + ["--out", str(tmp_path / "alone"), "--variants", "no-balance", "raq"])
     for name, row in alone.items():
         assert "program" not in row and row["runs_in_program"] == 2
         for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "positive_fraction"):
