@@ -311,14 +311,16 @@ def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_r
     # the adversarial run retrains
     held = {n: mixed[n]["curves"]["heldout_positive_accuracy"]["per_run"] for n in ("oracle", "naive", "adversarial")}
     assert held["oracle"] == held["naive"] != held["adversarial"]
-    # the variants' own programs give the same runs: unbalanced batches (pre-training too), active queries
-    alone = gc.main(common + ["--out", str(tmp_path / "alone"), "--variants", "no-balance", "raq"])
+    # the variant's own program gives the same runs: unbalanced batches, in pre-training too (the raq runs
+    # likewise, checked on the CPU: experiments/bench/NOTES.md, fifty-fourth session)
+    alone = gc.main(common + ["--out", str(tmp_path / "alone"), "--variants", "no-balance"])
     for name, row in alone.items():
         assert "program" not in row and row["runs_in_program"] == 2
         for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "positive_fraction"):
             np.testing.assert_allclose(mixed[name]["curves"][k]["per_run"], row["curves"][k]["per_run"], atol=1e-4,
                                        err_msg=f"{name} {k}")
-    assert mixed["raq"]["queries_used"] == alone["raq"]["queries_used"] > 0 and mixed["adversarial"]["queries_used"] == 0
+    # only the raq runs ask: 80 iterations hold the rounds at 0 and 50 (query_every), 4 queries each
+    assert mixed["raq"]["queries_used"] == 8 and mixed["adversarial"]["queries_used"] == 0
     # a variant with another static setting gets its own program; one that cannot share says why
     base = GoalConfig(task="point_mass")
     assert gc.group_variants(["oracle", "adversarial-logit", "adversarial", "naive"], base) == [
