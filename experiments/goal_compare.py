@@ -235,6 +235,34 @@ def group_variants(names: list[str], base: GoalConfig) -> list[list[str]]:
     return jobs
 
 
+def build_program(names: list[str], base: GoalConfig, seeds: int, settings: list[dict] | None = None,
+                  seed0: int = 0):
+    """One program of these variants (a mixed one for several) x classifier `settings` x seeds:
+    (its loop configuration, its run groups [(variant, setting, the variant's configuration, its
+    classifier hparams)] in run order, start() -> the vmapped initial carry (`sweep.share`d), and the
+    loop's step)."""
+    settings = settings or [{}]
+    groups = []
+    for n in names:
+        config_n, regularise = variant_config(n, base)
+        base_hp = ClassifierHparams() if regularise else unregularised(config_n)[1]
+        for s in ([{}] if len(names) > 1 and VARIANTS[n]["mode"] == "oracle" else settings):
+            groups.append((n, s, config_n, dataclasses.replace(base_hp, **s)))  # a swept weight overrides the zero
+    hps = [g[3] for g in groups]
+    clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
+    config = groups[0][2] if len(names) == 1 else program_config([g[2] for g in groups])
+    init, step, _, _ = make_goal_rl(config)
+
+    def start():
+        if len(names) == 1:
+            return sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp))
+        variants = jax.tree.map(lambda *x: jax.numpy.stack(x),  # dtypes kept (hparams.stack casts to float32)
+                                *[goal_variant(c.mode, c.balanced) for _, _, c, _ in groups for _ in range(seeds)])
+        return sweep.share(jax.jit(jax.vmap(lambda k, h, v: init(k, SACHparams(), h, variant=v)))(keys, clf_hp,
+                                                                                                   variants))
+    return config, groups, start, step
+
+
 def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
                 on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16,
                 log_dir: str | None = None, checkpoint_every_s: float | None = None,
@@ -255,25 +283,10 @@ def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int,
     whose `wall_s_after_chunk` the resumed rows continue (a chunk whose time it lacks gets None); a resumed
     row records `resumed_at_env_steps`, and its wall times add both processes' up to the checkpoint."""
     names = [name] if isinstance(name, str) else list(name)
-    settings = settings or [{}]
-    groups = []  # (variant, setting, its loop configuration, its classifier hparams), in run order
-    for n in names:
-        config_n, regularise = variant_config(n, base)
-        base_hp = ClassifierHparams() if regularise else unregularised(config_n)[1]
-        for s in ([{}] if len(names) > 1 and VARIANTS[n]["mode"] == "oracle" else settings):
-            groups.append((n, s, config_n, dataclasses.replace(base_hp, **s)))  # a swept weight overrides the zero
+    config, groups, start, step = build_program(names, base, seeds, settings, seed0)
     hps = [g[3] for g in groups]
-    clf_hp, keys, _ = sweep.batch(hps[0], [dataclasses.asdict(h) for h in hps], seeds, seed_offset=seed0)
-    config = groups[0][2] if len(names) == 1 else program_config([g[2] for g in groups])
-    init, step, env, _ = make_goal_rl(config)
     t0 = time.perf_counter()
-    if len(names) == 1:
-        carry = jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), clf_hp)
-    else:
-        variants = jax.tree.map(lambda *x: jax.numpy.stack(x), *[goal_variant(c.mode, c.balanced)
-                                                                 for _, _, c, _ in groups for _ in range(seeds)])
-        carry = jax.jit(jax.vmap(lambda k, h, v: init(k, SACHparams(), h, variant=v)))(keys, clf_hp, variants)
-    carry = sweep.share(carry)
+    carry = start()
 
     chunk_wall = []  # measured when each chunk's host work (its evaluation included) is done
     # a resumed run: the chunks before its checkpoint, and the killed process's time up to there

@@ -51,22 +51,12 @@ def variants_sps(task: str, backend: str, n: int, iterations: int, updates: int,
     from rl_core import sweep
     base = GoalConfig(task=task, backend=backend, num_envs=n, buffer_rows=10 * iterations, updates_per_step=updates)
     names = list(gc.DEFAULT_VARIANTS)
-    configs = [gc.variant_config(v, base)[0] for v in names]
-    hps = [ClassifierHparams() if gc.variant_config(v, base)[1] else gc.unregularised(base)[1] for v in names]
-    keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(seeds)])
-
-    def stacked(tree_list):
-        return jax.tree.map(lambda *x: jax.numpy.stack(x), *tree_list)
     separate = 0.0
-    for config, hp in zip(configs, hps):
-        init, step, _, _ = make_goal_rl(config)
-        carry = sweep.share(jax.jit(jax.vmap(init, in_axes=(0, None, 0)))(keys, SACHparams(), stacked([hp] * seeds)))
-        separate += best_chunk_seconds(sweep.vmap_runs(step), carry, iterations)
-    init, step, _, _ = make_goal_rl(gc.program_config(configs))
-    variants = stacked([gc.goal_variant(c.mode, c.balanced) for c in configs for _ in range(seeds)])
-    carry = sweep.share(jax.jit(jax.vmap(lambda k, h, v: init(k, SACHparams(), h, variant=v)))(
-        jax.numpy.concatenate([keys] * len(names)), stacked([h for h in hps for _ in range(seeds)]), variants))
-    mixed = best_chunk_seconds(sweep.vmap_runs(step), carry, iterations)
+    for name in names:
+        _, _, start, step = gc.build_program([name], base, seeds)
+        separate += best_chunk_seconds(sweep.vmap_runs(step), start(), iterations)
+    _, _, start, step = gc.build_program(names, base, seeds)
+    mixed = best_chunk_seconds(sweep.vmap_runs(step), start(), iterations)
     work = n * iterations * seeds * len(names)
     return {"mixed_sps": work / mixed, "separate_sps": work / separate, "ratio": separate / mixed}
 
