@@ -282,24 +282,19 @@ def query_scores(model: RewardModel, state: PreferenceState, key: jax.Array, can
     differently in one program; every method's score is then computed and one is taken, with the
     same values as the named method gives)."""
     n = candidates.label.shape[0]
-    if not isinstance(method, str):
-        u = jax.random.uniform(key, (n,))
-        p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
-        pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
-        entropy = -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm))
-        scores = {"uniform": u, "disagreement": p.std(0) + 1e-6 * u, "entropy": entropy + 1e-6 * u}
-        return jnp.stack([scores[m] for m in SELECTIONS])[jnp.asarray(method, jnp.int32)]
-    if method not in SELECTIONS:
+    u = jax.random.uniform(key, (n,))  # uniform's score, and the others' random tie-break
+    named = isinstance(method, str)
+    if named and method not in SELECTIONS:
         raise ValueError(f"query selection must be one of {SELECTIONS}, got {method!r}")
-    if method == "uniform":
-        return jax.random.uniform(key, (n,))
+    if named and method == "uniform":
+        return u
     p = model.preference_probs(state, candidates.a, candidates.b)  # [M, n]
-    if method == "disagreement":
-        score = p.std(0)
-    else:
-        pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
-        score = -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm))
-    return score + 1e-6 * jax.random.uniform(key, (n,))  # random tie-break
+    pm = jnp.clip(p.mean(0), 1e-6, 1 - 1e-6)
+    scores = {"uniform": u, "disagreement": p.std(0) + 1e-6 * u,
+              "entropy": -(pm * jnp.log(pm) + (1 - pm) * jnp.log(1 - pm)) + 1e-6 * u}
+    if named:
+        return scores[method]
+    return jnp.stack([scores[m] for m in SELECTIONS])[jnp.asarray(method, jnp.int32)]
 
 
 def select_queries(model: RewardModel, state: PreferenceState, key: jax.Array, candidates: PreferenceBatch,
