@@ -31,25 +31,39 @@ def overestimates(q: float, mc: float, factor: float) -> bool:
     return q - mc > (factor - 1.0) * abs(mc)
 
 
+def _key(r: dict) -> tuple:
+    return r["env"], r["dataset"], r["algo"], r.get("label", "")
+
+
+def _name(r: dict) -> str:
+    return r["algo"] + (f" ({r['label']})" if r.get("label") else "")
+
+
 def check_targets(rows: list[dict], factor: float) -> list[str]:
-    """Lines saying which targets hold, from the finished entries."""
-    by = {(r["env"], r["dataset"], r["algo"]): r for r in rows}
+    """Lines saying which targets hold, from the finished entries. Each CQL entry (its default and
+    every labelled setting, such as bf16 critics) is checked against the unlabelled BC and SAC ones."""
+    by = {_key(r): r for r in rows}
     lines = []
-    pairs = sorted({(e, d) for e, d, _ in by})
-    for e, d in pairs:
-        c, b = by.get((e, d, "cql")), by.get((e, d, "bc"))
-        if c and b:
-            margin = 10.0 if d == "medium-replay" else 0.0
+    pairs = sorted({(e, d) for e, d, _, _ in by})
+    cqls = sorted((k for k in by if k[2] == "cql"), key=lambda k: (k[3], k[0], k[1]))
+    for k in cqls:
+        c, b = by[k], by.get((k[0], k[1], "bc", ""))
+        if b:
+            margin = 10.0 if k[1] == "medium-replay" else 0.0
             ok = c["score"] >= b["score"] + margin
-            lines.append(f"{'PASS' if ok else 'FAIL'} {e}-{d}: CQL {c['score']:.1f} vs BC {b['score']:.1f}"
-                         + (" (+10 required)" if margin else ""))
-    over = [(e, d) for e, d in pairs if (s := by.get((e, d, "sac"))) and overestimates(s["q_s0"], s["mc"], factor)]
+            lines.append(f"{'PASS' if ok else 'FAIL'} {k[0]}-{k[1]}: {_name(c).upper()} {c['score']:.1f} vs BC "
+                         f"{b['score']:.1f}" + (" (+10 required)" if margin else ""))
+    over = [(e, d) for e, d in pairs
+            if (s := by.get((e, d, "sac", ""))) and overestimates(s["q_s0"], s["mc"], factor)]
     lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
                  f"{len(over)} datasets {over}")
-    cql_ok = [(e, d) for e, d in pairs if (c := by.get((e, d, "cql"))) and c["q_s0"] <= c["mc"]]
-    n_cql = sum(1 for k in by if k[2] == "cql")
-    lines.append(f"{'PASS' if n_cql and len(cql_ok) == n_cql else 'FAIL'} CQL's Q(s0,π) at or below its MC return on "
-                 f"{len(cql_ok)}/{n_cql} datasets")
+    for label in sorted({k[3] for k in cqls}):
+        mine = [by[k] for k in cqls if k[3] == label]
+        ok = [(r["env"], r["dataset"]) for r in mine if r["q_s0"] <= r["mc"]]
+        lines.append(f"{'PASS' if len(ok) == len(mine) else 'FAIL'} {_name(mine[0]).upper()}'s Q(s0,π) at or below "
+                     f"its MC return on {len(ok)}/{len(mine)} datasets")
+    if not cqls:
+        lines.append("FAIL no CQL entry finished")
     return lines
 
 
@@ -70,10 +84,21 @@ def main(argv=None):
                    help="SAC updates per vector step while collecting (default: one per env step)")
     p.add_argument("--results", default="runs/cql_quality/results.json")
     p.add_argument("--overestimate-factor", type=float, default=3.0)
+    p.add_argument("--label", default="",
+                   help="names a setting passed in --extra (e.g. bf16 for --extra --critic-dtype bfloat16): its "
+                        "entries are kept beside the unlabelled ones and checked against the unlabelled BC and SAC")
+    p.add_argument("--merge", nargs="+", default=None, metavar="RESULTS",
+                   help="only merge these results files (one per process, as gpu_foundation.sh quality writes them) "
+                        "into --results and print the table; an entry in two files is refused")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="passed on to experiments.cql")
     args = p.parse_args(argv)
+    if args.merge:
+        rows = merge(args.merge)
+        write_json(args.results, rows)
+        print(table(rows, args.overestimate_factor))
+        return rows
     rows = read_json(args.results, [])
-    done = {(r["env"], r["dataset"], r["algo"]) for r in rows}
+    done = {_key(r) for r in rows}
     for env in args.envs:
         if not all(os.path.exists(os.path.join(args.data_dir, f"{env}-{d}.h5")) for d in args.datasets):
             collect.main(["--env", env, "--backend", args.backend, "--sac-steps", str(args.collect_sac_steps),
@@ -83,27 +108,73 @@ def main(argv=None):
                             if args.collect_updates_per_step else []))
         for d in args.datasets:
             for algo in args.algos:
-                if (env, d, algo) in done:
+                if (env, d, algo, args.label) in done:
                     continue
-                log_dir = os.path.join(os.path.dirname(os.path.abspath(args.results)), f"{algo}-{env}-{d}")
+                log_dir = os.path.join(os.path.dirname(os.path.abspath(args.results)),
+                                       f"{algo}-{env}-{d}" + (f"-{args.label}" if args.label else ""))
                 s = cql_cmd.main(["--env", env, "--dataset", d, "--algo", algo, "--backend", args.backend,
                                   "--data-dir", args.data_dir, "--seeds", str(args.seeds), "--steps", str(args.steps),
                                   "--eval-every", str(args.eval_every), "--log-dir", log_dir, "--no-progress"]
                                  + list(args.extra))
                 f = s["final"]
-                rows.append({"env": env, "dataset": d, "algo": algo, "seeds": args.seeds, "updates": args.steps,
+                rows.append({"env": env, "dataset": d, "algo": algo, "label": args.label, "extra": list(args.extra),
+                             "seeds": args.seeds, "updates": args.steps,
                              "score": f.get("normalized_score_mean", float("nan")),
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
-                             "per_seed": s.get("final_per_seed", {}),
+                             "per_seed": s.get("final_per_seed", {}), "per_seed_curve": s.get("per_seed_curve"),
                              "device": jax.devices()[0].device_kind})
                 write_json(args.results, rows)
-    lines = ["| env | dataset | algo | normalised score | Q(s0,π(s0)) | MC return |", "| --- | --- | --- | --- | --- | --- |"]
-    lines += [f"| {r['env']} | {r['dataset']} | {r['algo']} | {r['score']:.1f} ± {r['score_std']:.1f} | "
-              f"{r['q_s0']:.2f} | {r['mc']:.2f} |" for r in rows]
-    lines += [""] + check_targets(rows, args.overestimate_factor)
-    print("\n".join(lines))
+    print(table(rows, args.overestimate_factor))
     return rows
+
+
+def table(rows: list[dict], factor: float) -> str:
+    """The results table (normalised score mean ± std, Q(s0, π(s0)), MC return) and the target checks."""
+    lines = ["| env | dataset | algo | normalised score | last 3 evaluations | Q(s0,π(s0)) | MC return |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['env']} | {r['dataset']} | {_name(r)} | {r['score']:.1f} ± {r['score_std']:.1f} | {last_evals(r)} | "
+              f"{r['q_s0']:.2f} | {r['mc']:.2f} |" for r in rows]
+    lines += [""] + check_targets(rows, factor)
+    return "\n".join(lines)
+
+
+def last_evals(row: dict, n: int = 3) -> str:
+    """Mean ± std over seeds of each seed's mean normalised score over its last `n` evaluations (one
+    evaluation of one seed swings by tens of points); "" for a row without its curve."""
+    import numpy as np
+    curve = row.get("per_seed_curve") or {}
+    per_seed = next((v for k, v in curve.items() if k != "updates"), None)  # normalized_score (or return)
+    if not per_seed:
+        return ""
+    last = np.asarray(per_seed, dtype=float)[-n:]  # [evaluations, seeds]
+    m = last.mean(axis=0)
+    return f"{m.mean():.1f} ± {m.std():.1f} (n={len(last)})"
+
+
+def merge(paths: list[str]) -> list[dict]:
+    """The rows of several results files, sorted by (env, dataset, algo). A missing or empty file
+    (a process cut before its entry finished) is skipped with a note; the same entry in two files
+    is refused, since check_targets would silently keep only one of them."""
+    rows, seen = [], {}
+    for path in paths:
+        try:
+            got = read_json(path, None)
+        except ValueError as e:  # json.JSONDecodeError: a file cut mid-write by hand (write_json is atomic)
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        if not got:
+            print(f"no finished entry in {path}: skipped")
+            continue
+        if not isinstance(got, list) or not all(isinstance(r, dict) and {"env", "dataset", "algo"} <= set(r)
+                                                for r in got):
+            raise ValueError(f"{path}: not a cql_quality results file (a list of rows with env, dataset and algo)")
+        for r in got:
+            k = _key(r)
+            if k in seen:
+                raise ValueError(f"entry {k} is in both {seen[k]} and {path}; merge one of them")
+            seen[k] = path
+            rows.append(r)
+    return sorted(rows, key=_key)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|pref|scaling
+#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|quality|pref|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -86,6 +86,51 @@ case $part in
     python -m experiments.goal_compare --task $task --out "$OUT/goal_$task" --merge "$OUT"/goal_$task/*/$task-results.json \
       2>&1 | filter | tee "$OUT/goal_$task.md"
     pack "goal_$task" ;;
+  quality)
+    # issue #3's quality benchmark at reduced scale, one env per call: the datasets are generated first
+    # (nothing persists between calls), then one process per (dataset, algo[, label]) entry, compiling
+    # side by side (the GPU time-slices between them); each writes its own results file as it finishes,
+    # so a call cut by its limit keeps the finished entries; merged at the end.
+    # QUALITY_RUNS="medium:cql medium:cql:bf16:--critic-dtype,bfloat16" names the entries (dataset:algo[:label[:flags]],
+    # flags comma-separated); default: every dataset x cql bc sac iql, in the priority order below.
+    env=${QUALITY_ENV:-hopper}
+    T0=$(date +%s)
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${QUALITY_COLLECT_LIMIT:-300} python -m experiments.collect --env $env \
+      --backend ${QUALITY_BACKEND:-mjx} --sac-steps ${QUALITY_SAC_STEPS:-300000} --size ${QUALITY_SIZE:-200000} --num-envs ${QUALITY_COLLECT_ENVS:-128} \
+      --updates-per-step ${QUALITY_COLLECT_UPDATES:-32} --out data --no-progress 2>&1 | filter > "$OUT/quality_collect_$env.log"
+    echo "collect: $(( $(date +%s) - T0 )) s"; tail -4 "$OUT/quality_collect_$env.log"
+    for d in medium medium-replay medium-expert; do  # else every entry's process would generate its own
+      [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish"; exit 1; }
+    done
+    # default order = priority (medium-replay is where CQL must beat BC by 10): at most QUALITY_PARALLEL
+    # processes at once, each started with what is left of QUALITY_LIMIT, so a call cut by its limit still
+    # holds the first entries finished rather than every entry cut at the same fraction
+    runs=${QUALITY_RUNS:-$(for d in medium-replay medium medium-expert; do for a in cql bc sac iql; do echo "$d:$a"; done; done)}
+    running=0
+    for run in $runs; do
+      IFS=: read -r d algo label flags <<< "$run"
+      tag="${d}_${algo}${label:+_$label}"
+      left=$(( ${QUALITY_LIMIT:-570} - ($(date +%s) - T0) ))
+      (( left > 60 )) || { echo "entry $tag: not started, ${left} s left"; continue; }
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets $d \
+        --backend ${QUALITY_BACKEND:-mjx} --algos $algo --seeds ${QUALITY_SEEDS:-3} --steps ${QUALITY_STEPS:-100000} --eval-every ${QUALITY_EVAL_EVERY:-10000} \
+        --data-dir data ${label:+--label $label} --results "$OUT/quality_$env/$tag.json" \
+        --extra --eval-episodes 10 ${flags//,/ } > "$OUT/quality_${env}_$tag.raw.log" 2>&1 &
+      running=$(( running + 1 ))
+      if (( running >= ${QUALITY_PARALLEL:-6} )); then wait -n; running=$(( running - 1 )); fi
+    done
+    wait
+    for run in $runs; do  # the table shows only finished entries: name the others
+      IFS=: read -r d algo label flags <<< "$run"
+      tag="${d}_${algo}${label:+_$label}"
+      [[ -s "$OUT/quality_$env/$tag.json" ]] || echo "entry $tag: no result (cut by the limit or failed: quality_$env.log)"
+    done
+    echo "all entries: $(( $(date +%s) - T0 )) s"
+    for f in "$OUT"/quality_${env}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/quality_$env.log"
+    python -m experiments.bench.cql_quality --merge "$OUT"/quality_$env/*.json --results "$OUT/quality_$env/all.json" \
+      2>&1 | filter | tee "$OUT/quality_$env.md"
+    find "$OUT/quality_$env" -name checkpoints -type d -prune -exec rm -rf {} +  # ~20 MB an entry; the device keeps nothing
+    pack "quality_$env" ;;
   pref)
     # issue #5: one process per (env, entry), side by side (the GPU time-slices between processes, so
     # the total is about the sum of the runs' GPU time; compilation overlaps)

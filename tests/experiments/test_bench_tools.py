@@ -111,6 +111,43 @@ def test_cql_quality_targets_hold_for_negative_returns_too():
     assert lines[3].startswith("PASS") and "2/2" in lines[3]
 
 
+def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tmp_path, capsys):
+    # gpu_foundation.sh quality writes one results file per (dataset, algo[, label]) process
+    from experiments.bench import cql_quality as cq
+    from rl_core.logging import write_json
+
+    def r(d, algo, score, q, mc, label="", curve=None):
+        return {"env": "e", "dataset": d, "algo": algo, "label": label, "score": score, "score_std": 1.0,
+                "q_s0": q, "mc": mc, "per_seed_curve": curve}
+    curve = {"updates": [1, 2, 3, 4], "normalized_score": [[0, 0], [10, 20], [20, 40], [30, 60]]}
+    files = {"cql": [r("medium-replay", "cql", 80, -13, -9, curve=curve)], "bc": [r("medium-replay", "bc", 75, 0, -15)],
+             "bf16": [r("medium-replay", "cql", 90, -20, -9, label="bf16")], "sac": [r("medium-replay", "sac", 5, 40, -4)]}
+    for name, rows in files.items():
+        write_json(str(tmp_path / f"{name}.json"), rows)
+    paths = [str(tmp_path / f"{n}.json") for n in files] + [str(tmp_path / "cut.json")]  # cut: never written
+    rows = cq.main(["--merge", *paths, "--results", str(tmp_path / "all.json")])
+    out = capsys.readouterr().out
+    assert "no finished entry in" in out and "cut.json" in out
+    assert [(x["algo"], x["label"]) for x in rows] == [("bc", ""), ("cql", ""), ("cql", "bf16"), ("sac", "")]
+    assert "| cql (bf16) | 90.0 ± 1.0 |" in out
+    assert "| 30.0 ± 10.0 (n=3) |" in out  # each seed's last three evaluations: 20 and 40
+    lines = cq.check_targets(rows, 3.0)
+    assert lines[0].startswith("FAIL e-medium-replay: CQL 80.0 vs BC 75.0 (+10 required)")
+    assert lines[1].startswith("PASS e-medium-replay: CQL (BF16) 90.0 vs BC 75.0")
+    assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # offline SAC: 40 against -4
+    assert lines[3].startswith("PASS CQL's Q") and lines[4].startswith("PASS CQL (BF16)'s Q")
+    write_json(str(tmp_path / "again.json"), files["bf16"])
+    with pytest.raises(ValueError, match=r"entry \('e', 'medium-replay', 'cql', 'bf16'\) is in both .*bf16.json and "
+                                         r".*again.json"):
+        cq.merge([str(tmp_path / "bf16.json"), str(tmp_path / "again.json")])
+    (tmp_path / "broken.json").write_text('[{"env": "e"')
+    with pytest.raises(ValueError, match="broken.json: not valid JSON"):
+        cq.merge([str(tmp_path / "broken.json")])
+    write_json(str(tmp_path / "other.json"), {"configs": []})
+    with pytest.raises(ValueError, match="other.json: not a cql_quality results file"):
+        cq.merge([str(tmp_path / "other.json")])
+
+
 def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_path):
     from experiments.bench import classifier_shape
     out = tmp_path / "shape.json"
