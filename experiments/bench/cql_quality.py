@@ -19,7 +19,7 @@ import os
 
 import jax
 
-from experiments import collect
+from experiments import collect, compare_seeds
 from experiments import cql as cql_cmd
 from rl_core.logging import read_json, write_json
 
@@ -142,14 +142,13 @@ def table(rows: list[dict], factor: float) -> str:
 def last_evals(row: dict, n: int = 3) -> str:
     """Mean ± std over seeds of each seed's mean normalised score over its last `n` evaluations (one
     evaluation of one seed swings by tens of points); "" for a row without its curve."""
-    import numpy as np
     curve = row.get("per_seed_curve") or {}
-    per_seed = next((v for k, v in curve.items() if k != "updates"), None)  # normalized_score (or return)
-    if not per_seed:
+    metric = next((k for k in curve if k != "updates"), None)  # normalized_score (or return)
+    if metric is None or not curve.get("updates"):
         return ""
-    last = np.asarray(per_seed, dtype=float)[-n:]  # [evaluations, seeds]
-    m = last.mean(axis=0)
-    return f"{m.mean():.1f} ± {m.std():.1f} (n={len(last)})"
+    k = min(n, len(curve["updates"]))
+    m, _ = compare_seeds.seed_values(_name(row), curve, {}, metric, k)
+    return f"{m.mean():.1f} ± {m.std():.1f} (n={k})"
 
 
 def merge(paths: list[str]) -> list[dict]:

@@ -106,10 +106,10 @@ case $part in
     # processes at once, each started with what is left of QUALITY_LIMIT, so a call cut by its limit still
     # holds the first entries finished rather than every entry cut at the same fraction
     runs=${QUALITY_RUNS:-$(for d in medium-replay medium medium-expert; do for a in cql bc sac iql; do echo "$d:$a"; done; done)}
-    running=0
+    running=0; tags=()
     for run in $runs; do
       IFS=: read -r d algo label flags <<< "$run"
-      tag="${d}_${algo}${label:+_$label}"
+      tag="${d}_${algo}${label:+_$label}"; tags+=("$tag")
       left=$(( ${QUALITY_LIMIT:-570} - ($(date +%s) - T0) ))
       (( left > 60 )) || { echo "entry $tag: not started, ${left} s left"; continue; }
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets $d \
@@ -120,9 +120,7 @@ case $part in
       if (( running >= ${QUALITY_PARALLEL:-6} )); then wait -n; running=$(( running - 1 )); fi
     done
     wait
-    for run in $runs; do  # the table shows only finished entries: name the others
-      IFS=: read -r d algo label flags <<< "$run"
-      tag="${d}_${algo}${label:+_$label}"
+    for tag in "${tags[@]}"; do  # the table shows only finished entries: name the others
       [[ -s "$OUT/quality_$env/$tag.json" ]] || echo "entry $tag: no result (cut by the limit or failed: quality_$env.log)"
     done
     echo "all entries: $(( $(date +%s) - T0 )) s"
