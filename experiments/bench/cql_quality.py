@@ -8,7 +8,9 @@ Every (env, dataset, algo) entry is one `experiments.cql` run with its seeds vma
 entries are appended to --results (JSON) as they complete, and entries already there are skipped,
 so the benchmark can be spread over several sessions. At the end it prints the table (normalised
 score mean ± std, Q(s0, π(s0)) against the discounted MC return) and checks the targets:
-- CQL ≥ BC on every dataset, and CQL ≥ BC + 10 points on the medium-replay sets;
+- CQL ≥ BC on every dataset, and CQL ≥ BC + 10 points on the medium-replay sets, on the last
+  evaluation and, where both rows have their per-seed curves, also on the mean over the last three
+  evaluations (one evaluation of one seed swings by tens of points; both verdicts are printed);
 - offline SAC's Q estimate exceeds its MC return several times over (× --overestimate-factor) on
   at least two datasets, while CQL's stays at or below its own return.
 """
@@ -51,8 +53,12 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
         if b:
             margin = 10.0 if k[1] == "medium-replay" else 0.0
             ok = c["score"] >= b["score"] + margin
-            lines.append(f"{'PASS' if ok else 'FAIL'} {k[0]}-{k[1]}: {_name(c).upper()} {c['score']:.1f} vs BC "
-                         f"{b['score']:.1f}" + (" (+10 required)" if margin else ""))
+            line = (f"{'PASS' if ok else 'FAIL'} {k[0]}-{k[1]}: {_name(c).upper()} {c['score']:.1f} vs BC "
+                    f"{b['score']:.1f}" + (" (+10 required)" if margin else ""))
+            lc, lb = last_mean(c), last_mean(b)  # the steadier reading, beside the last evaluation's
+            if lc is not None and lb is not None:
+                line += f"; over the last 3 evaluations {lc:.1f} vs {lb:.1f}: {'PASS' if lc >= lb + margin else 'FAIL'}"
+            lines.append(line)
     over = [(e, d) for e, d in pairs
             if (s := by.get((e, d, "sac", ""))) and overestimates(s["q_s0"], s["mc"], factor)]
     lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
@@ -139,15 +145,30 @@ def table(rows: list[dict], factor: float) -> str:
     return "\n".join(lines)
 
 
-def last_evals(row: dict, n: int = 3) -> str:
-    """Mean ± std over seeds of each seed's mean normalised score over its last `n` evaluations (one
-    evaluation of one seed swings by tens of points); "" for a row without its curve."""
+def _last_values(row: dict, n: int):
+    """(each seed's mean over its last min(n, evaluations) evaluations, that count), or None for a row
+    without its per-seed curve."""
     curve = row.get("per_seed_curve") or {}
     metric = next((k for k in curve if k != "updates"), None)  # normalized_score (or return)
     if metric is None or not curve.get("updates"):
-        return ""
+        return None
     k = min(n, len(curve["updates"]))
-    m, _ = compare_seeds.seed_values(_name(row), curve, {}, metric, k)
+    return compare_seeds.seed_values(_name(row), curve, {}, metric, k)[0], k
+
+
+def last_mean(row: dict, n: int = 3) -> float | None:
+    """The mean over seeds of each seed's mean over its last `n` evaluations; None without a curve."""
+    got = _last_values(row, n)
+    return None if got is None else float(got[0].mean())
+
+
+def last_evals(row: dict, n: int = 3) -> str:
+    """Mean ± std over seeds of each seed's mean normalised score over its last `n` evaluations (one
+    evaluation of one seed swings by tens of points); "" for a row without its curve."""
+    got = _last_values(row, n)
+    if got is None:
+        return ""
+    m, k = got
     return f"{m.mean():.1f} ± {m.std():.1f} (n={k})"
 
 

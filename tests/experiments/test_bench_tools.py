@@ -132,10 +132,13 @@ def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tm
     assert "| cql (bf16) | 90.0 ± 1.0 |" in out
     assert "| 30.0 ± 10.0 (n=3) |" in out  # each seed's last three evaluations: 20 and 40
     lines = cq.check_targets(rows, 3.0)
-    assert lines[0].startswith("FAIL e-medium-replay: CQL 80.0 vs BC 75.0 (+10 required)")
+    assert lines[0] == "FAIL e-medium-replay: CQL 80.0 vs BC 75.0 (+10 required)"  # BC has no curve: no last-3 verdict
     assert lines[1].startswith("PASS e-medium-replay: CQL (BF16) 90.0 vs BC 75.0")
     assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # offline SAC: 40 against -4
     assert lines[3].startswith("PASS CQL's Q") and lines[4].startswith("PASS CQL (BF16)'s Q")
+    rows[0]["per_seed_curve"] = {"updates": [1, 2, 3], "normalized_score": [[0, 0], [10, 10], [20, 20]]}  # BC: 10
+    assert cq.check_targets(rows, 3.0)[0] == ("FAIL e-medium-replay: CQL 80.0 vs BC 75.0 (+10 required); over the "
+                                              "last 3 evaluations 30.0 vs 10.0: PASS")
     write_json(str(tmp_path / "again.json"), files["bf16"])
     with pytest.raises(ValueError, match=r"entry \('e', 'medium-replay', 'cql', 'bf16'\) is in both .*bf16.json and "
                                          r".*again.json"):
