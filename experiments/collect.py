@@ -56,6 +56,9 @@ def parse(argv=None):
     p.add_argument("--resume", action="store_true",
                    help=f"continue the SAC run in <out>/<env>{RUN_DIR_SUFFIX} from its newest checkpoint (with the "
                         "flags it started with; --size may change, and --out where the folder was moved), then collect")
+    p.add_argument("--rebuild-medium-expert", action="store_true",
+                   help="only write <out>/<env>-medium-expert.h5 again from the medium and expert sets there "
+                        "(e.g. after copying the datasets without it: it is the largest)")
     driver.add_checkpoint_flag(p)
     args = p.parse_args(argv)
     driver.check_flags(p, args, at_least={"sac_steps": 1, "size": 1, "num_envs": 1, "updates_per_step": 1, "hidden": 1,
@@ -65,8 +68,55 @@ def parse(argv=None):
     return args
 
 
+# the generation's own fields every dataset's metadata starts with (main's base_meta)
+BASE_META = ("env", "backend", "versions", "seed", "max_episode_steps", "sac_env_steps")
+
+
+def join_medium_expert(medium: datasets.OfflineDataset, expert: datasets.OfflineDataset) -> datasets.OfflineDataset:
+    """medium-expert: the medium set followed by the expert set, with the generation's fields of the medium one."""
+    return datasets.concatenate([medium, expert], {**{k: medium.metadata[k] for k in BASE_META if k in medium.metadata},
+                                                   "policy": "medium followed by expert"})
+
+
+def _save_with_returns(path: str, ds: datasets.OfflineDataset, refs: dict) -> None:
+    ds.metadata.update(refs)
+    if "policy_returns" not in ds.metadata:
+        rets = ds.episode_returns()
+        ds.metadata["policy_returns"] = {"mean": float(rets.mean()), "std": float(rets.std()), "episodes": int(rets.size)}
+    datasets.save(path, ds)
+
+
+def rebuild_medium_expert(out: str, env_name: str) -> str:
+    """Writes <out>/<env>-medium-expert.h5 again from <out>/<env>-{medium,expert}.h5, the same file the generation
+    wrote (so a copy of the datasets can leave it out: it is the two joined, the largest of the five). Refuses two
+    files that are not of one generation (other env, backend, seed, SAC run or reference returns)."""
+    paths = {k: os.path.join(out, f"{env_name}-{k}.h5") for k in ("medium", "expert")}
+    for k, path in paths.items():
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"--rebuild-medium-expert needs {path} (the {k} set of the same generation)")
+    medium, expert = (datasets.load(paths[k]) for k in ("medium", "expert"))  # a learner checks the env's spec
+    for key in BASE_META + ("ref_min_score", "ref_max_score"):
+        if medium.metadata.get(key) != expert.metadata.get(key):
+            raise ValueError(f"{paths['medium']} and {paths['expert']} are not of one generation: their {key!r} "
+                             f"differ ({medium.metadata.get(key)!r} against {expert.metadata.get(key)!r})")
+    for field in ("observations", "actions"):
+        if getattr(medium, field).shape[1:] != getattr(expert, field).shape[1:]:
+            raise ValueError(f"{paths['medium']} and {paths['expert']}: {field} of shape "
+                             f"{getattr(medium, field).shape[1:]} against {getattr(expert, field).shape[1:]}")
+    if medium.metadata.get("env") not in (None, env_name):
+        raise ValueError(f"{paths['medium']} holds env {medium.metadata['env']!r}, not --env {env_name!r}")
+    path = os.path.join(out, f"{env_name}-medium-expert.h5")
+    refs = {k: medium.metadata[k] for k in ("ref_min_score", "ref_max_score") if k in medium.metadata}
+    _save_with_returns(path, join_medium_expert(medium, expert), refs)
+    return path
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
+    if args.rebuild_medium_expert:
+        path = rebuild_medium_expert(args.out, args.env)
+        print(f"wrote {path}")
+        return {"files": {"medium-expert": {"path": path}}}
     run_dir = os.path.join(args.out, f"{args.env}{RUN_DIR_SUFFIX}")
     existing = [p for p in (os.path.join(args.out, f"{args.env}-{kind}.h5") for kind in KINDS) if os.path.exists(p)]
     if existing and driver.latest_checkpoint(run_dir) is None:  # not this run's own output: another SAC run's
@@ -140,20 +190,14 @@ def main(argv=None) -> dict:
     replay = flatten_time_major(jax.tree.map(np.asarray, final.buffer.data), rows=replay_rows)
     out["medium-replay"] = datasets.from_transitions(replay, {**base_meta, "policy": "SAC replay buffer up to the "
                                                               f"medium snapshot ({replay_rows * args.num_envs} transitions)"})
-    out["medium-expert"] = datasets.concatenate([out["medium"], out["expert"]],
-                                                {**base_meta, "policy": "medium followed by expert"})
+    out["medium-expert"] = join_medium_expert(out["medium"], out["expert"])
     summary = {"env": args.env, "R_random": r_random, "R_medium_eval": r_medium, "R_expert_eval": r_expert,
                "snapshots": snapshots, "files": {}}
     os.makedirs(args.out, exist_ok=True)
     for kind in KINDS:
         ds = out[kind]
-        ds.metadata.update(refs)
-        if "policy_returns" not in ds.metadata:
-            rets = ds.episode_returns()
-            ds.metadata["policy_returns"] = {"mean": float(rets.mean()), "std": float(rets.std()),
-                                             "episodes": int(rets.size)}
         path = os.path.join(args.out, f"{args.env}-{kind}.h5")
-        datasets.save(path, ds)
+        _save_with_returns(path, ds, refs)
         summary["files"][kind] = {"path": path, "transitions": ds.size,
                                   "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
     agent_path = os.path.join(args.out, f"{args.env}-expert-sac.msgpack")

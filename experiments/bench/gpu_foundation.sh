@@ -93,12 +93,21 @@ case $part in
     # so a call cut by its limit keeps the finished entries; merged at the end.
     # QUALITY_RUNS="medium:cql medium:cql:bf16:--critic-dtype,bfloat16" names the entries (dataset:algo[:label[:flags]],
     # flags comma-separated); default: every dataset x cql bc sac iql, in the priority order below.
+    # QUALITY_DATA=.quality_data/hopper (a carried folder): its datasets are used and nothing is collected
+    # (the collection's time on the GPU is unmeasured: 200k SAC steps did not finish in 200 s on an H200,
+    # fifty-seventh session); medium-expert, the largest, may be left out: it is rebuilt from medium and expert.
     env=${QUALITY_ENV:-hopper}
     T0=$(date +%s)
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${QUALITY_COLLECT_LIMIT:-300} python -m experiments.collect --env $env \
-      --backend ${QUALITY_BACKEND:-mjx} --sac-steps ${QUALITY_SAC_STEPS:-300000} --size ${QUALITY_SIZE:-200000} --num-envs ${QUALITY_COLLECT_ENVS:-128} \
-      --updates-per-step ${QUALITY_COLLECT_UPDATES:-32} --out data --no-progress 2>&1 | filter > "$OUT/quality_collect_$env.log"
-    echo "collect: $(( $(date +%s) - T0 )) s"; tail -4 "$OUT/quality_collect_$env.log"
+    if [[ -n ${QUALITY_DATA:-} ]]; then
+      mkdir -p data && cp "$QUALITY_DATA"/$env-*.h5 "$QUALITY_DATA"/$env-summary.json data/
+      [[ -f data/$env-medium-expert.h5 ]] || python -m experiments.collect --env $env --out data --rebuild-medium-expert 2>&1 | filter
+      cp data/$env-summary.json "$OUT/quality_collect_$env.log"
+    else
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${QUALITY_COLLECT_LIMIT:-300} python -m experiments.collect --env $env \
+        --backend ${QUALITY_BACKEND:-mjx} --sac-steps ${QUALITY_SAC_STEPS:-300000} --size ${QUALITY_SIZE:-200000} --num-envs ${QUALITY_COLLECT_ENVS:-128} \
+        --updates-per-step ${QUALITY_COLLECT_UPDATES:-32} --out data 2>&1 | tr '\r' '\n' | grep -v -i -E "warp|ncon|warn" | awk '!/it\/s/ || ++n % 100 == 1' > "$OUT/quality_collect_$env.log"  # every 100th progress line: a cut collection says how far it got
+    fi
+    echo "datasets: $(( $(date +%s) - T0 )) s"; tail -4 "$OUT/quality_collect_$env.log"
     for d in medium medium-replay medium-expert; do  # else every entry's process would generate its own
       [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish"; exit 1; }
     done

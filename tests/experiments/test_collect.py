@@ -37,10 +37,28 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     for ds in loaded.values():
         assert ds.terminals[-1] or ds.timeouts[-1]
     assert json.load(open(os.path.join(out, "point_mass-summary.json")))["env"] == "point_mass"
+    # a copy of the datasets without medium-expert (the largest) gets the same file back
+    import shutil
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for k in ("medium", "expert"):
+        shutil.copy(os.path.join(out, f"point_mass-{k}.h5"), copy)
+    collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert"])
+    again = datasets.load(str(copy / "point_mass-medium-expert.h5"), spec)
+    assert again.metadata == loaded["medium-expert"].metadata
+    for key, arr in loaded["medium-expert"].arrays().items():
+        np.testing.assert_array_equal(again.arrays()[key], arr)
+    other = datasets.load(os.path.join(out, "point_mass-expert.h5"))
+    other.metadata["seed"] = 7
+    datasets.save(str(copy / "point_mass-expert.h5"), other)
+    with pytest.raises(ValueError, match="not of one generation: their 'seed' differ"):
+        collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert"])
+    os.remove(copy / "point_mass-expert.h5")
+    with pytest.raises(FileNotFoundError, match="needs .*point_mass-expert.h5"):
+        collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert"])
     # killed after the SAC run's last chunk was logged but before its checkpoint: --resume continues from the
     # checkpoint before, takes the earlier snapshots' returns from the log and its medium policy from disk, and
     # writes the same datasets
-    import shutil
     run = os.path.join(out, f"point_mass{collect.RUN_DIR_SUFFIX}")
     assert len(summary["snapshots"]) == 15 and len(os.listdir(os.path.join(run, "snapshots"))) == 15
     cut = str(tmp_path / "cut")
