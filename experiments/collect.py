@@ -91,6 +91,9 @@ def rebuild_medium_expert(out: str, env_name: str) -> str:
     wrote (so a copy of the datasets can leave it out: it is the two joined, the largest of the five). Refuses two
     files that are not of one generation (other env, backend, seed, SAC run or reference returns)."""
     paths = {k: os.path.join(out, f"{env_name}-{k}.h5") for k in ("medium", "expert")}
+    target = os.path.join(out, f"{env_name}-medium-expert.h5")
+    if os.path.exists(target):
+        raise FileExistsError(f"{target} exists; --rebuild-medium-expert writes no file over another (move it away)")
     for k, path in paths.items():
         if not os.path.exists(path):
             raise FileNotFoundError(f"--rebuild-medium-expert needs {path} (the {k} set of the same generation)")
@@ -105,10 +108,9 @@ def rebuild_medium_expert(out: str, env_name: str) -> str:
                              f"{getattr(medium, field).shape[1:]} against {getattr(expert, field).shape[1:]}")
     if medium.metadata.get("env") not in (None, env_name):
         raise ValueError(f"{paths['medium']} holds env {medium.metadata['env']!r}, not --env {env_name!r}")
-    path = os.path.join(out, f"{env_name}-medium-expert.h5")
     refs = {k: medium.metadata[k] for k in ("ref_min_score", "ref_max_score") if k in medium.metadata}
-    _save_with_returns(path, join_medium_expert(medium, expert), refs)
-    return path
+    _save_with_returns(target, join_medium_expert(medium, expert), refs)
+    return target
 
 
 def main(argv=None) -> dict:

@@ -48,6 +48,9 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     assert again.metadata == loaded["medium-expert"].metadata
     for key, arr in loaded["medium-expert"].arrays().items():
         np.testing.assert_array_equal(again.arrays()[key], arr)
+    with pytest.raises(FileExistsError, match="medium-expert.h5 exists"):
+        collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert"])
+    os.remove(copy / "point_mass-medium-expert.h5")
     other = datasets.load(os.path.join(out, "point_mass-expert.h5"))
     other.metadata["seed"] = 7
     datasets.save(str(copy / "point_mass-expert.h5"), other)
