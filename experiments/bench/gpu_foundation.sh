@@ -109,7 +109,7 @@ case $part in
     fi
     echo "datasets: $(( $(date +%s) - T0 )) s"; tail -4 "$OUT/quality_collect_$env.log"
     for d in medium medium-replay medium-expert; do  # else every entry's process would generate its own
-      [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish"; exit 1; }
+      [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish${QUALITY_DATA:+, or $QUALITY_DATA lacks it}"; exit 1; }
     done
     # default order = priority (medium-replay is where CQL must beat BC by 10): at most QUALITY_PARALLEL
     # processes at once, each started with what is left of QUALITY_LIMIT, so a call cut by its limit still
