@@ -68,7 +68,8 @@ def parse(argv=None):
     return args
 
 
-# the generation's own fields every dataset's metadata starts with (main's base_meta)
+# the generation's own fields every dataset's metadata starts with (the keys of main's base_meta; the collect
+# test compares a rebuilt medium-expert's metadata with the generation's, so the two lists cannot drift apart)
 BASE_META = ("env", "backend", "versions", "seed", "max_episode_steps", "sac_env_steps")
 
 
