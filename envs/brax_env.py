@@ -1,5 +1,16 @@
 """Brax environments as `EnvFns`. MJX is the default backend; the older Brax pipelines
-("generalized", "positional", "spring") are accepted where CPU tests need speed."""
+("generalized", "positional", "spring") are accepted where CPU tests need speed.
+
+"mjx-fast" is MJX with the constraint solver's loops cut to what Brax itself sets for ant on MJX:
+Newton, 1 iteration, 4 line-search iterations (`FAST_MJX_SOLVER`). Brax's hopper, walker2d and
+halfcheetah keep MuJoCo's defaults (Newton, their XML's 4 iterations, 50 line-search iterations),
+and each of those loops is a `while` whose condition the GPU reports to the host every pass: on an
+H200, hopper's vector step took 11.2 ms at 256 envs against ant's 1.4 ms (2026-12-14 throughput
+file), so a 1,000-step evaluation took about 11 s whatever its number of environments. The solver
+then stops earlier, so contacts are resolved less exactly: it is another physics, recorded as its own
+backend in datasets (whose evaluation refuses a different one), never mixed with "mjx"'s numbers.
+Its speed on a GPU is not measured yet.
+"""
 from __future__ import annotations
 
 import warnings
@@ -11,7 +22,9 @@ from rl_core.types import EnvSpec
 
 BRAX_ENVS = ("inverted_pendulum", "inverted_double_pendulum", "reacher", "pusher", "hopper",
              "halfcheetah", "walker2d", "ant", "humanoid", "swimmer")
-BACKENDS = ("mjx", "generalized", "positional", "spring")
+BACKENDS = ("mjx", "mjx-fast", "generalized", "positional", "spring")
+# the solver options "mjx-fast" replaces (those of brax.envs.ant for backend "mjx")
+FAST_MJX_SOLVER = {"opt.iterations": 1, "opt.ls_iterations": 4}
 
 
 def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
@@ -21,7 +34,10 @@ def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from brax import envs as brax_envs
-        env = brax_envs.get_environment(name, backend=backend, **kwargs)
+        env = brax_envs.get_environment(name, backend="mjx" if backend == "mjx-fast" else backend, **kwargs)
+    if backend == "mjx-fast":
+        import mujoco
+        env.sys = env.sys.tree_replace({"opt.solver": mujoco.mjtSolver.mjSOL_NEWTON, **FAST_MJX_SOLVER})
 
     def reset(key):
         s = env.reset(key)

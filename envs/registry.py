@@ -56,8 +56,8 @@ def make(name: str, num_envs: int = 1, backend: str = "mjx", max_episode_steps: 
          autoreset: str = "cached", normalize_obs: bool = False) -> VecEnv:
     """A vectorised, auto-resetting environment with pure `reset(key)` / `step(state, action)`.
 
-    backend: "mjx" (default) or a faster Brax pipeline ("generalized", "positional", "spring") for
-    Brax tasks. point_mass runs on MJX under every one of those, and in closed form under "jax"
+    backend: "mjx" (default), "mjx-fast" (MJX with fewer solver iterations: envs.brax_env) or a faster
+    Brax pipeline ("generalized", "positional", "spring") for Brax tasks. point_mass runs on MJX under every one of those, and in closed form under "jax"
     (quick to compile; see envs.point_mass); notifications is pure JAX whatever the backend.
     """
     return VecEnv(make_fns(name, backend), num_envs, max_episode_steps=max_episode_steps,

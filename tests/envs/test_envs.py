@@ -67,6 +67,28 @@ def test_hopper_steps_on_mjx_and_terminates_when_it_falls():
     assert np.isfinite(np.asarray(traj.reward)).all()
 
 
+def test_mjx_fast_is_mjx_with_the_solver_loops_brax_gives_ant():
+    """"mjx-fast": the same model but 1 solver iteration and 4 line-search ones, so another physics."""
+    import mujoco
+    from brax import envs as brax_envs
+    from envs.brax_env import FAST_MJX_SOLVER
+    assert FAST_MJX_SOLVER == {"opt.iterations": 1, "opt.ls_iterations": 4}
+    ant = brax_envs.get_environment("ant", backend="mjx").sys.opt  # the settings copied
+    assert (int(ant.iterations), int(ant.ls_iterations)) == (1, 4) and int(ant.solver) == mujoco.mjtSolver.mjSOL_NEWTON
+    actions = jnp.tile(jnp.linspace(-1.0, 1.0, 3), (2, 1))
+    obs = {}
+    for backend in ("mjx", "mjx-fast"):
+        env = envs.make("hopper", 2, backend=backend)
+        traj = jax.jit(lambda k: rollout(env, lambda o, k: actions, k, 40))(jax.random.PRNGKey(0))
+        obs[backend] = np.asarray(traj.obs)
+    assert np.isfinite(obs["mjx-fast"]).all()
+    np.testing.assert_array_equal(obs["mjx"][0], obs["mjx-fast"][0])  # same model, same reset
+    assert not np.array_equal(obs["mjx"], obs["mjx-fast"])  # but the solver stops earlier
+    np.testing.assert_allclose(obs["mjx-fast"], obs["mjx"], atol=0.5)  # a close physics, not another robot
+    with pytest.raises(ValueError, match="unknown backend 'mjx_fast'"):
+        envs.make("hopper", 1, backend="mjx_fast")
+
+
 def test_time_limit_truncates_and_autoreset_keeps_true_final_obs():
     env = envs.make("point_mass", 3, max_episode_steps=5, autoreset="full")
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
