@@ -111,6 +111,9 @@ case $part in
     for d in medium medium-replay medium-expert; do  # else every entry's process would generate its own
       [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish${QUALITY_DATA:+, or $QUALITY_DATA lacks it}"; exit 1; }
     done
+    # the entries evaluate in the datasets' physics (cql refuses another): a carried folder's is read from its medium set
+    backend=${QUALITY_BACKEND:-$(python -c "import sys; from rl_core import datasets; print(datasets.load(sys.argv[1]).metadata.get('backend', 'mjx'))" data/$env-medium.h5 2>/dev/null || echo mjx)}
+    echo "backend: $backend"
     # default order = priority (medium-replay is where CQL must beat BC by 10): at most QUALITY_PARALLEL
     # processes at once, each started with what is left of QUALITY_LIMIT, so a call cut by its limit still
     # holds the first entries finished rather than every entry cut at the same fraction
@@ -122,11 +125,13 @@ case $part in
       left=$(( ${QUALITY_LIMIT:-570} - ($(date +%s) - T0) ))
       (( left > 60 )) || { echo "entry $tag: not started, ${left} s left"; continue; }
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets $d \
-        --backend ${QUALITY_BACKEND:-mjx} --algos $algo --seeds ${QUALITY_SEEDS:-3} --steps ${QUALITY_STEPS:-100000} --eval-every ${QUALITY_EVAL_EVERY:-10000} \
+        --backend $backend --algos $algo --seeds ${QUALITY_SEEDS:-3} --steps ${QUALITY_STEPS:-100000} --eval-every ${QUALITY_EVAL_EVERY:-10000} \
         --data-dir data ${label:+--label $label} --results "$OUT/quality_$env/$tag.json" \
         --extra --eval-episodes 10 ${flags//,/ } > "$OUT/quality_${env}_$tag.raw.log" 2>&1 &
       running=$(( running + 1 ))
-      if (( running >= ${QUALITY_PARALLEL:-6} )); then wait -n; running=$(( running - 1 )); fi
+      # 2 at once: on an H200 (fifty-eighth session) six hopper entries side by side finished none in
+      # 561 s (CQL at 40k of 100k updates), two finished CQL and BC in about 330 s
+      if (( running >= ${QUALITY_PARALLEL:-2} )); then wait -n; running=$(( running - 1 )); fi
     done
     wait
     for tag in "${tags[@]}"; do  # the table shows only finished entries: name the others
