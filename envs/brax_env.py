@@ -27,8 +27,8 @@ BACKENDS = ("mjx", "mjx-fast", "generalized", "positional", "spring")
 FAST_MJX_SOLVER = {"opt.iterations": 1, "opt.ls_iterations": 4}
 
 
-def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
-    """Wrap `brax.envs.get_environment(name, backend=...)` as pure single-env functions."""
+def brax_env(name: str, backend: str = "mjx", **kwargs):
+    """`brax.envs.get_environment(name, backend=...)`, with "mjx-fast"'s solver options where asked."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r} for env {name!r}; choose one of {BACKENDS}")
     with warnings.catch_warnings():
@@ -38,6 +38,12 @@ def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
     if backend == "mjx-fast":
         import mujoco
         env.sys = env.sys.tree_replace({"opt.solver": mujoco.mjtSolver.mjSOL_NEWTON, **FAST_MJX_SOLVER})
+    return env
+
+
+def brax_env_fns(name: str, backend: str = "mjx", **kwargs) -> EnvFns:
+    """Wrap `brax_env(name, backend)` as pure single-env functions."""
+    env = brax_env(name, backend, **kwargs)
 
     def reset(key):
         s = env.reset(key)

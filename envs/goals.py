@@ -15,7 +15,6 @@ Tasks:
 """
 from __future__ import annotations
 
-import warnings
 from typing import Callable, NamedTuple
 
 import jax
@@ -72,10 +71,8 @@ def _point_mass_task() -> GoalTask:
 
 
 def _brax_env(name: str, backend: str):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from brax import envs as brax_envs
-        return brax_envs.get_environment(name, backend=backend)
+    from envs.brax_env import brax_env
+    return brax_env(name, backend)
 
 
 def _reacher_task(backend: str) -> GoalTask:

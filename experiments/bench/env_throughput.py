@@ -35,7 +35,6 @@ import contextlib
 import fcntl
 import os
 import time
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -50,10 +49,8 @@ VARIANTS = ("raw_zero", "raw", "brax_wrapped", "ours_actions", "ours_policy", "o
 
 
 def _brax_env(name: str, backend: str):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from brax import envs as brax_envs
-        return brax_envs.get_environment(name, backend=backend)
+    from envs.brax_env import brax_env
+    return brax_env(name, backend)
 
 
 def build(variant: str, name: str, backend: str, n: int, steps: int):

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|speed|cql|sac|goal|quality|pref|scaling
+#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|sac|goal|quality|pref|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -25,6 +25,23 @@ case $part in
     done
     wait
     for f in "$OUT"/env_*.raw.log; do filter < "$f"; rm -f "$f"; done | tee "$OUT/env_throughput.log" ;;
+  envsolver)
+    # hopper's and halfcheetah's MJX vector step three ways, one process each (XLA_FLAGS is per process),
+    # at 30 envs (one evaluation of 3 seeds x 10 episodes, sequential steps) and 256: MJX as it is (hopper
+    # 11.2 ms a step at 256 envs on an H200, 2026-12-14, against ant's 1.4 ms); MJX with its while loops
+    # (the constraint solver's) in CUDA graphs, so no pass reports its condition to the host; and
+    # mjx-fast (1 solver iteration, 4 line-search ones: another physics, envs/brax_env.py)
+    rm -rf /tmp/env_barrier
+    solver_run() {
+      XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_FLAGS="${3:-}" timeout ${ENV_LIMIT:-240} python -m experiments.bench.env_throughput \
+        --envs hopper halfcheetah --num-envs 30 256 --backend $2 --variants raw --compile-threads 4 --barrier /tmp/env_barrier \
+        --barrier-count 3 --barrier-timeout 200 --out "$OUT/envsolver_$1.json" > "$OUT/envsolver_$1.raw.log" 2>&1
+    }
+    solver_run mjx mjx &
+    solver_run mjx_while_in_graphs mjx "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" &
+    solver_run mjx-fast mjx-fast &
+    wait
+    for f in "$OUT"/envsolver_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done | tee "$OUT/envsolver.log" ;;
   speed)  # RLHF tokens/s and the goal-example loop's env steps/s, each next to its baseline
     for size in small large; do
       timeout 100 python -m experiments.bench.rlhf_speed --size $size --out "$OUT/rlhf_speed_$size.json" 2>&1 \
