@@ -4,11 +4,12 @@
 "mjx-fast" is MJX with the constraint solver's loops cut to what Brax itself sets for ant on MJX:
 Newton, 1 iteration, 4 line-search iterations (`FAST_MJX_SOLVER`). Brax's hopper, walker2d and
 halfcheetah keep MuJoCo's defaults (Newton, their XML's 4 iterations, 50 line-search iterations),
-and each of those loops is a `while` whose condition the GPU reports to the host every pass: on an
-H200, hopper's vector step took 11.2 ms at 256 envs against ant's 1.4 ms (2026-12-14 throughput
-file), so a 1,000-step evaluation took about 11 s whatever its number of environments. The solver
-then stops earlier, so contacts are resolved less exactly: it is another physics, recorded as its own
-backend in datasets (whose evaluation refuses a different one), never mixed with "mjx"'s numbers.
+and each of those loops is a `while` whose condition XLA's GPU runtime reads back on the host every
+pass, the likely reason why hopper's vector step took 11.2 ms at 256 envs on an H200 against ant's
+1.4 ms (2026-12-14 throughput file): a 1,000-step evaluation costs about 11 s at any number of
+environments. The solver then stops earlier, so contacts are resolved less exactly: it is another
+physics, recorded as its own backend in datasets (whose evaluation refuses a different one), never
+mixed with "mjx"'s numbers.
 Its speed on a GPU is not measured yet.
 """
 from __future__ import annotations

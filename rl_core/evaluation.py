@@ -3,9 +3,9 @@
 `evaluate` runs at most `env.max_episode_steps` vector steps in a `lax.while_loop` and counts each
 environment's first episode only; it stops once every environment's first episode has ended (a
 falling hopper's evaluation then costs its episodes' steps, not 1,000: on a GPU each MJX vector
-step costs about 11 ms whatever the number of environments). It returns the first observations
-too, so that callers can compare a critic's Q(s0, π(s0)) with the discounted Monte-Carlo return
-(the CQL diagnostic).
+step of hopper cost about 11 ms at any number of environments, bench/NOTES.md). It returns the
+first observations too, so that callers can compare a critic's Q(s0, π(s0)) with the discounted
+Monte-Carlo return (the CQL diagnostic).
 """
 from __future__ import annotations
 
