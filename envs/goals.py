@@ -20,6 +20,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs.brax_env import brax_env
 from envs.point_mass import GOAL_RANGE
 
 
@@ -70,13 +71,8 @@ def _point_mass_task() -> GoalTask:
     return GoalTask("point_mass", "point_mass", success, sample, POINT_MASS_RADIUS, at, VELOCITY_DIMS["point_mass"])
 
 
-def _brax_env(name: str, backend: str):
-    from envs.brax_env import brax_env
-    return brax_env(name, backend)
-
-
 def _reacher_task(backend: str) -> GoalTask:
-    env = _brax_env("reacher", backend)
+    env = brax_env("reacher", backend)
 
     def success(obs):
         return jnp.linalg.norm(obs[..., -3:-1], axis=-1) < REACHER_RADIUS
@@ -108,7 +104,7 @@ def _reacher_task(backend: str) -> GoalTask:
 
 
 def _pusher_task(backend: str) -> GoalTask:
-    env = _brax_env("pusher", backend)
+    env = brax_env("pusher", backend)
 
     def success(obs):
         return jnp.linalg.norm(obs[..., 17:19] - obs[..., 20:22], axis=-1) < PUSHER_RADIUS

@@ -42,15 +42,11 @@ import jax.numpy as jnp
 
 import envs
 import envs.registry
+from envs.brax_env import brax_env
 from agents.sac import SACConfig, make_sac
 from rl_core.logging import write_json
 
 VARIANTS = ("raw_zero", "raw", "brax_wrapped", "ours_actions", "ours_policy", "ours_policy_full")
-
-
-def _brax_env(name: str, backend: str):
-    from envs.brax_env import brax_env
-    return brax_env(name, backend)
 
 
 def build(variant: str, name: str, backend: str, n: int, steps: int):
@@ -58,7 +54,7 @@ def build(variant: str, name: str, backend: str, n: int, steps: int):
     key = jax.random.PRNGKey(0)
     if variant.startswith("raw"):
         if name in envs.registry.BRAX_ENVS:
-            env = _brax_env(name, backend)
+            env = brax_env(name, backend)
             reset, raw_step, action_size = env.reset, lambda s, a: (lambda s2: (s2, s2.reward))(env.step(s, a)), \
                 env.action_size
         else:  # a task defined here: its own single-env functions, vmapped, without our wrapper
@@ -78,7 +74,7 @@ def build(variant: str, name: str, backend: str, n: int, steps: int):
 
     if variant == "brax_wrapped":
         from brax.envs.wrappers import training as brax_training
-        env = brax_training.wrap(_brax_env(name, backend), episode_length=1000)
+        env = brax_training.wrap(brax_env(name, backend), episode_length=1000)
         state = jax.jit(env.reset)(jax.random.split(key, n))
         actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, n, env.action_size), minval=-1.0, maxval=1.0)
 

@@ -149,7 +149,8 @@ def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
 def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alone(task_name):
     # same positions, random joint velocities: exactly the velocity dimensions change
     from types import SimpleNamespace
-    from envs.goals import OBS_DIMS, VELOCITY_DIMS, _brax_env
+    from envs.brax_env import brax_env
+    from envs.goals import OBS_DIMS, VELOCITY_DIMS
     from envs.point_mass import observation
     task = make_goal_task(task_name, backend="generalized")
     assert task.velocity_dims == VELOCITY_DIMS[task_name]
@@ -159,7 +160,7 @@ def test_goal_task_velocity_dims_are_the_dims_that_move_with_the_velocities_alon
         still = observation(SimpleNamespace(qpos=q, qvel=jnp.zeros(2)), goal)
         moving = observation(SimpleNamespace(qpos=q, qvel=jax.random.normal(k_qd, (2,))), goal)
     else:
-        env = _brax_env(task_name, "generalized")
+        env = brax_env(task_name, "generalized")
         # a pose near the initial one (not env.reset, which runs op by op: 78 s on pusher)
         q = jnp.asarray(env.sys.init_q) + 0.1 * jax.random.normal(k_q, (env.sys.q_size(),))
         qd = jax.random.normal(k_qd, (env.sys.qd_size(),))
