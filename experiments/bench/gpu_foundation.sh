@@ -31,17 +31,18 @@ case $part in
     # 11.2 ms a step at 256 envs on an H200, 2026-12-14, against ant's 1.4 ms); MJX with its while loops
     # (the constraint solver's) in CUDA graphs, so no pass reports its condition to the host; and
     # mjx-fast (1 solver iteration, 4 line-search ones: another physics, envs/brax_env.py)
-    rm -rf /tmp/env_barrier
+    rm -rf /tmp/env_barrier; mkdir -p "$OUT/envsolver"
     solver_run() {
       XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_FLAGS="${3:-}" timeout ${ENV_LIMIT:-240} python -m experiments.bench.env_throughput \
         --envs hopper halfcheetah --num-envs 30 256 --backend $2 --variants raw --compile-threads 4 --barrier /tmp/env_barrier \
-        --barrier-count 3 --barrier-timeout 200 --out "$OUT/envsolver_$1.json" > "$OUT/envsolver_$1.raw.log" 2>&1
+        --barrier-count 3 --barrier-timeout 200 --out "$OUT/envsolver/$1.json" > "$OUT/envsolver_$1.raw.log" 2>&1
     }
     solver_run mjx mjx &
     solver_run mjx_while_in_graphs mjx "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" &
     solver_run mjx-fast mjx-fast &
     wait
-    for f in "$OUT"/envsolver_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done | tee "$OUT/envsolver.log" ;;
+    for f in "$OUT"/envsolver_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done | tee "$OUT/envsolver.log"
+    pack envsolver ;;  # so that a call running envsolver then quality returns at most 8 files (fifty-ninth session lost quality's archive)
   speed)  # RLHF tokens/s and the goal-example loop's env steps/s, each next to its baseline
     for size in small large; do
       timeout 100 python -m experiments.bench.rlhf_speed --size $size --out "$OUT/rlhf_speed_$size.json" 2>&1 \
