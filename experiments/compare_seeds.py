@@ -83,12 +83,15 @@ def seed_values(where: str, curve: dict, final: dict, metric: str, last: int) ->
 
 
 def config_label(summary: dict, i: int) -> str:
-    """"cql_alpha=5" for configuration i of a sweep (its grid's values; sweeps written before sweep.json
-    named its grid are labelled by every field that is not a reported value)."""
+    """"cql_alpha=5" for configuration i of a sweep (its grid's values, after its dataset in a --datasets
+    sweep: "dataset=medium,cql_alpha=5"; sweeps written before sweep.json named its grid are labelled by
+    every field that is not a reported value)."""
     cfg = summary["configs"][i]
     names = summary.get("grid") or [k for k, v in cfg.items() if isinstance(v, (int, float))
                                     and not k.endswith(("_mean", "_std")) and k not in ("q_s0", "mc_discounted_return")]
-    return ",".join(f"{n}={cfg[n]:g}" for n in names if n in cfg) or f"cfg{i}"
+    dataset = [f"dataset={cfg['dataset']}"] if isinstance(cfg.get("dataset"), str) else []  # a --datasets sweep's
+    parts = dataset + [f"{n}={cfg[n]:g}" for n in names if n in cfg]
+    return ",".join(parts) or f"cfg{i}"
 
 
 def read_run(path: str, metric: str, last: int) -> tuple[np.ndarray, dict, tuple | None]:

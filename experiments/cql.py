@@ -41,11 +41,13 @@ ALGOS = ("cql", "bc", "sac", "iql")
 RESUME_MAY_CHANGE = ("steps", "devices", "distributed")
 
 
+DATASETS = ("random", "medium", "expert", "medium-replay", "medium-expert")  # experiments.collect's files
+
+
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="hopper", choices=envs.available())
-    p.add_argument("--dataset", default="medium-replay",
-                   choices=("random", "medium", "expert", "medium-replay", "medium-expert"))
+    p.add_argument("--dataset", default="medium-replay", choices=DATASETS)
     p.add_argument("--dataset-path", default=None, help="our .h5, a D4RL .hdf5 or a Minari folder")
     p.add_argument("--data-dir", default="data")
     p.add_argument("--algo", default="cql", choices=ALGOS)
@@ -370,8 +372,9 @@ def place_runs(args, carry, vmapped_step, num_runs: int):
 def make_eval_fn(args, agent, q_fn, ds, group, num_runs: int | None = None, reward_scale: float = 1.0):
     """A host-side eval function over a vmapped carry: evaluates every run's deterministic policy.
 
-    The critics learned rewards multiplied by `reward_scale`; their Q(s0, π(s0)) is divided by it,
-    so that it compares with the discounted return of the environment's own reward.
+    The critics learned rewards multiplied by `reward_scale` (one factor, or one per run when the runs
+    trained on different datasets); their Q(s0, π(s0)) is divided by it, so that it compares with the
+    discounted return of the environment's own reward.
 
     `group(per_run: dict[str, np.ndarray [R]]) -> dict[str, np.ndarray]` reshapes per-run values
     (e.g. into [configs, seeds]); the returned summary holds means and stds over the last axis.

@@ -11,16 +11,27 @@ configuration, mean ± std over seeds), `sweep.png` (those as bars, beside each 
 learning curve) and `sweep.json` (also each seed's value at the last evaluation, `per_seed`, and at
 every evaluation, `per_seed_curve`). Configurations compare seed by seed with
 `python -m experiments.compare_seeds LOG_DIR` (a permutation test against the first).
+
 A report rebuilt by --resume after a kill during its writing comes from the log: the per-seed scores from
 metrics.csv, the per-configuration training metrics (`training`: cql_gap, alpha_prime) from the driver's
 per-run history (`run_history.npz`).
+
+`--datasets medium,medium-replay,medium-expert` adds the dataset as the outermost axis (with or
+without a --grid): every configuration trains on each of the environment's named datasets, all in the
+same program (each run samples its own set: `rl_core.offline.make_multi_dataset_step`), and is
+evaluated in one vectorised rollout with the others.
+The datasets must share their reference scores (one collection's); each row names its `dataset`.
+(An MJX hopper step costs 11.9 ms at 256 envs against 10.2 ms at 30 on an H200, bench/NOTES.md,
+fifty-ninth session, so the evaluation of several datasets' runs costs about what one's does.)
 """
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import envs
@@ -29,7 +40,7 @@ from experiments import cql as cql_cmd
 from rl_core import driver, sweep
 from rl_core import hparams as hp_lib
 from rl_core.logging import plot_mean_se, save_figure, write_json, write_text
-from rl_core.offline import make_offline_step
+from rl_core.offline import make_multi_dataset_step, make_offline_step
 
 
 def parse_grid(specs: list[str]) -> dict[str, list[float]]:
@@ -50,42 +61,103 @@ def parse_grid(specs: list[str]) -> dict[str, list[float]]:
     return out
 
 
+def parse_datasets(specs: list[str], args) -> list[str]:
+    """['medium,medium-replay'] -> ['medium', 'medium-replay'] (empty without --datasets), with clear errors."""
+    names = [n.strip() for spec in specs for n in spec.split(",") if n.strip()]
+    if specs and not names:
+        raise SystemExit("--datasets: no dataset named")
+    unknown = [n for n in names if n not in cql_cmd.DATASETS]
+    if unknown:
+        raise SystemExit(f"--datasets: unknown dataset {', '.join(unknown)}; choose from {', '.join(cql_cmd.DATASETS)}")
+    if len(set(names)) != len(names):
+        raise SystemExit(f"--datasets: a dataset is named twice ({', '.join(names)}); each would train twice")
+    if names and args.dataset_path:
+        raise SystemExit("--datasets names generated datasets (in --data-dir); it cannot be combined with --dataset-path")
+    return names
+
+
+def load_datasets(args, names: list[str], spec) -> list[tuple]:
+    """[(name, dataset, reward scale)] for --datasets (each as `experiments.cql` would load it), else the one
+    dataset of --dataset / --dataset-path as [(None, dataset, scale)]. Several must share reference scores,
+    since one normalisation scores every run."""
+    out = []
+    for name in names or [None]:
+        one = argparse.Namespace(**{**vars(args), "dataset": name or args.dataset})
+        ds, scale = cql_cmd.scale_rewards(one, cql_cmd.load_or_generate(one, spec))
+        cql_cmd.check_backend(one, ds)
+        if args.batch_size > ds.size:
+            raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset"
+                             + (f" {name}" if name else "") + f" ({ds.size} transitions)")
+        out.append((name, ds, scale))
+    refs = [tuple(d.metadata.get(k) for k in ("ref_min_score", "ref_max_score")) for _, d, _ in out]
+    for (name, _, _), r in zip(out[1:], refs[1:]):
+        if r != refs[0]:
+            raise ValueError(f"--datasets: {name}'s reference scores (ref_min_score, ref_max_score) = {r} differ from "
+                             f"{out[0][0]}'s {refs[0]}; one sweep scores every run with one normalisation, so "
+                             "its datasets must come from one collection")
+    return out
+
+
+def run_layout(num_datasets: int, grid_configs: list[dict], seeds: int) -> tuple[list[dict], np.ndarray]:
+    """(configurations, each run's dataset index) with the dataset as the outermost axis: configuration
+    i is (dataset i // G, grid_configs[i % G]), and its seeds are runs i*S ... i*S + S-1 (`sweep.batch`'s
+    config-major order)."""
+    configs = [cfg for _ in range(num_datasets) for cfg in grid_configs]
+    return configs, np.repeat(np.arange(num_datasets), len(grid_configs) * seeds)
+
+
+def _fmt(v) -> str:
+    return v if isinstance(v, str) else f"{v:g}"
+
+
 def main(argv=None) -> dict:
     argv = list(sys.argv[1:] if argv is None else argv)
-    grid_specs, rest = [], []
+    grid_specs, dataset_specs, rest = [], [], []
     it = iter(argv)
     for a in it:
         if a == "--grid":
             grid_specs.append(next(it, ""))
         elif a.startswith("--grid="):
             grid_specs.append(a[len("--grid="):])
+        elif a == "--datasets":
+            dataset_specs.append(next(it, ""))
+        elif a.startswith("--datasets="):
+            dataset_specs.append(a[len("--datasets="):])
         else:
             rest.append(a)
-    if not grid_specs:
-        raise SystemExit("experiments.sweep needs at least one --grid name=v1,v2,...")
+    if not grid_specs and not dataset_specs:
+        raise SystemExit("experiments.sweep needs at least one --grid name=v1,v2,... or --datasets name1,name2,...")
     args = cql_cmd.parse(rest)
+    names = parse_datasets(dataset_specs, args)
     sweep.initialize_distributed(args.distributed)  # before anything touches a device
     if "--log-dir" not in rest:
-        args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{args.dataset}")
+        args.log_dir = os.path.join("runs", f"sweep-{args.algo}-{args.env}-{'+'.join(names or [args.dataset])}")
     grid = parse_grid(grid_specs)
     lagrange_only = sorted(set(grid) & set(LAGRANGE_ONLY_HPARAMS))
     if lagrange_only and not (args.algo == "cql" and args.lagrange):
         raise SystemExit(f"--grid {', '.join(lagrange_only)} acts in cql's Lagrange mode only: add --lagrange")
-    configs = sweep.grid(**grid)
+    grid_configs = sweep.grid(**grid)
 
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
     agent, base, q_fn = cql_cmd.build_agent(args)
-    for cfg in configs:  # every configuration checked by the agent's init, naming the bad field, before the data
+    for cfg in grid_configs:  # every configuration checked by the agent's init, naming the bad field, before the data
         agent.init(jax.random.PRNGKey(0), env1.spec, hp_lib.replace(base, **cfg))
-    ds, scale = cql_cmd.scale_rewards(args, cql_cmd.load_or_generate(args, env1.spec))
+    loaded = load_datasets(args, names, env1.spec)  # [(name or None, dataset, reward scale)]
+    configs, which = run_layout(len(loaded), grid_configs, args.seeds)
+    ds = loaded[0][1]  # the reference scores, shared (load_datasets checks)
     hp, keys, index = sweep.batch(base, configs, cql_cmd.seed_list(args))  # the seeds the report records
-    init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
-    carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
+    if names:
+        init, step = make_multi_dataset_step(agent, [d.as_transitions() for _, d, _ in loaded], args.batch_size)
+        carry = jax.vmap(init, in_axes=(0, None, 0, 0))(keys, env1.spec, hp, jnp.asarray(which, jnp.int32))
+    else:  # one dataset: the carry of experiments.cql, so checkpoints of earlier sweeps still resume
+        init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
+        carry = jax.vmap(init, in_axes=(0, None, 0))(keys, env1.spec, hp)
     carry, step_fn, runs = cql_cmd.place_runs(args, carry, jax.vmap(step), len(index))
     n_cfg = len(configs)
+    scales = np.asarray([loaded[w][2] for w in which])
     inner = cql_cmd.make_eval_fn(args, agent, q_fn, ds,
                                  lambda per_run: {k: np.reshape(v, (n_cfg, args.seeds)) for k, v in per_run.items()},
-                                 runs, reward_scale=scale)
+                                 runs, reward_scale=scales if len(loaded) > 1 else float(scales[0]))
 
     score = inner.score  # normalized_score where the dataset has reference scores, else return
 
@@ -102,7 +174,9 @@ def main(argv=None) -> dict:
         num_iterations=args.steps, chunk_size=min(args.eval_every, args.steps), log_dir=args.log_dir,
         eval_every_chunks=1, resume=args.resume, checkpoint_every_s=60 * args.checkpoint_minutes,
         progress=not args.no_progress,
-        settings={**cql_cmd.resume_settings(args, ds), "grid": grid}, settings_defaults=driver.flag_defaults(args)),
+        settings={**cql_cmd.resume_settings(args, ds), "grid": grid,
+                  **({"datasets": names, "dataset_sha256": [d.fingerprint() for _, d, _ in loaded]} if names else {})},
+        settings_defaults=driver.flag_defaults(args)),
         eval_fn=eval_fn,
         params_of=lambda c: c.agent)
     done = cql_cmd.finished_report(args, result, "sweep.json")
@@ -112,7 +186,7 @@ def main(argv=None) -> dict:
     training = last_chunk_training(result.run_history, n_cfg, args.seeds)
     rows = []
     for i, cfg in enumerate(configs):
-        row = dict(cfg)
+        row = ({"dataset": loaded[i // len(grid_configs)][0]} if names else {}) | dict(cfg)
         for k in ("normalized_score_mean", "normalized_score_std", "return_mean", "return_std", "q_s0",
                   "mc_discounted_return"):
             if f"eval/cfg{i}/{k}" in last:
@@ -126,7 +200,8 @@ def main(argv=None) -> dict:
             row["training"] = {k: {"mean": float(np.mean(v[i])), "per_seed": v[i].tolist()}
                                for k, v in training.items()}
         rows.append(row)
-    summary = {"algo": args.algo, "env": args.env, "dataset": args.dataset_path or args.dataset, "seeds": args.seeds,
+    summary = {"algo": args.algo, "env": args.env, "dataset": "+".join(names) if names else args.dataset_path or args.dataset,
+               "seeds": args.seeds,
                "seed_list": cql_cmd.seed_list(args),  # every configuration's
                "updates": args.steps, "grid": list(grid), "configs": rows, "runs": len(index),
                "compiled_step_traces": result.trace_count,
@@ -154,14 +229,14 @@ def write(args, rows, metric, summary):
 
     reported = ("q_s0", "mc_discounted_return", "per_seed", "per_seed_curve", "training")
     names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in reported]
-    labels = [", ".join(f"{n}={r[n]:g}" for n in names) for r in rows]
+    labels = [", ".join(f"{n}={_fmt(r[n])}" for n in names) for r in rows]
     # the training metrics that differ between a sweep's configurations and explain its scores
     shown = [k for k in ("cql_gap", "alpha_prime") if k in rows[0].get("training", {})
              and (k != "alpha_prime" or args.lagrange)]
     header = names + [f"{metric} (mean ± std)", "Q(s0,π(s0))", "MC return"] + [f"{k} (last chunk)" for k in shown]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
-        lines.append("| " + " | ".join([f"{r[n]:g}" for n in names]
+        lines.append("| " + " | ".join([_fmt(r[n]) for n in names]
                                        + [f"{r[metric + '_mean']:.1f} ± {r[metric + '_std']:.1f}",
                                           f"{r['q_s0']:.2f}" if "q_s0" in r else "n/a",
                                           f"{r['mc_discounted_return']:.2f}"]
@@ -171,7 +246,7 @@ def write(args, rows, metric, summary):
     fig, (ax, ax_curves) = plt.subplots(1, 2, figsize=(max(4, 1.2 * len(rows)) + 5, 3.8))
     ax.bar(range(len(rows)), [r[metric + "_mean"] for r in rows], yerr=[r[metric + "_std"] for r in rows], capsize=4)
     ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right")
-    ax.set(ylabel=f"final {metric}", title=f"{args.algo} on {args.env} {args.dataset_path or args.dataset} "
+    ax.set(ylabel=f"final {metric}", title=f"{args.algo} on {args.env} {summary['dataset']} "
                                            f"({args.seeds} seeds)")
     for r, label in zip(rows, labels):  # each configuration's learning curve: the mean of its seeds' curves
         curve = r.get("per_seed_curve") or {}

@@ -155,6 +155,43 @@ def sample_from_arrays(data: Any, key: jax.Array, batch_size: int) -> Any:
     return jax.tree.map(lambda x: x[idx], data)
 
 
+def _packable(leaf) -> bool:
+    """Whether float32 holds every value of `leaf` exactly (bools, floats of <= 32 bits, small integers)."""
+    dt = jnp.dtype(leaf.dtype)
+    if dt == jnp.bool_ or (jnp.issubdtype(dt, jnp.floating) and dt.itemsize <= 4):
+        return True
+    if jnp.issubdtype(dt, jnp.integer) and not isinstance(leaf, jax.core.Tracer):
+        return leaf.size == 0 or int(np.abs(np.asarray(leaf)).max()) < 2**24
+    return False
+
+
+def _flat_leaves(data: Any, name: str):
+    leaves, treedef = jax.tree.flatten(data)
+    if not leaves:
+        raise ValueError(f"{name}: data has no arrays")
+    n = leaves[0].shape[0]
+    for i, leaf in enumerate(leaves):
+        if leaf.ndim == 0 or leaf.shape[0] != n:
+            raise ValueError(f"{name}: leaf {i} has shape {leaf.shape}, expected a leading axis of {n}")
+    return leaves, treedef, n
+
+
+def _pack(leaves, n: int, packed: list[int]):
+    """The packed leaves as one float32 matrix [n, F], and the others ({index: array})."""
+    matrix = jnp.concatenate([jnp.asarray(leaves[i]).reshape(n, -1).astype(jnp.float32) for i in packed], axis=1)
+    return matrix, {i: jnp.asarray(leaf) for i, leaf in enumerate(leaves) if i not in packed}
+
+
+def _unpack(rows, loose_rows, leaves, packed, widths, treedef, batch_size: int):
+    out, start = [None] * len(leaves), 0
+    for i, w in zip(packed, widths):
+        out[i] = rows[:, start:start + w].reshape((batch_size,) + leaves[i].shape[1:]).astype(leaves[i].dtype)
+        start += w
+    for i, v in loose_rows.items():
+        out[i] = v
+    return jax.tree.unflatten(treedef, out)
+
+
 def make_packed_sampler(data: Any) -> Callable[[jax.Array, int], Any]:
     """`sample(key, batch_size)`, equal to `sample_from_arrays(data, key, batch_size)`, from one gather.
 
@@ -163,36 +200,56 @@ def make_packed_sampler(data: Any) -> Callable[[jax.Array, int], Any]:
     gather is a separate kernel. Booleans and integers come back with their own dtype and value.
     Leaves that float32 cannot hold exactly (float64, integers beyond 2^24) are gathered on their own.
     """
-    leaves, treedef = jax.tree.flatten(data)
-    if not leaves:
-        raise ValueError("make_packed_sampler: data has no arrays")
-    n = leaves[0].shape[0]
-    for i, leaf in enumerate(leaves):
-        if leaf.ndim == 0 or leaf.shape[0] != n:
-            raise ValueError(f"make_packed_sampler: leaf {i} has shape {leaf.shape}, expected a leading axis of {n}")
-
-    def packable(leaf) -> bool:
-        dt = jnp.dtype(leaf.dtype)
-        if dt == jnp.bool_ or (jnp.issubdtype(dt, jnp.floating) and dt.itemsize <= 4):
-            return True
-        if jnp.issubdtype(dt, jnp.integer) and not isinstance(leaf, jax.core.Tracer):
-            return leaf.size == 0 or int(np.abs(np.asarray(leaf)).max()) < 2**24
-        return False
-
-    packed = [i for i, leaf in enumerate(leaves) if packable(leaf)]
+    leaves, treedef, n = _flat_leaves(data, "make_packed_sampler")
+    packed = [i for i, leaf in enumerate(leaves) if _packable(leaf)]
     widths = [int(math.prod(leaves[i].shape[1:])) for i in packed]
-    matrix = jnp.concatenate([jnp.asarray(leaves[i]).reshape(n, -1).astype(jnp.float32) for i in packed], axis=1)
-    loose = {i: jnp.asarray(leaf) for i, leaf in enumerate(leaves) if i not in packed}
+    matrix, loose = _pack(leaves, n, packed)
 
     def sample(key: jax.Array, batch_size: int) -> Any:
         idx = jax.random.randint(key, (batch_size,), 0, n)
-        rows = matrix[idx]
-        out, start = [None] * len(leaves), 0
-        for i, w in zip(packed, widths):
-            out[i] = rows[:, start:start + w].reshape((batch_size,) + leaves[i].shape[1:]).astype(leaves[i].dtype)
-            start += w
-        for i, leaf in loose.items():
-            out[i] = leaf[idx]
-        return jax.tree.unflatten(treedef, out)
+        return _unpack(matrix[idx], {i: leaf[idx] for i, leaf in loose.items()}, leaves, packed, widths, treedef,
+                       batch_size)
+
+    return sample
+
+
+def make_stacked_sampler(datasets: list[Any]) -> Callable[[jax.Array, int, jax.Array], Any]:
+    """`sample(key, batch_size, which)`: a batch from dataset `which` (an int, traced or not) of several.
+
+    The datasets (pytrees of one structure whose leaves have the same shape past the leading axis,
+    of any lengths) are packed as `make_packed_sampler` packs one, zero-padded to the longest and
+    stacked, so a vmap over runs can train each run on its own dataset in one program. A batch from
+    dataset d is the one `make_packed_sampler(datasets[d])` draws with the same key: the index is
+    drawn below that dataset's own length, so the padding is never sampled.
+    """
+    if not datasets:
+        raise ValueError("make_stacked_sampler: no datasets")
+    flat = [_flat_leaves(d, f"make_stacked_sampler: dataset {j}") for j, d in enumerate(datasets)]
+    leaves, treedef, _ = flat[0]
+    for j, (other, tdef, _) in enumerate(flat[1:], 1):
+        if tdef != treedef:
+            raise ValueError(f"make_stacked_sampler: dataset {j} has another structure than dataset 0 "
+                             f"({tdef} against {treedef})")
+        for i, (a, b) in enumerate(zip(leaves, other)):
+            if a.shape[1:] != b.shape[1:] or jnp.dtype(a.dtype) != jnp.dtype(b.dtype):
+                raise ValueError(f"make_stacked_sampler: leaf {i} of dataset {j} is {b.dtype}{list(b.shape[1:])} "
+                                 f"per row, dataset 0's is {a.dtype}{list(a.shape[1:])}")
+    sizes = [n for _, _, n in flat]
+    longest = max(sizes)
+    packed = [i for i in range(len(leaves)) if all(_packable(f[0][i]) for f in flat)]
+    widths = [int(math.prod(leaves[i].shape[1:])) for i in packed]
+
+    def padded(x, n):
+        return jnp.concatenate([x, jnp.zeros((longest - n,) + x.shape[1:], x.dtype)]) if n < longest else x
+
+    mats, looses = zip(*(_pack(lv, n, packed) for lv, _, n in flat))
+    matrix = jnp.stack([padded(m, n) for m, n in zip(mats, sizes)])  # [D, longest, F]
+    loose = {i: jnp.stack([padded(lo[i], n) for lo, n in zip(looses, sizes)]) for i in looses[0]}
+    size = jnp.asarray(sizes, jnp.int32)
+
+    def sample(key: jax.Array, batch_size: int, which) -> Any:
+        idx = jax.random.randint(key, (batch_size,), 0, size[which])
+        return _unpack(matrix[which, idx], {i: v[which, idx] for i, v in loose.items()}, leaves, packed, widths,
+                       treedef, batch_size)
 
     return sample

@@ -6,8 +6,12 @@
 For every env the datasets are generated first if absent (`experiments.collect`, in --data-dir).
 Every (env, dataset, algo) entry is one `experiments.cql` run with its seeds vmapped. Finished
 entries are appended to --results (JSON) as they complete, and entries already there are skipped,
-so the benchmark can be spread over several sessions. At the end it prints the table (normalised
-score mean ± std, Q(s0, π(s0)) against the discounted MC return) and checks the targets:
+so the benchmark can be spread over several sessions. With --vmap-datasets, each (env, algo) is instead
+one `experiments.sweep --datasets ...` program: every dataset's seeds train side by side and are
+evaluated in one vectorised rollout (an MJX hopper step at 256 envs costs 1.2x one at 30 on an H200),
+and its rows are what separate runs report (to 1e-4 on the CPU: tests/experiments/test_cql_command.py; a
+wider program rounds differently, so long runs drift apart like any two samples). At the end it prints the
+table (normalised score mean ± std, Q(s0, π(s0)) against the discounted MC return) and checks the targets:
 - CQL ≥ BC on every dataset, and CQL ≥ BC + 10 points on the medium-replay sets, on the last
   evaluation and, where both rows have their per-seed curves, also on the mean over the last three
   evaluations (one evaluation of one seed swings by tens of points; both verdicts are printed);
@@ -18,11 +22,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 
 import jax
 
 from experiments import collect, compare_seeds
 from experiments import cql as cql_cmd
+from experiments import sweep as sweep_cmd
 from rl_core.logging import read_json, write_json
 
 
@@ -96,6 +102,8 @@ def main(argv=None):
     p.add_argument("--merge", nargs="+", default=None, metavar="RESULTS",
                    help="only merge these results files (one per process, as gpu_foundation.sh quality writes them) "
                         "into --results and print the table; an entry in two files is refused")
+    p.add_argument("--vmap-datasets", action="store_true",
+                   help="train each algorithm on all --datasets of an env in one program (experiments.sweep --datasets)")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="passed on to experiments.cql")
     args = p.parse_args(argv)
     if args.merge:
@@ -112,12 +120,20 @@ def main(argv=None):
                           "--out", args.data_dir, "--no-progress", "--resume"]  # a killed generation continues
                          + (["--updates-per-step", str(args.collect_updates_per_step)]
                             if args.collect_updates_per_step else []))
+        if args.vmap_datasets:
+            for algo in args.algos:
+                todo = [d for d in args.datasets if (env, d, algo, args.label) not in done]
+                if todo:
+                    rows += vmapped_entries(args, env, algo, todo)
+                    write_json(args.results, rows)
+            continue
         for d in args.datasets:
             for algo in args.algos:
                 if (env, d, algo, args.label) in done:
                     continue
                 log_dir = os.path.join(os.path.dirname(os.path.abspath(args.results)),
                                        f"{algo}-{env}-{d}" + (f"-{args.label}" if args.label else ""))
+                t0 = time.monotonic()
                 s = cql_cmd.main(["--env", env, "--dataset", d, "--algo", algo, "--backend", args.backend,
                                   "--data-dir", args.data_dir, "--seeds", str(args.seeds), "--steps", str(args.steps),
                                   "--eval-every", str(args.eval_every), "--log-dir", log_dir, "--no-progress"]
@@ -129,10 +145,29 @@ def main(argv=None):
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
                              "per_seed": s.get("final_per_seed", {}), "per_seed_curve": s.get("per_seed_curve"),
-                             "device": jax.devices()[0].device_kind})
+                             "device": jax.devices()[0].device_kind,
+                             "seconds": time.monotonic() - t0})  # compilation, training and evaluations
                 write_json(args.results, rows)
     print(table(rows, args.overestimate_factor))
     return rows
+
+
+def vmapped_entries(args, env: str, algo: str, todo: list[str]) -> list[dict]:
+    """The rows of `algo` on the datasets `todo` of `env`, trained as one vmapped program."""
+    log_dir = os.path.join(os.path.dirname(os.path.abspath(args.results)),
+                           f"{algo}-{env}-{'+'.join(todo)}" + (f"-{args.label}" if args.label else ""))
+    t0 = time.monotonic()
+    s = sweep_cmd.main(["--env", env, "--datasets", ",".join(todo), "--algo", algo, "--backend", args.backend,
+                        "--data-dir", args.data_dir, "--seeds", str(args.seeds), "--steps", str(args.steps),
+                        "--eval-every", str(args.eval_every), "--log-dir", log_dir, "--no-progress"] + list(args.extra))
+    return [{"env": env, "dataset": c["dataset"], "algo": algo, "label": args.label, "extra": list(args.extra),
+             "seeds": args.seeds, "updates": args.steps, "vmapped_with": todo,
+             "score": c.get("normalized_score_mean", float("nan")), "score_std": c.get("normalized_score_std", float("nan")),
+             "q_s0": c.get("q_s0", float("nan")), "mc": c["mc_discounted_return"],
+             "per_seed": c.get("per_seed", {}), "per_seed_curve": c.get("per_seed_curve"),
+             "device": jax.devices()[0].device_kind,
+             "seconds": time.monotonic() - t0}  # the whole program's, every dataset's row the same
+            for c in s["configs"]]
 
 
 def table(rows: list[dict], factor: float) -> str:

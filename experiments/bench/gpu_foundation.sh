@@ -110,7 +110,9 @@ case $part in
     # side by side (the GPU time-slices between them); each writes its own results file as it finishes,
     # so a call cut by its limit keeps the finished entries; merged at the end.
     # QUALITY_RUNS="medium:cql medium:cql:bf16:--critic-dtype,bfloat16" names the entries (dataset:algo[:label[:flags]],
-    # flags comma-separated); default: every dataset x cql bc sac iql, in the priority order below.
+    # flags comma-separated); default: every dataset x cql bc sac iql, in the priority order below. Datasets joined
+    # by + are one program (cql_quality --vmap-datasets): "medium+medium-replay+medium-expert:cql" trains the three
+    # sets' seeds side by side and evaluates them in one rollout (untimed on a GPU as of the fifty-ninth session).
     # QUALITY_DATA=.quality_data/hopper (a carried folder): its datasets are used and nothing is collected
     # (the collection's time on the GPU is unmeasured: 200k SAC steps did not finish in 200 s on an H200,
     # fifty-seventh session); medium-expert, the largest, may be left out: it is rebuilt from medium and expert.
@@ -118,7 +120,9 @@ case $part in
     T0=$(date +%s)
     if [[ -n ${QUALITY_DATA:-} ]]; then
       mkdir -p data && cp "$QUALITY_DATA"/$env-*.h5 "$QUALITY_DATA"/$env-summary.json data/
-      [[ -f data/$env-medium-expert.h5 ]] || python -m experiments.collect --env $env --out data --rebuild-medium-expert 2>&1 | filter
+      # (only where medium and expert came: walker2d's three files do not fit one carry, so a call may bring some)
+      [[ -f data/$env-medium-expert.h5 || ! -f data/$env-medium.h5 || ! -f data/$env-expert.h5 ]] \
+        || python -m experiments.collect --env $env --out data --rebuild-medium-expert 2>&1 | filter
       cp data/$env-summary.json "$OUT/quality_collect_$env.log"
     else
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${QUALITY_COLLECT_LIMIT:-300} python -m experiments.collect --env $env \
@@ -126,23 +130,26 @@ case $part in
         --updates-per-step ${QUALITY_COLLECT_UPDATES:-32} --out data 2>&1 | tr '\r' '\n' | grep -v -i -E "warp|ncon|warn" | awk '!/it\/s/ || ++n % 100 == 1' > "$OUT/quality_collect_$env.log"  # every 100th progress line: a cut collection says how far it got
     fi
     echo "datasets: $(( $(date +%s) - T0 )) s"; tail -4 "$OUT/quality_collect_$env.log"
-    for d in medium medium-replay medium-expert; do  # else every entry's process would generate its own
-      [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish${QUALITY_DATA:+, or $QUALITY_DATA lacks it}"; exit 1; }
-    done
-    # the entries evaluate in the datasets' physics (cql refuses another): a carried folder's is read from its medium set
-    backend=${QUALITY_BACKEND:-$(python -c "import sys; from rl_core import datasets; print(datasets.load(sys.argv[1]).metadata.get('backend', 'mjx'))" data/$env-medium.h5 2>/dev/null || echo mjx)}
-    echo "backend: $backend"
     # default order = priority (medium-replay is where CQL must beat BC by 10): at most QUALITY_PARALLEL
     # processes at once, each started with what is left of QUALITY_LIMIT, so a call cut by its limit still
     # holds the first entries finished rather than every entry cut at the same fraction
     runs=${QUALITY_RUNS:-$(for d in medium-replay medium medium-expert; do for a in cql bc sac iql; do echo "$d:$a"; done; done)}
+    needed=$(for run in $runs; do d=${run%%:*}; echo "${d//+/ }"; done | tr ' ' '\n' | sort -u)
+    for d in $needed; do  # else every entry's process would generate its own
+      [[ -f data/$env-$d.h5 ]] || { echo "no data/$env-$d.h5: the collection did not finish${QUALITY_DATA:+, or $QUALITY_DATA lacks it}"; exit 1; }
+    done
+    # the entries evaluate in the datasets' physics (cql refuses another): a carried folder's is read from its data
+    first=$(echo "$needed" | head -1)
+    backend=${QUALITY_BACKEND:-$(python -c "import sys; from rl_core import datasets; print(datasets.load(sys.argv[1]).metadata.get('backend', 'mjx'))" data/$env-$first.h5 2>/dev/null || echo mjx)}
+    echo "backend: $backend"
     running=0; tags=()
     for run in $runs; do
       IFS=: read -r d algo label flags <<< "$run"
-      tag="${d}_${algo}${label:+_$label}"; tags+=("$tag")
+      tag="${d//+/_}_${algo}${label:+_$label}"; tags+=("$tag")
+      vmap=""; [[ $d == *+* ]] && vmap="--vmap-datasets"  # medium+medium-replay+medium-expert:cql, one program
       left=$(( ${QUALITY_LIMIT:-570} - ($(date +%s) - T0) ))
       (( left > 60 )) || { echo "entry $tag: not started, ${left} s left"; continue; }
-      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets $d \
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets ${d//+/ } $vmap \
         --backend $backend --algos $algo --seeds ${QUALITY_SEEDS:-3} --steps ${QUALITY_STEPS:-100000} --eval-every ${QUALITY_EVAL_EVERY:-10000} \
         --data-dir data ${label:+--label $label} --results "$OUT/quality_$env/$tag.json" \
         --extra --eval-episodes 10 ${flags//,/ } > "$OUT/quality_${env}_$tag.raw.log" 2>&1 &

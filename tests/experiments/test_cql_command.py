@@ -330,3 +330,53 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     capsys.readouterr()
     cql_cmd.parse(TINY + ["--algo", "iql", "--cql-alpha", "3"])  # runs, but says the flag does nothing there
     assert "--cql-alpha acts in --algo cql only; iql ignores it" in capsys.readouterr().err
+
+
+def test_a_sweep_over_datasets_is_one_program_whose_rows_are_the_separate_runs(dataset_path, tmp_path):
+    # --datasets: the dataset as the sweep's outermost axis, every run sampling its own set (of another
+    # size) in one program; a row is what `experiments.cql` on that dataset alone reports
+    from experiments import sweep as sweep_cmd
+    from experiments.bench import cql_quality
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(dataset_path, data / "inverted_pendulum-medium.h5")
+    env = envs.make("inverted_pendulum", 4, backend="generalized", max_episode_steps=50)
+    other = collect_dataset(env, uniform_policy(env), jax.random.PRNGKey(7), 600,
+                            {"env": "inverted_pendulum", "ref_min_score": 5.0, "ref_max_score": 50.0})
+    datasets.save(str(data / "inverted_pendulum-medium-replay.h5"), other)
+    # the quality benchmark's --vmap-datasets: one `experiments.sweep --datasets` program per algorithm (BC, the
+    # cheapest to compile: what is tested is each run's sampling, which every algorithm shares)
+    common = TINY + ["--data-dir", str(data), "--algo", "bc"]
+    results = tmp_path / "q" / "r.json"
+    rows = cql_quality.main(["--envs", "inverted_pendulum", "--datasets", "medium", "medium-replay", "--algos", "bc",
+                             "--seeds", "2", "--steps", "60", "--eval-every", "30", "--data-dir", str(data),
+                             "--backend", "generalized", "--vmap-datasets", "--results", str(results),
+                             "--extra", *TINY[TINY.index("--eval-episodes"):TINY.index("--no-progress")]])
+    assert [(r["dataset"], r["algo"], r["vmapped_with"]) for r in rows] == [
+        ("medium", "bc", ["medium", "medium-replay"]), ("medium-replay", "bc", ["medium", "medium-replay"])]
+    both = json.load(open(results.parent / "bc-inverted_pendulum-medium+medium-replay" / "sweep.json"))
+    assert both["runs"] == 4 and both["compiled_step_traces"] == 1 and both["dataset"] == "medium+medium-replay"
+    alone = cql_cmd.main(common + ["--dataset", "medium-replay", "--log-dir", str(tmp_path / "alone")])
+    np.testing.assert_allclose(rows[1]["per_seed_curve"]["normalized_score"],
+                               alone["per_seed_curve"]["normalized_score"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rows[1]["mc"], alone["final"]["mc_discounted_return"], rtol=1e-4)
+    assert rows[1]["per_seed"]["return"] != rows[0]["per_seed"]["return"]  # the medium rows: the other set
+    from experiments import compare_seeds  # its configurations compare seed by seed, labelled by their dataset
+    cmp = compare_seeds.main([str(results.parent / "bc-inverted_pendulum-medium+medium-replay"), "--last", "2"])
+    assert [g["label"] for g in cmp["groups"]] == ["dataset=medium", "dataset=medium-replay"]
+    with pytest.raises(ValueError, match="datasets was"):  # a resume must name the same datasets
+        sweep_cmd.main(common + ["--datasets", "medium-replay,medium", "--seeds", "2", "--steps", "60",
+                                 "--log-dir", str(results.parent / "bc-inverted_pendulum-medium+medium-replay"),
+                                 "--resume"])
+    # with a --grid, the dataset is the outermost axis (sweep.batch's config-major runs)
+    configs, which = sweep_cmd.run_layout(2, [{"actor_lr": 3e-4}, {"actor_lr": 1e-4}], seeds=3)
+    assert configs == [{"actor_lr": 3e-4}, {"actor_lr": 1e-4}] * 2 and which.tolist() == [0] * 6 + [1] * 6
+    # bad input names its field
+    for bad, message in ((["--datasets", "medium,medium"], "named twice"), (["--datasets", "mediun"], "unknown dataset mediun"),
+                         (["--datasets", "medium", "--dataset-path", dataset_path], "cannot be combined with --dataset-path")):
+        with pytest.raises(SystemExit, match=message):
+            sweep_cmd.main(common + bad + ["--log-dir", str(tmp_path / "bad")])
+    datasets.save(str(data / "inverted_pendulum-expert.h5"), other.replace(
+        metadata={**other.metadata, "ref_max_score": 60.0}))
+    with pytest.raises(ValueError, match="expert's reference scores .* differ from medium's"):
+        sweep_cmd.main(common + ["--datasets", "medium,expert", "--log-dir", str(tmp_path / "bad")])

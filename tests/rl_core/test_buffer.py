@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rl_core.buffer import make_packed_sampler, make_trajectory_buffer, sample_from_arrays
+from rl_core.buffer import make_packed_sampler, make_stacked_sampler, make_trajectory_buffer, sample_from_arrays
 from rl_core.types import Transition
 
 
@@ -121,3 +121,29 @@ def test_packed_sampler_returns_the_same_batch_as_per_leaf_gathers():
             np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
     with pytest.raises(ValueError, match="leading axis"):
         make_packed_sampler({"a": jnp.zeros((4, 2)), "b": jnp.zeros((3,))})
+
+
+def test_stacked_sampler_draws_each_datasets_own_batches_and_never_its_padding():
+    # datasets of different lengths, one with a loose (unpackable) leaf; dataset d under any `which`,
+    # traced under vmap or not, gives make_packed_sampler(datasets[d])'s batch for the same key
+    def data(n, seed):
+        k = jax.random.split(jax.random.PRNGKey(seed), 3)
+        return {"obs": jax.random.normal(k[0], (n, 3)), "done": jax.random.bernoulli(k[1], 0.3, (n,)),
+                "id": jnp.arange(n) + (2**25 if seed == 2 else 0)}  # dataset 2's ids need their own gather
+    sets = [data(40, 0), data(90, 1), data(7, 2)]
+    stacked = make_stacked_sampler(sets)
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    vmapped = jax.jit(jax.vmap(lambda k, w: stacked(k, 64, w)))(keys, jnp.arange(3))
+    for d, ds in enumerate(sets):
+        want = make_packed_sampler(ds)(keys[d], 64)
+        got = stacked(keys[d], 64, d)
+        for name in want:
+            np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(want[name]))
+            np.testing.assert_array_equal(np.asarray(vmapped[name][d]), np.asarray(want[name]))
+            assert got[name].dtype == want[name].dtype
+        ids = np.asarray(got["id"]) - (2**25 if d == 2 else 0)
+        assert ids.max() < ds["obs"].shape[0]  # below its own length: no padding row
+    with pytest.raises(ValueError, match="leaf 0 of dataset 1 is float32\\[4\\] per row, dataset 0's is float32\\[3\\]"):
+        make_stacked_sampler([{"a": jnp.zeros((4, 3))}, {"a": jnp.zeros((5, 4))}])
+    with pytest.raises(ValueError, match="dataset 1 has another structure"):
+        make_stacked_sampler([{"a": jnp.zeros((4, 3))}, {"b": jnp.zeros((5, 3))}])
