@@ -59,6 +59,12 @@ def parse(argv=None):
     p.add_argument("--rebuild-medium-expert", action="store_true",
                    help="only write <out>/<env>-medium-expert.h5 again from the medium and expert sets there "
                         "(e.g. after copying the datasets without it: it is the largest)")
+    p.add_argument("--compact", action="store_true",
+                   help="write the datasets in rl_core.datasets.COMPACT_FORMAT (lossless, about 40%% smaller: "
+                        "next_observations only where they are not the next row's observation)")
+    p.add_argument("--compact-files", nargs="+", default=None, metavar="H5",
+                   help="only rewrite these files of ours in the compact format, each replaced atomically once its "
+                        "rewritten copy has loaded back to the same arrays (fingerprint)")
     driver.add_checkpoint_flag(p)
     args = p.parse_args(argv)
     driver.check_flags(p, args, at_least={"sac_steps": 1, "size": 1, "num_envs": 1, "updates_per_step": 1, "hidden": 1,
@@ -79,15 +85,42 @@ def join_medium_expert(medium: datasets.OfflineDataset, expert: datasets.Offline
                                                    "policy": "medium followed by expert"})
 
 
-def _save_with_returns(path: str, ds: datasets.OfflineDataset, refs: dict) -> None:
+def _save_with_returns(path: str, ds: datasets.OfflineDataset, refs: dict, compact: bool = False) -> None:
     ds.metadata.update(refs)
     if "policy_returns" not in ds.metadata:
         rets = ds.episode_returns()
         ds.metadata["policy_returns"] = {"mean": float(rets.mean()), "std": float(rets.std()), "episodes": int(rets.size)}
-    datasets.save(path, ds)
+    datasets.save(path, ds, compact=compact)
 
 
-def rebuild_medium_expert(out: str, env_name: str) -> str:
+def compact_files(paths: list[str]) -> list[dict]:
+    """Rewrites each of our files in COMPACT_FORMAT, in place: the copy is written beside it, loaded back and
+    compared with the original's fingerprint before it replaces the original, so nothing is lost if any step
+    fails. D4RL and Minari files are refused (their own readers expect their own layout)."""
+    import tempfile
+    out = []
+    for path in paths:
+        ds = datasets.load(path)
+        if ds.metadata.get("source") == "d4rl-hdf5" or "minari" in str(ds.metadata.get("source", "")):
+            raise ValueError(f"{path}: not a file of ours (source {ds.metadata.get('source')!r}); --compact-files "
+                             "rewrites only rl_core.datasets files")
+        before = os.path.getsize(path)
+        fd, tmp = tempfile.mkstemp(prefix=".compact-", suffix=".h5", dir=os.path.dirname(os.path.abspath(path)))
+        os.close(fd)
+        try:
+            datasets.save(tmp, ds, compact=True)
+            if datasets.load(tmp).fingerprint() != ds.fingerprint():
+                raise RuntimeError(f"{path}: the compact copy did not load back to the same arrays; the file is kept")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        out.append({"path": path, "bytes_before": before, "bytes_after": os.path.getsize(path)})
+        print(f"{path}: {before / 1e6:.1f} MB -> {out[-1]['bytes_after'] / 1e6:.1f} MB", flush=True)
+    return out
+
+
+def rebuild_medium_expert(out: str, env_name: str, compact: bool = False) -> str:
     """Writes <out>/<env>-medium-expert.h5 again from <out>/<env>-{medium,expert}.h5, the same file the generation
     wrote (so a copy of the datasets can leave it out: it is the two joined, the largest of the five). Refuses two
     files that are not of one generation (other env, backend, seed, SAC run or reference returns)."""
@@ -110,14 +143,16 @@ def rebuild_medium_expert(out: str, env_name: str) -> str:
     if medium.metadata.get("env") not in (None, env_name):
         raise ValueError(f"{paths['medium']} holds env {medium.metadata['env']!r}, not --env {env_name!r}")
     refs = {k: medium.metadata[k] for k in ("ref_min_score", "ref_max_score") if k in medium.metadata}
-    _save_with_returns(target, join_medium_expert(medium, expert), refs)
+    _save_with_returns(target, join_medium_expert(medium, expert), refs, compact=compact)
     return target
 
 
 def main(argv=None) -> dict:
     args = parse(argv)
+    if args.compact_files:
+        return {"compacted": compact_files(args.compact_files)}
     if args.rebuild_medium_expert:
-        path = rebuild_medium_expert(args.out, args.env)
+        path = rebuild_medium_expert(args.out, args.env, compact=args.compact)
         print(f"wrote {path}")
         return {"files": {"medium-expert": {"path": path}}}
     run_dir = os.path.join(args.out, f"{args.env}{RUN_DIR_SUFFIX}")
@@ -158,7 +193,7 @@ def main(argv=None) -> dict:
     result = driver.run(step, carry, driver.DriverConfig(
         num_iterations=iterations, chunk_size=chunk, eval_every_chunks=1, progress=not args.no_progress,
         log_dir=run_dir, resume=args.resume, tensorboard=False, checkpoint_every_s=60 * args.checkpoint_minutes,
-        settings=driver.command_settings(args, may_change=("size", "out")),
+        settings=driver.command_settings(args, may_change=("size", "out", "compact", "compact_files")),
         settings_defaults=driver.flag_defaults(args)),
         eval_fn=snapshot, params_of=lambda c: c.agent)
     final = result.carry
@@ -200,7 +235,7 @@ def main(argv=None) -> dict:
     for kind in KINDS:
         ds = out[kind]
         path = os.path.join(args.out, f"{args.env}-{kind}.h5")
-        _save_with_returns(path, ds, refs)
+        _save_with_returns(path, ds, refs, compact=args.compact)
         summary["files"][kind] = {"path": path, "transitions": ds.size,
                                   "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
     agent_path = os.path.join(args.out, f"{args.env}-expert-sac.msgpack")

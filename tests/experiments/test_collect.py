@@ -43,8 +43,11 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
     copy.mkdir()
     for k in ("medium", "expert"):
         shutil.copy(os.path.join(out, f"point_mass-{k}.h5"), copy)
-    collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert"])
+    collect.main(["--env", "point_mass", "--out", str(copy), "--rebuild-medium-expert", "--compact"])
     again = datasets.load(str(copy / "point_mass-medium-expert.h5"), spec)
+    import h5py
+    with h5py.File(copy / "point_mass-medium-expert.h5") as f:  # --compact: the same arrays, the smaller format
+        assert f.attrs["format"] == datasets.COMPACT_FORMAT
     assert again.metadata == loaded["medium-expert"].metadata
     for key, arr in loaded["medium-expert"].arrays().items():
         np.testing.assert_array_equal(again.arrays()[key], arr)

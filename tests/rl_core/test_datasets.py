@@ -149,3 +149,43 @@ def test_minari_folder_loads(tmp_path):
     assert ds.terminals[2] and ds.timeouts[7] and not ds.timeouts[2]
     with pytest.raises(DatasetError, match="not a Minari dataset"):
         datasets.load(str(tmp_path))
+
+
+def test_compact_format_rebuilds_the_same_arrays_and_refuses_a_corrupt_row_list(tmp_path):
+    # a trajectory-ordered set: s' is the next row's observation inside an episode, another one at its ends
+    n, rng = 400, np.random.default_rng(1)
+    obs = rng.normal(size=(n + 1, 3)).astype(np.float32)
+    obs[5, 0] = -0.0  # bitwise: a -0.0 successor of a 0.0 observation is not "the same"
+    nxt = obs[1:].copy()
+    nxt[4, 0] = 0.0
+    ends = [99, 199, 299, n - 1]
+    for e in ends[:-1]:
+        nxt[e] = rng.normal(size=3)  # the episode's last s'; the next row is a reset
+    ds = _ds(n, observations=obs[:n], next_observations=nxt, terminals=np.isin(np.arange(n), ends[:2]),
+             timeouts=np.isin(np.arange(n), ends[2:]))
+    plain, compact = tmp_path / "plain.h5", tmp_path / "compact.h5"
+    datasets.save(str(plain), ds)
+    datasets.save(str(compact), ds, compact=True)
+    back = datasets.load(str(compact), SPEC)
+    assert back.fingerprint() == ds.fingerprint() and back.metadata == ds.metadata
+    for k in datasets.KEYS:
+        np.testing.assert_array_equal(back.arrays()[k].view(np.uint8), ds.arrays()[k].view(np.uint8))
+    with h5py.File(compact) as f:
+        assert f.attrs["format"] == datasets.COMPACT_FORMAT and "next_observations" not in f
+        assert f["next_observations_rows"][()].tolist() == [4, 99, 199, 299, n - 1]
+    assert os.path.getsize(compact) < os.path.getsize(plain)  # (small here: HDF5 overhead; walker2d medium-replay 22.3 -> 13.1 MB)
+    for field, bad, message in (("next_observations_rows", np.array([4, 99, 98, 299, n - 1]), "ascend strictly"),
+                                ("next_observations_rows", np.array([4, 99, 199, 299, n - 2]), "end at the last row"),
+                                ("next_observations_at_rows", np.zeros((5, 2), np.float32), "one observation per")):
+        broken = tmp_path / f"broken-{field}.h5"
+        with h5py.File(compact) as src, h5py.File(broken, "w") as dst:
+            for k in src:
+                dst.create_dataset(k, data=bad if k == field else src[k][()])
+            dst.attrs.update(dict(src.attrs))
+        with pytest.raises(DatasetError, match=f"field '{field}'.*{message}"):
+            datasets.load(str(broken))
+    # experiments.collect --compact-files rewrites files of ours in place, losing nothing
+    from experiments import collect
+    got = collect.main(["--compact-files", str(plain)])["compacted"]
+    assert got[0]["bytes_after"] < got[0]["bytes_before"] and datasets.load(str(plain)).fingerprint() == ds.fingerprint()
+    assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []
