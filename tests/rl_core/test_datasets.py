@@ -189,3 +189,10 @@ def test_compact_format_rebuilds_the_same_arrays_and_refuses_a_corrupt_row_list(
     got = collect.main(["--compact-files", str(plain)])["compacted"]
     assert got[0]["bytes_after"] < got[0]["bytes_before"] and datasets.load(str(plain)).fingerprint() == ds.fingerprint()
     assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []
+    d4rl = tmp_path / "hopper-medium-v2.hdf5"  # D4RL's readers expect their layout: not rewritten
+    with h5py.File(d4rl, "w") as f:
+        for k in datasets.KEYS:
+            f[k] = ds.arrays()[k]
+    with pytest.raises(ValueError, match="not a file of ours \\(source 'd4rl-hdf5'\\)"):
+        collect.main(["--compact-files", str(d4rl)])
+    assert datasets.load(str(d4rl)).fingerprint() == ds.fingerprint()
