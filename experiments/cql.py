@@ -261,6 +261,19 @@ def scale_rewards(args, ds: datasets.OfflineDataset) -> tuple[datasets.OfflineDa
     return ds.replace(rewards=(np.asarray(ds.rewards, np.float64) * scale).astype(np.float32)), scale
 
 
+def load_dataset(args, spec, name: str | None = None) -> tuple[datasets.OfflineDataset, float]:
+    """(dataset, reward scale) of --dataset-path or of the generated set `name` (default --dataset), as
+    training uses it: loaded or generated, its rewards scaled under --normalize-reward, and checked
+    against --backend and --batch-size."""
+    one = args if name is None else argparse.Namespace(**{**vars(args), "dataset": name})
+    ds, scale = scale_rewards(one, load_or_generate(one, spec))
+    check_backend(one, ds)
+    if args.batch_size > ds.size:
+        raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset" + (f" {name}" if name else "")
+                         + f" ({ds.size} transitions)")
+    return ds, scale
+
+
 def resume_settings(args, ds: datasets.OfflineDataset) -> dict:
     """What a --resume must match (driver.check_settings): every flag but RESUME_MAY_CHANGE, and the data
     itself (`dataset_sha256`), so a dataset regenerated or relabelled under the same path is not
@@ -272,10 +285,7 @@ def main(argv=None) -> dict:
     args = parse(argv)
     sweep.initialize_distributed(args.distributed)  # before anything touches a device
     env1 = envs.make(args.env, 1, backend=args.backend, max_episode_steps=args.episode_length)
-    ds, scale = scale_rewards(args, load_or_generate(args, env1.spec))
-    check_backend(args, ds)
-    if args.batch_size > ds.size:
-        raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset ({ds.size} transitions)")
+    ds, scale = load_dataset(args, env1.spec)
     agent, hparams, q_fn = build_agent(args)
     init, step = make_offline_step(agent, ds.as_transitions(), args.batch_size)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seed_list(args)])

@@ -26,7 +26,6 @@ fifty-ninth session, so the evaluation of several datasets' runs costs about wha
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -80,15 +79,7 @@ def load_datasets(args, names: list[str], spec) -> list[tuple]:
     """[(name, dataset, reward scale)] for --datasets (each as `experiments.cql` would load it), else the one
     dataset of --dataset / --dataset-path as [(None, dataset, scale)]. Several must share reference scores,
     since one normalisation scores every run."""
-    out = []
-    for name in names or [None]:
-        one = argparse.Namespace(**{**vars(args), "dataset": name or args.dataset})
-        ds, scale = cql_cmd.scale_rewards(one, cql_cmd.load_or_generate(one, spec))
-        cql_cmd.check_backend(one, ds)
-        if args.batch_size > ds.size:
-            raise ValueError(f"--batch-size {args.batch_size} is larger than the dataset"
-                             + (f" {name}" if name else "") + f" ({ds.size} transitions)")
-        out.append((name, ds, scale))
+    out = [(name, *cql_cmd.load_dataset(args, spec, name)) for name in names or [None]]
     refs = [tuple(d.metadata.get(k) for k in ("ref_min_score", "ref_max_score")) for _, d, _ in out]
     for (name, _, _), r in zip(out[1:], refs[1:]):
         if r != refs[0]:
