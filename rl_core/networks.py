@@ -6,6 +6,7 @@ Deliberately left out: recurrent and convolutional encoders.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable, Sequence
 
@@ -29,26 +30,34 @@ def _sum_to(x: jax.Array, shape: tuple) -> jax.Array:
     return jnp.sum(x, axis=axes, keepdims=True) if axes else x
 
 
-@jax.custom_vjp
-def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array) -> jax.Array:
+def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array, out_dtype: Any = None) -> jax.Array:
     """`x @ w` whose gradient w.r.t. `w` counts only the output rows where `gate` is 1.
 
     The gradient w.r.t. `x` is the ordinary one. The output's rows are `x`'s rows broadcast against
     `gate` (e.g. x [B, 1, d] with gate [n] gives [B, n, features]: one state row serving n actions,
     as in `ConcatDense`). One forward pass then serves two losses: one that trains the weights, and
     one that needs only the input gradient, through weights it treats as constants (the actor's
-    loss through the critic, `CQLConfig.merged_actor_pass`).
+    loss through the critic, `CQLConfig.merged_actor_pass`). `out_dtype` (e.g. float32 for bf16
+    operands) is the accumulation and output dtype; the gradients are computed in the operands' dtype.
     """
-    return _gated_fwd(x, w, gate)[0]
+    return _gated_matmul(x, w, gate, None if out_dtype is None else jnp.dtype(out_dtype))
 
 
-def _gated_fwd(x, w, gate):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _gated_matmul(x, w, gate, out_dtype):
+    return _gated_fwd(x, w, gate, out_dtype)[0]
+
+
+def _gated_fwd(x, w, gate, out_dtype):
     rows = jnp.broadcast_shapes(x.shape[:-1], gate.shape)
-    return jnp.broadcast_to(x @ w, rows + w.shape[-1:]), (x, w, gate)
+    y = x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
+    return jnp.broadcast_to(y, rows + w.shape[-1:]), (x, w, gate)
 
 
-def _gated_bwd(res, g):
+def _gated_bwd(out_dtype, res, g):
     x, w, gate = res
+    if out_dtype is not None:  # the cotangent back in the operands' dtype, as for an ordinary matmul
+        g = g.astype(jnp.result_type(x, w))
     out_shape = x.shape[:-1] + w.shape[-1:]
     dx = (_sum_to(g, out_shape) @ w.T.astype(g.dtype)).astype(x.dtype)
     gg = _sum_to(g * gate[..., None].astype(g.dtype), out_shape)
@@ -56,11 +65,14 @@ def _gated_bwd(res, g):
     return dx, dw.astype(w.dtype), jnp.zeros_like(gate)
 
 
-gated_matmul.defvjp(_gated_fwd, _gated_bwd)
+_gated_matmul.defvjp(_gated_fwd, _gated_bwd)
 
 
-def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None) -> jax.Array:
-    return x @ w if gate is None else gated_matmul(x, w, gate)
+def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None, out_dtype: Any = None) -> jax.Array:
+    """`x @ w`, gated (see `gated_matmul`) unless `gate` is None; `out_dtype`: accumulate and return in it."""
+    if gate is not None:
+        return gated_matmul(x, w, gate, out_dtype)
+    return x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
 
 
 @jax.custom_vjp
@@ -86,19 +98,25 @@ def _add_bias(y: jax.Array, bias: jax.Array, gate: jax.Array | None) -> jax.Arra
 
 
 class GatedDense(nn.Module):
-    """`nn.Dense` (same parameters) with an optional `param_grad_gate`: see `gated_matmul`."""
+    """`nn.Dense` (same parameters) with an optional `param_grad_gate`: see `gated_matmul`.
+
+    `out_dtype` (e.g. float32 under a bf16 `dtype`): the matmul's operands are in `dtype`, its
+    accumulation, output and bias add in `out_dtype`.
+    """
 
     features: int
     kernel_init: Callable = nn.initializers.lecun_normal()
     dtype: Any = None
+    out_dtype: Any = None
 
     @nn.compact
     def __call__(self, x: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(x, jnp.float32)
-        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate)
-        return _add_bias(y, bias.astype(dtype), param_grad_gate)
+        out_dtype = self.out_dtype or dtype
+        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate, out_dtype)
+        return _add_bias(y, bias.astype(out_dtype), param_grad_gate)
 
 
 class ConcatDense(nn.Module):
@@ -114,6 +132,7 @@ class ConcatDense(nn.Module):
     features: int
     kernel_init: Callable = nn.initializers.lecun_normal()
     dtype: Any = None
+    out_dtype: Any = None  # as in `GatedDense`
 
     @nn.compact
     def __call__(self, parts: Sequence[jax.Array], param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -121,12 +140,14 @@ class ConcatDense(nn.Module):
         kernel = self.param("kernel", self.kernel_init, (sum(sizes), self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
-        out, start = (bias.astype(dtype) if param_grad_gate is None else None), 0
+        out_dtype = self.out_dtype or dtype
+        out, start = (bias.astype(out_dtype) if param_grad_gate is None else None), 0
         for part, size in zip(parts, sizes):
-            term = _matmul(part.astype(dtype), kernel[start:start + size].astype(dtype), param_grad_gate)
+            term = _matmul(part.astype(dtype), kernel[start:start + size].astype(dtype), param_grad_gate,
+                           self.out_dtype)
             out = term if out is None else out + term
             start += size
-        return out if param_grad_gate is None else _add_bias(out, bias.astype(dtype), param_grad_gate)
+        return out if param_grad_gate is None else _add_bias(out, bias.astype(out_dtype), param_grad_gate)
 
 
 class MLP(nn.Module):
@@ -142,7 +163,11 @@ class MLP(nn.Module):
     layer_norm: bool = False
     orthogonal: bool = False
     final_scale: float = 1.0
-    dtype: Any = None  # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32
+    # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32. The output layer
+    # takes its operands in this dtype but accumulates, adds its bias and returns in float32: a bf16
+    # output would round a Q value near 240 to a whole number (bf16 keeps 8 significant bits), an
+    # error the size of a step's reward in every TD target (sixtieth session; see agents/cql.py)
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x, param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -153,12 +178,16 @@ class MLP(nn.Module):
         kinit = orthogonal_init() if self.orthogonal else nn.initializers.lecun_normal()
         sizes = list(self.hidden_sizes) + ([self.output_size] if self.output_size is not None else [])
         for i, size in enumerate(sizes):
-            if i == len(self.hidden_sizes):  # the output layer
+            output_layer = i == len(self.hidden_sizes)
+            if output_layer:
                 kinit = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
+            out_dtype = jnp.float32 if output_layer and self.dtype is not None else None  # see `dtype`
             if isinstance(x, (tuple, list)):
-                x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x, param_grad_gate)
-            elif param_grad_gate is not None:  # same parameters as nn.Dense
-                x = GatedDense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x, param_grad_gate)
+                x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, out_dtype=out_dtype,
+                                name=f"Dense_{i}")(x, param_grad_gate)
+            elif param_grad_gate is not None or out_dtype is not None:  # same parameters as nn.Dense
+                x = GatedDense(size, kernel_init=kinit, dtype=self.dtype, out_dtype=out_dtype,
+                               name=f"Dense_{i}")(x, param_grad_gate)
             else:
                 x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
             if i < len(self.hidden_sizes):

@@ -62,6 +62,41 @@ def test_bf16_critic_compute_keeps_f32_params_and_outputs_close_values():
     np.testing.assert_allclose(q16, q32, rtol=0.05, atol=0.05)
 
 
+def test_bf16_critic_output_layer_accumulates_and_returns_float32():
+    # bf16 keeps 8 significant bits, so a bf16 output would put a Q value near 240 on whole numbers:
+    # with the last layer's weights at zero and its bias at 240.3, the bf16 critic must still say 240.3,
+    # on the plain, the split-first-layer and the gated (merged actor pass) paths
+    from rl_core.networks import MLP
+    obs, act = jax.random.normal(jax.random.PRNGKey(1), (8, 4)), jnp.ones((8, 3, 2)) * 0.5
+    net = CriticEnsemble((32, 32), num_critics=2, dtype=jnp.bfloat16)
+    params = net.init(jax.random.PRNGKey(0), obs, act[:, 0])
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    out_kernel = [p for p, _ in flat if "Dense_2" in jax.tree_util.keystr(p) and "kernel" in jax.tree_util.keystr(p)]
+    assert out_kernel, [jax.tree_util.keystr(p) for p, _ in flat]
+    def set_out(path, x):
+        k = jax.tree_util.keystr(path)
+        if "Dense_2" in k:
+            return jnp.zeros_like(x) if "kernel" in k else jnp.full_like(x, 240.3)
+        return x
+    params = jax.tree_util.tree_map_with_path(set_out, params)
+    for q in (net.apply(params, obs, act[:, 0]), net.apply(params, obs[:, None], act)):
+        assert q.dtype == jnp.float32
+        np.testing.assert_array_equal(np.asarray(q), np.float32(240.3))
+    mlp = MLP((16,), 1, dtype=jnp.bfloat16)
+    p = mlp.init(jax.random.PRNGKey(0), obs)
+    p = jax.tree_util.tree_map_with_path(lambda path, x: jnp.full_like(x, 240.3) if "Dense_1" in jax.tree_util.keystr(path)
+                                         and "bias" in jax.tree_util.keystr(path) else x, p)
+    gate = (jnp.arange(8) < 4).astype(jnp.float32)
+    plain, gated = mlp.apply(p, obs), mlp.apply(p, obs, gate)
+    np.testing.assert_array_equal(np.asarray(gated), np.asarray(plain))
+    # gradients through the gated float32 output: the weights' only from gated rows, the input's from all
+    f = lambda p, x, g: jnp.sum(mlp.apply(p, x, g) ** 2)
+    gw = jax.grad(f)(p, obs, gate)
+    gw_rows = jax.grad(lambda p: jnp.sum(mlp.apply(p, obs[:4]) ** 2))(p)
+    for a, b in zip(jax.tree.leaves(gw), jax.tree.leaves(gw_rows)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-2, atol=2e-2)
+
+
 def test_critic_scores_many_actions_per_state_without_copying_the_state():
     # obs [B, 1, d_s] against actions [B, n, d_a] (the split first layer) equals the explicit copy.
     net = CriticEnsemble((16, 16), num_critics=2)
