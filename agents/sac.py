@@ -48,7 +48,7 @@ class SACConfig(NamedTuple):
     orthogonal: bool = False
     backup_entropy: bool = True  # subtract α log π(a'|s') in the backup
     autotune_alpha: bool = True
-    critic_dtype: str | None = None  # e.g. "bfloat16": critic matmuls in bf16, parameters and losses in f32
+    critic_dtype: str | None = None  # e.g. "bfloat16": critic matmuls in bf16, parameters, Q outputs and losses in f32
     # Adam on one concatenated vector per parameter tree (optax.flatten): the same arithmetic in a
     # few large kernels instead of one small one per leaf. A speed option for the GPU (cql_speed).
     flat_optimizer: bool = False

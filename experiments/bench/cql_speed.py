@@ -176,7 +176,7 @@ def main(argv=None):
     p.add_argument("--dataset-size", type=int, default=1_000_000)
     p.add_argument("--precision", nargs="+", default=["default", "bf16-critic"],
                    help="jax matmul precision(s) (default, high, highest, bfloat16, tensorfloat32, float32), or "
-                        "bf16-critic: default precision with the critics computed in bfloat16")
+                        "bf16-critic: default precision with the critics computed in bfloat16 (their Q output in float32)")
     p.add_argument("--variant", nargs="+", default=["fused", "sequential"],
                    choices=["fused", "sequential", "fused-flat", "fused-merged"],
                    help="fused: one backward pass per update and one packed batch gather (the default agent); "
