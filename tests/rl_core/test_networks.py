@@ -65,7 +65,7 @@ def test_bf16_critic_compute_keeps_f32_params_and_outputs_close_values():
 def test_bf16_critic_output_layer_accumulates_and_returns_float32():
     # bf16 keeps 8 significant bits, so a bf16 output would put a Q value near 240 on whole numbers:
     # with the last layer's weights at zero and its bias at 240.3, the bf16 critic must still say 240.3,
-    # on the plain, the split-first-layer and the gated (merged actor pass) paths
+    # on the plain and the split-first-layer paths; the gated path (merged actor pass) must equal the plain
     from rl_core.networks import MLP
     obs, act = jax.random.normal(jax.random.PRNGKey(1), (8, 4)), jnp.ones((8, 3, 2)) * 0.5
     net = CriticEnsemble((32, 32), num_critics=2, dtype=jnp.bfloat16)
