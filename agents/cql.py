@@ -57,11 +57,12 @@ Speed (experiments/bench/cql_speed.py measures each choice):
 - `critic_dtype="bfloat16"` runs the critics' matmuls and activations in bf16 with float32
   parameters and losses. The output layer takes bf16 operands but accumulates, adds its bias and
   returns Q in float32 (since the sixtieth session): bf16 keeps 8 significant bits, so a bf16 Q near
-  240 (hopper's discounted returns) sits on whole numbers, an error the size of a step's reward in
-  every TD target and in every penalty term. With the bf16 output, hopper medium-replay's CQL scored
-  40.6 ± 7.8 against 67.1 ± 18.8 at float32 (H200, 100k updates, 3 seeds, each bf16 seed below every
-  float32 seed; `experiments/bench/results/2026-12-24j_*`); the float32 output is not yet measured
-  there, nor timed.
+  240 (hopper's discounted returns) sits on whole numbers, a rounding error of up to 0.5 in every TD
+  target and penalty term. With the bf16 output, hopper medium-replay's CQL scored 40.6 ± 7.8 against
+  67.1 ± 18.8 at float32 (H200, 100k updates, 3 seeds, each bf16 seed below every float32 seed;
+  `experiments/bench/results/2026-12-24j_*`). The rounding is unlikely to be the whole cause: it adds
+  about 0.16 to a per-critic squared TD error that was near 18 in that run. The float32 output is
+  not yet measured there, nor timed.
 
 Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
 and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,

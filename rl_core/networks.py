@@ -166,7 +166,7 @@ class MLP(nn.Module):
     # compute dtype of the matmuls (e.g. jnp.bfloat16); parameters stay float32. The output layer
     # takes its operands in this dtype but accumulates, adds its bias and returns in float32: a bf16
     # output would round a Q value near 240 to a whole number (bf16 keeps 8 significant bits), an
-    # error the size of a step's reward in every TD target (sixtieth session; see agents/cql.py)
+    # error of up to 0.5 in every TD target (sixtieth session; see agents/cql.py)
     dtype: Any = None
 
     @nn.compact
