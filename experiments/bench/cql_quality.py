@@ -10,7 +10,9 @@ so the benchmark can be spread over several sessions. With --vmap-datasets, each
 one `experiments.sweep --datasets ...` program: every dataset's seeds train side by side and are
 evaluated in one vectorised rollout (an MJX hopper step at 256 envs costs 1.2x one at 30 on an H200),
 and its rows are what separate runs report (to 1e-4 on the CPU: tests/experiments/test_cql_command.py; a
-wider program rounds differently, so long runs drift apart like any two samples). At the end it prints the
+wider program rounds differently, so long runs drift apart like any two samples). `--grid cql_alpha=1,5,10`
+adds the sweep's grid to that program; each configuration's rows are labelled by their values and checked as
+a labelled setting. At the end it prints the
 table (normalised score mean ± std, Q(s0, π(s0)) against the discounted MC return) and checks the targets:
 - CQL ≥ BC on every dataset, and CQL ≥ BC + 10 points on the medium-replay sets, on the last
   evaluation and, where both rows have their per-seed curves, also on the mean over the last three
@@ -21,6 +23,7 @@ table (normalised score mean ± std, Q(s0, π(s0)) against the discounted MC ret
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 
@@ -104,8 +107,18 @@ def main(argv=None):
                         "into --results and print the table; an entry in two files is refused")
     p.add_argument("--vmap-datasets", action="store_true",
                    help="train each algorithm on all --datasets of an env in one program (experiments.sweep --datasets)")
+    p.add_argument("--grid", nargs="+", default=[], metavar="NAME=V1,V2",
+                   help="with --vmap-datasets: experiments.sweep's --grid (e.g. cql_alpha=1,5,10) in the same program; "
+                        "each row's label is --label followed by its values (e.g. 'alpha cql_alpha=1'), and each "
+                        "label is checked against BC and SAC as --label is")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="passed on to experiments.cql")
     args = p.parse_args(argv)
+    if args.grid and not args.vmap_datasets:
+        p.error("--grid needs --vmap-datasets (the grid trains in the datasets' experiments.sweep program)")
+    try:
+        labels = grid_labels(args.label, args.grid)
+    except ValueError as e:
+        p.error(str(e))
     if args.merge:
         rows = merge(args.merge)
         write_json(args.results, rows)
@@ -122,9 +135,9 @@ def main(argv=None):
                             if args.collect_updates_per_step else []))
         if args.vmap_datasets:
             for algo in args.algos:
-                todo = [d for d in args.datasets if (env, d, algo, args.label) not in done]
+                todo = [d for d in args.datasets if any((env, d, algo, lab) not in done for lab in labels)]
                 if todo:
-                    rows += vmapped_entries(args, env, algo, todo)
+                    rows += [r for r in vmapped_entries(args, env, algo, todo) if _key(r) not in done]
                     write_json(args.results, rows)
             continue
         for d in args.datasets:
@@ -152,15 +165,31 @@ def main(argv=None):
     return rows
 
 
+def grid_label(label: str, values: dict) -> str:
+    """--label followed by one configuration's grid values: ('alpha', {'cql_alpha': 1.0}) -> 'alpha cql_alpha=1'."""
+    return " ".join([label] * bool(label) + [f"{k}={float(v):g}" for k, v in values.items()])
+
+
+def grid_labels(label: str, specs: list[str]) -> list[str]:
+    """Every label a --grid gives (its configurations' product), or [label] without one."""
+    grid = sweep_cmd.parse_grid(specs)
+    return [grid_label(label, dict(zip(grid, combo))) for combo in itertools.product(*grid.values())]
+
+
 def vmapped_entries(args, env: str, algo: str, todo: list[str]) -> list[dict]:
-    """The rows of `algo` on the datasets `todo` of `env`, trained as one vmapped program."""
+    """The rows of `algo` on the datasets `todo` of `env`, trained as one vmapped program (with --grid's
+    configurations beside them, each row labelled by its values)."""
     log_dir = os.path.join(os.path.dirname(os.path.abspath(args.results)),
-                           f"{algo}-{env}-{'+'.join(todo)}" + (f"-{args.label}" if args.label else ""))
+                           f"{algo}-{env}-{'+'.join(todo)}" + (f"-{args.label}" if args.label else "")
+                           + ("-grid" if args.grid else ""))
+    names = list(sweep_cmd.parse_grid(args.grid))
     t0 = time.monotonic()
     s = sweep_cmd.main(["--env", env, "--datasets", ",".join(todo), "--algo", algo, "--backend", args.backend,
                         "--data-dir", args.data_dir, "--seeds", str(args.seeds), "--steps", str(args.steps),
-                        "--eval-every", str(args.eval_every), "--log-dir", log_dir, "--no-progress"] + list(args.extra))
-    return [{"env": env, "dataset": c["dataset"], "algo": algo, "label": args.label, "extra": list(args.extra),
+                        "--eval-every", str(args.eval_every), "--log-dir", log_dir, "--no-progress"]
+                       + [a for spec in args.grid for a in ("--grid", spec)] + list(args.extra))
+    return [{"env": env, "dataset": c["dataset"], "algo": algo,
+             "label": grid_label(args.label, {k: c[k] for k in names}), "extra": list(args.extra),
              "seeds": args.seeds, "updates": args.steps, "vmapped_with": todo,
              "score": c.get("normalized_score_mean", float("nan")), "score_std": c.get("normalized_score_std", float("nan")),
              "q_s0": c.get("q_s0", float("nan")), "mc": c["mc_discounted_return"],

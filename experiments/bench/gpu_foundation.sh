@@ -112,7 +112,8 @@ case $part in
     # QUALITY_RUNS="medium:cql medium:cql:bf16:--critic-dtype,bfloat16" names the entries (dataset:algo[:label[:flags]],
     # flags comma-separated); default: every dataset x cql bc sac iql, in the priority order below. Datasets joined
     # by + are one program (cql_quality --vmap-datasets): "medium+medium-replay+medium-expert:cql" trains the three
-    # sets' seeds side by side and evaluates them in one rollout (untimed on a GPU as of the fifty-ninth session).
+    # sets' seeds side by side and evaluates them in one rollout (sixtieth session, H200: 7 and 5 rows a call against
+    # 4 to 6 with one set an entry). A fifth field adds a grid to that program: "medium+medium-expert:cql:alpha::cql_alpha=1,5,10".
     # QUALITY_DATA=.quality_data/hopper (a carried folder): its datasets are used and nothing is collected
     # (the collection's time on the GPU is unmeasured: 200k SAC steps did not finish in 200 s on an H200,
     # fifty-seventh session); medium-expert, the largest, may be left out: it is rebuilt from medium and expert.
@@ -144,14 +145,17 @@ case $part in
     echo "backend: $backend"
     running=0; tags=()
     for run in $runs; do
-      IFS=: read -r d algo label flags <<< "$run"
+      IFS=: read -r d algo label flags grid <<< "$run"
       tag="${d//+/_}_${algo}${label:+_$label}"; tags+=("$tag")
-      vmap=""; [[ $d == *+* ]] && vmap="--vmap-datasets"  # medium+medium-replay+medium-expert:cql, one program
+      vmap=""; [[ $d == *+* || -n $grid ]] && vmap="--vmap-datasets"  # medium+medium-replay+medium-expert:cql, one program
+      # a fifth field is a grid in the same program, its axes split by ':' (commas stay commas):
+      # "medium+medium-expert:cql:alpha::cql_alpha=1,5,10" labels its rows "alpha cql_alpha=1" and so on
+      gridargs=""; [[ -n $grid ]] && gridargs="--grid ${grid//:/ }"
       left=$(( ${QUALITY_LIMIT:-570} - ($(date +%s) - T0) ))
       (( left > 60 )) || { echo "entry $tag: not started, ${left} s left"; continue; }
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $left python -m experiments.bench.cql_quality --envs $env --datasets ${d//+/ } $vmap \
         --backend $backend --algos $algo --seeds ${QUALITY_SEEDS:-3} --steps ${QUALITY_STEPS:-100000} --eval-every ${QUALITY_EVAL_EVERY:-10000} \
-        --data-dir data ${label:+--label $label} --results "$OUT/quality_$env/$tag.json" \
+        --data-dir data ${label:+--label $label} $gridargs --results "$OUT/quality_$env/$tag.json" \
         --extra --eval-episodes 10 ${flags//,/ } > "$OUT/quality_${env}_$tag.raw.log" 2>&1 &
       running=$(( running + 1 ))
       # 2 at once: on an H200 (fifty-eighth session) six hopper entries side by side finished none in

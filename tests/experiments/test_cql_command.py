@@ -332,6 +332,33 @@ def test_agent_options_reach_each_algorithms_config_and_the_q_diagnostic(monkeyp
     assert "--cql-alpha acts in --algo cql only; iql ignores it" in capsys.readouterr().err
 
 
+def test_quality_grid_entries_are_one_program_labelled_by_their_values(dataset_path, tmp_path):
+    # cql_quality --vmap-datasets --grid: the grid trains in the datasets' program, each configuration's
+    # rows labelled by --label and its values, checked as labelled settings; a rerun finds them done
+    from experiments.bench import cql_quality
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(dataset_path, data / "inverted_pendulum-medium.h5")
+    results = tmp_path / "q" / "r.json"
+    argv = ["--envs", "inverted_pendulum", "--datasets", "medium", "--algos", "bc", "--seeds", "2", "--steps", "60",
+            "--eval-every", "30", "--data-dir", str(data), "--backend", "generalized", "--vmap-datasets",
+            "--label", "lr", "--grid", "actor_lr=3e-4,1e-3", "--results", str(results),
+            "--extra", *TINY[TINY.index("--eval-episodes"):TINY.index("--no-progress")]]
+    rows = cql_quality.main(argv)
+    assert [(r["dataset"], r["label"]) for r in rows] == [("medium", "lr actor_lr=0.0003"), ("medium", "lr actor_lr=0.001")]
+    program = json.load(open(results.parent / "bc-inverted_pendulum-medium-lr-grid" / "sweep.json"))
+    assert program["runs"] == 4 and program["compiled_step_traces"] == 1
+    assert rows[0]["per_seed"]["return"] != rows[1]["per_seed"]["return"]  # two learning rates, two results
+    stamp = os.path.getmtime(results.parent / "bc-inverted_pendulum-medium-lr-grid" / "sweep.json")
+    again = cql_quality.main(argv)  # done: nothing trains again
+    assert [(r["label"], r["score"]) for r in again] == [(r["label"], r["score"]) for r in rows]
+    assert os.path.getmtime(results.parent / "bc-inverted_pendulum-medium-lr-grid" / "sweep.json") == stamp
+    with pytest.raises(SystemExit):  # a grid needs the sweep's program
+        cql_quality.main([a for a in argv if a != "--vmap-datasets"])
+    with pytest.raises(SystemExit):
+        cql_quality.main(argv[:argv.index("--grid") + 1] + ["actor_lr=1,1"] + argv[argv.index("--grid") + 2:])
+
+
 def test_a_sweep_over_datasets_is_one_program_whose_rows_are_the_separate_runs(dataset_path, tmp_path):
     # --datasets: the dataset as the sweep's outermost axis, every run sampling its own set (of another
     # size) in one program; a row is what `experiments.cql` on that dataset alone reports
