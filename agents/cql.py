@@ -60,9 +60,11 @@ Speed (experiments/bench/cql_speed.py measures each choice):
   240 (hopper's discounted returns) sits on whole numbers, a rounding error of up to 0.5 in every TD
   target and penalty term. With the bf16 output, hopper medium-replay's CQL scored 40.6 ± 7.8 against
   67.1 ± 18.8 at float32 (H200, 100k updates, 3 seeds, each bf16 seed below every float32 seed;
-  `experiments/bench/results/2026-12-24j_*`). The rounding is unlikely to be the whole cause: it adds
-  about 0.16 to a per-critic squared TD error that was near 18 in that run. The float32 output is
-  not yet measured there, nor timed.
+  `experiments/bench/results/2026-12-24j_*`). Neither the rounding nor the bf16 hidden layers look
+  like the cause: on a critic fitted to hopper's returns, bf16's error in Q is about 0.5 RMS (0.4%),
+  the old output rounding adding about 0.1, against TD errors near 4 RMS in that run
+  (`experiments/bench/bf16_critic_error.py`). The float32 output is not yet measured on the GPU,
+  nor timed.
 
 Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
 and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,

@@ -295,3 +295,30 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
     assert len(built) == 1 and "program" not in rows[0] and rows[0]["true_return_mean"] == pytest.approx(41.0)
     with pytest.raises(ValueError, match="only synthetic teachers or query selections vmap together"):
         pb.run_entries("point_mass", "budget", [100, 500], None)
+
+
+def test_bf16_critic_error_fits_returns_to_go_and_compares_three_ways(tmp_path):
+    from experiments.bench import bf16_critic_error
+    from rl_core import datasets
+    # returns-to-go restart at every episode end (terminal or timeout)
+    rtg = bf16_critic_error.returns_to_go(np.array([1.0, 2.0, 3.0, 4.0]), np.array([False, True, False, False]), 0.5)
+    np.testing.assert_allclose(rtg, [1 + 0.5 * 2, 2, 3 + 0.5 * 4, 4])
+    rng = np.random.default_rng(0)
+    n = 300
+    ds = datasets.OfflineDataset(
+        observations=rng.normal(size=(n, 3)).astype(np.float32), actions=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        rewards=np.full(n, 3.0, np.float32), next_observations=rng.normal(size=(n, 3)).astype(np.float32),
+        terminals=np.zeros(n, bool), timeouts=(np.arange(n) % 100 == 99), metadata={"env": "toy"})
+    path = str(tmp_path / "toy.h5")
+    datasets.save(path, ds)
+    out = tmp_path / "err.json"
+    report = bf16_critic_error.main(["--dataset", path, "--hidden", "16", "16", "--steps", "300", "--rows", "64",
+                                     "--out", str(out)])
+    assert out.exists() and report["returns_to_go"]["max"] > 100  # values where bf16's spacing is 0.5 or more
+    for name in ("dataset actions", "uniform actions"):
+        r = report[name]
+        assert r["q32_mean"] > 1.0 and np.isfinite(r["bf16_now"]["rms"]) and np.isfinite(r["bf16_output_rounded"]["rms"])
+        assert 0 < r["bf16_now"]["rms"] < 0.05 * abs(r["q32_mean"])  # bf16 is close, not equal
+        assert -1.0 <= r["dq_da_cosine_min"] <= r["dq_da_cosine_mean"] <= 1.0
+    with pytest.raises(SystemExit):
+        bf16_critic_error.main(["--dataset", path, "--steps", "0"])
