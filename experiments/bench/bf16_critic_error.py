@@ -69,18 +69,19 @@ def main(argv=None):
     opt_state = opt.init(params)
 
     @jax.jit
-    def step(params, opt_state, key):
-        idx = jax.random.randint(key, (args.batch_size,), 0, ds.size)
-        loss, g = jax.value_and_grad(lambda p: jnp.mean((net32.apply(p, obs[idx], act[idx]) - rtg[idx]) ** 2))(params)
-        upd, opt_state = opt.update(g, opt_state, params)
-        return optax.apply_updates(params, upd), opt_state, loss
+    def fit(params, opt_state):
+        def step(carry, i):
+            params, opt_state = carry
+            idx = jax.random.randint(jax.random.fold_in(key, i), (args.batch_size,), 0, ds.size)
+            loss, g = jax.value_and_grad(
+                lambda p: jnp.mean((net32.apply(p, obs[idx], act[idx]) - rtg[idx]) ** 2))(params)
+            upd, opt_state = opt.update(g, opt_state, params)
+            return (optax.apply_updates(params, upd), opt_state), loss
+        return jax.lax.scan(step, (params, opt_state), jnp.arange(args.steps))
 
     t0 = time.monotonic()
-    losses = []
-    for i in range(args.steps):
-        params, opt_state, loss = step(params, opt_state, jax.random.fold_in(key, i))
-        if i >= args.steps - 100:
-            losses.append(float(loss))
+    (params, opt_state), losses = fit(params, opt_state)
+    losses = np.asarray(losses)[-100:]
     fit_seconds = time.monotonic() - t0
 
     k_rows, k_act = jax.random.split(jax.random.fold_in(key, 10 ** 6))
