@@ -15,7 +15,12 @@ actions and at uniform random ones (the penalty's proposals):
 - bf16 with its output rounded to bf16, as the output layer did before the sixtieth session:
   emulated by rounding the bf16 network's product to bf16 and adding the bias in bf16.
 It prints the error in Q of each against float32 (RMS and mean), and the agreement of dQ/da (the
-actor's signal) between bf16 and float32. On the CPU XLA accumulates bf16 products in float32, as
+actor's signal) between bf16 and float32. Then the backward pass: the gradient with respect to the
+parameters of two losses on training-sized batches (`--batch-size` rows), in bf16 against float32,
+as the cosine of the whole flattened gradient and the relative error of each layer's kernel
+gradient, over `--grad-batches` batches: the regression loss (the TD loss's shape, squared error
+against the fitted targets plus noise of the TD errors' size, `--td-noise`) and a CQL-style penalty
+(logsumexp of Q over 10 uniform actions minus Q at the dataset action). On the CPU XLA accumulates bf16 products in float32, as
 the GPU's tensor cores do; the rounding of every stored activation is the same on both.
 """
 from __future__ import annotations
@@ -25,6 +30,7 @@ import json
 import time
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -44,6 +50,43 @@ def returns_to_go(rewards: np.ndarray, ends: np.ndarray, discount: float) -> np.
     return out.astype(np.float32)
 
 
+def parameter_gradients(net32, net16, params, obs, act, rtg, key, args) -> dict:
+    """bf16 against float32 parameter gradients of a regression loss and a CQL-style penalty."""
+    n = obs.shape[0]
+
+    def losses(net, p, o, a, y, a_unif):
+        q = net.apply(p, o, a)  # [members, batch]
+        regression = jnp.mean((q - y) ** 2)
+        q_unif = jax.vmap(lambda au: net.apply(p, o, au))(a_unif)  # [10, members, batch]
+        penalty = jnp.mean(jax.nn.logsumexp(q_unif, axis=0) - q)
+        return {"regression (TD-shaped)": regression, "CQL-style penalty": penalty}
+
+    def one(i):
+        kb, kn, ku = jax.random.split(jax.random.fold_in(key, 2 * 10 ** 6 + i), 3)
+        idx = jax.random.randint(kb, (args.batch_size,), 0, n)
+        o, a = obs[idx], act[idx]
+        y = rtg[idx] + args.td_noise * jax.random.normal(kn, rtg[idx].shape)
+        a_unif = jax.random.uniform(ku, (10,) + a.shape, minval=-1.0, maxval=1.0)
+        out = {}
+        for name in ("regression (TD-shaped)", "CQL-style penalty"):
+            g32 = jax.grad(lambda p: losses(net32, p, o, a, y, a_unif)[name])(params)
+            g16 = jax.grad(lambda p: losses(net16, p, o, a, y, a_unif)[name])(params)
+            f32, _ = jax.flatten_util.ravel_pytree(g32)
+            f16, _ = jax.flatten_util.ravel_pytree(g16)
+            mlp32, mlp16 = g32["params"]["VmapQNetwork_0"]["MLP_0"], g16["params"]["VmapQNetwork_0"]["MLP_0"]
+            out[name] = {
+                "cosine": jnp.dot(f32, f16) / (jnp.linalg.norm(f32) * jnp.linalg.norm(f16) + 1e-30),
+                "kernel_relative_error": {
+                    layer: jnp.linalg.norm(mlp16[layer]["kernel"] - mlp32[layer]["kernel"])
+                    / (jnp.linalg.norm(mlp32[layer]["kernel"]) + 1e-30) for layer in sorted(mlp32)}}
+        return out
+
+    per = jax.jit(jax.vmap(one))(jnp.arange(args.grad_batches))
+    return {name: {"cosine_mean": float(r["cosine"].mean()), "cosine_min": float(r["cosine"].min()),
+                   "kernel_relative_error_mean": {k: float(v.mean()) for k, v in r["kernel_relative_error"].items()}}
+            for name, r in per.items()}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dataset", required=True, help="one of our .h5 datasets")
@@ -52,11 +95,17 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--discount", type=float, default=0.99)
     p.add_argument("--rows", type=int, default=4096, help="dataset rows evaluated")
+    p.add_argument("--grad-batches", type=int, default=16, help="batches for the parameter-gradient comparison")
+    p.add_argument("--td-noise", type=float, default=4.0,
+                   help="std of the noise added to the regression targets in the gradient comparison (TD errors "
+                        "are about 4 RMS in hopper's CQL runs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = p.parse_args(argv)
-    if args.steps < 1 or args.batch_size < 1 or args.rows < 1:
-        p.error("--steps, --batch-size and --rows must be positive")
+    if args.steps < 1 or args.batch_size < 1 or args.rows < 1 or args.grad_batches < 1:
+        p.error("--steps, --batch-size, --rows and --grad-batches must be positive")
+    if not args.td_noise >= 0:
+        p.error(f"--td-noise must be >= 0, got {args.td_noise}")
     ds = datasets.load(args.dataset)
     obs, act = jnp.asarray(ds.observations), jnp.asarray(ds.actions)
     ends = np.asarray(ds.terminals).astype(bool) | np.asarray(ds.timeouts).astype(bool)
@@ -117,6 +166,7 @@ def main(argv=None):
             "dq_da_cosine_mean": float(cos.mean()), "dq_da_cosine_min": float(cos.min()),
             "dq_da_cosine_below_0.9": float(jnp.mean(cos < 0.9)),
             "dq_da_relative_error": float(jnp.linalg.norm(g16 - g32) / jnp.linalg.norm(g32))}
+    report["parameter_gradients"] = parameter_gradients(net32, net16, params, obs, act, rtg, key, args)
     print(f"fitted {args.steps} steps in {fit_seconds:.0f} s on {report['device']}: MSE {report['fit_mse_last_100']:.2f} "
           f"(returns-to-go mean {report['returns_to_go']['mean']:.1f}, std {report['returns_to_go']['std']:.1f})")
     print("| actions | Q (float32) | bf16 now: RMS / mean error | bf16 output rounded: RMS / mean | dQ/da cosine "
@@ -127,6 +177,11 @@ def main(argv=None):
         print(f"| {name} | {r['q32_mean']:.1f} | {r['bf16_now']['rms']:.3f} / {r['bf16_now']['mean']:+.3f} | "
               f"{r['bf16_output_rounded']['rms']:.3f} / {r['bf16_output_rounded']['mean']:+.3f} | "
               f"{r['dq_da_cosine_mean']:.4f}, {r['dq_da_cosine_min']:.4f}, {r['dq_da_cosine_below_0.9']:.3f} |")
+    print("| loss | gradient cosine (mean, min over batches) | kernel gradient relative error, per layer (mean) |")
+    print("| --- | --- | --- |")
+    for name, r in report["parameter_gradients"].items():
+        layers = ", ".join(f"{v:.3f}" for v in r["kernel_relative_error_mean"].values())
+        print(f"| {name} | {r['cosine_mean']:.4f}, {r['cosine_min']:.4f} | {layers} |")
     if args.out:
         write_json(args.out, report)
     return report

@@ -320,5 +320,13 @@ def test_bf16_critic_error_fits_returns_to_go_and_compares_three_ways(tmp_path):
         assert r["q32_mean"] > 1.0 and np.isfinite(r["bf16_now"]["rms"]) and np.isfinite(r["bf16_output_rounded"]["rms"])
         assert 0 < r["bf16_now"]["rms"] < 0.05 * abs(r["q32_mean"])  # bf16 is close, not equal
         assert -1.0 <= r["dq_da_cosine_min"] <= r["dq_da_cosine_mean"] <= 1.0
+    grads = report["parameter_gradients"]
+    assert set(grads) == {"regression (TD-shaped)", "CQL-style penalty"}
+    for r in grads.values():  # bf16's parameter gradients point the same way as float32's, not exactly
+        assert 0.9 < r["cosine_min"] <= r["cosine_mean"] < 1.0
+        assert list(r["kernel_relative_error_mean"]) == ["Dense_0", "Dense_1", "Dense_2"]
+        assert all(0 < v < 0.5 for v in r["kernel_relative_error_mean"].values())
     with pytest.raises(SystemExit):
         bf16_critic_error.main(["--dataset", path, "--steps", "0"])
+    with pytest.raises(SystemExit):
+        bf16_critic_error.main(["--dataset", path, "--td-noise", "nan"])
