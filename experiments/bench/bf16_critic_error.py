@@ -20,7 +20,9 @@ parameters of two losses on training-sized batches (`--batch-size` rows), in bf1
 as the cosine of the whole flattened gradient and the relative error of each layer's kernel
 gradient, over `--grad-batches` batches: the regression loss (the TD loss's shape, squared error
 against the fitted targets plus noise of the TD errors' size, `--td-noise`) and a CQL-style penalty
-(logsumexp of Q over 10 uniform actions minus Q at the dataset action). On the CPU XLA accumulates bf16 products in float32, as
+(logsumexp of Q over 10 uniform actions minus Q at the dataset action). Beside it, the cosine
+between float32's gradients on two different batches: the minibatch noise every update already
+carries, the scale bf16's error is to be read against. On the CPU XLA accumulates bf16 products in float32, as
 the GPU's tensor cores do; the rounding of every stored activation is the same on both.
 """
 from __future__ import annotations
@@ -61,21 +63,29 @@ def parameter_gradients(net32, net16, params, obs, act, rtg, key, args) -> dict:
         penalty = jnp.mean(jax.nn.logsumexp(q_unif, axis=0) - q)
         return {"regression (TD-shaped)": regression, "CQL-style penalty": penalty}
 
-    def one(i):
+    def batch(i):
         kb, kn, ku = jax.random.split(jax.random.fold_in(key, 2 * 10 ** 6 + i), 3)
         idx = jax.random.randint(kb, (args.batch_size,), 0, n)
-        o, a = obs[idx], act[idx]
         y = rtg[idx] + args.td_noise * jax.random.normal(kn, rtg[idx].shape)
-        a_unif = jax.random.uniform(ku, (10,) + a.shape, minval=-1.0, maxval=1.0)
+        return obs[idx], act[idx], y, jax.random.uniform(ku, (10,) + act[idx].shape, minval=-1.0, maxval=1.0)
+
+    def cosine(x, y):
+        return jnp.dot(x, y) / (jnp.linalg.norm(x) * jnp.linalg.norm(y) + 1e-30)
+
+    def one(i):
+        o, a, y, a_unif = batch(i)
+        other = batch(i + args.grad_batches)  # a second batch: the scale of minibatch noise
         out = {}
         for name in ("regression (TD-shaped)", "CQL-style penalty"):
             g32 = jax.grad(lambda p: losses(net32, p, o, a, y, a_unif)[name])(params)
             g16 = jax.grad(lambda p: losses(net16, p, o, a, y, a_unif)[name])(params)
+            g32_other = jax.grad(lambda p: losses(net32, p, *other)[name])(params)
             f32, _ = jax.flatten_util.ravel_pytree(g32)
             f16, _ = jax.flatten_util.ravel_pytree(g16)
+            f32_other, _ = jax.flatten_util.ravel_pytree(g32_other)
             mlp32, mlp16 = g32["params"]["VmapQNetwork_0"]["MLP_0"], g16["params"]["VmapQNetwork_0"]["MLP_0"]
             out[name] = {
-                "cosine": jnp.dot(f32, f16) / (jnp.linalg.norm(f32) * jnp.linalg.norm(f16) + 1e-30),
+                "cosine": cosine(f32, f16), "cosine_float32_other_batch": cosine(f32, f32_other),
                 "kernel_relative_error": {
                     layer: jnp.linalg.norm(mlp16[layer]["kernel"] - mlp32[layer]["kernel"])
                     / (jnp.linalg.norm(mlp32[layer]["kernel"]) + 1e-30) for layer in sorted(mlp32)}}
@@ -83,6 +93,7 @@ def parameter_gradients(net32, net16, params, obs, act, rtg, key, args) -> dict:
 
     per = jax.jit(jax.vmap(one))(jnp.arange(args.grad_batches))
     return {name: {"cosine_mean": float(r["cosine"].mean()), "cosine_min": float(r["cosine"].min()),
+                   "cosine_float32_other_batch_mean": float(r["cosine_float32_other_batch"].mean()),
                    "kernel_relative_error_mean": {k: float(v.mean()) for k, v in r["kernel_relative_error"].items()}}
             for name, r in per.items()}
 
@@ -177,11 +188,13 @@ def main(argv=None):
         print(f"| {name} | {r['q32_mean']:.1f} | {r['bf16_now']['rms']:.3f} / {r['bf16_now']['mean']:+.3f} | "
               f"{r['bf16_output_rounded']['rms']:.3f} / {r['bf16_output_rounded']['mean']:+.3f} | "
               f"{r['dq_da_cosine_mean']:.4f}, {r['dq_da_cosine_min']:.4f}, {r['dq_da_cosine_below_0.9']:.3f} |")
-    print("| loss | gradient cosine (mean, min over batches) | kernel gradient relative error, per layer (mean) |")
-    print("| --- | --- | --- |")
+    print("| loss | bf16 against float32: gradient cosine (mean, min over batches) | kernel gradient relative error, "
+          "per layer (mean) | float32, one batch against another: cosine (mean) |")
+    print("| --- | --- | --- | --- |")
     for name, r in report["parameter_gradients"].items():
         layers = ", ".join(f"{v:.3f}" for v in r["kernel_relative_error_mean"].values())
-        print(f"| {name} | {r['cosine_mean']:.4f}, {r['cosine_min']:.4f} | {layers} |")
+        print(f"| {name} | {r['cosine_mean']:.4f}, {r['cosine_min']:.4f} | {layers} | "
+              f"{r['cosine_float32_other_batch_mean']:.4f} |")
     if args.out:
         write_json(args.out, report)
     return report

@@ -324,6 +324,7 @@ def test_bf16_critic_error_fits_returns_to_go_and_compares_three_ways(tmp_path):
     assert set(grads) == {"regression (TD-shaped)", "CQL-style penalty"}
     for r in grads.values():  # bf16's parameter gradients point the same way as float32's, not exactly
         assert 0.9 < r["cosine_min"] <= r["cosine_mean"] < 1.0
+        assert -1.0 <= r["cosine_float32_other_batch_mean"] < r["cosine_mean"]  # batches differ more than dtypes
         assert list(r["kernel_relative_error_mean"]) == ["Dense_0", "Dense_1", "Dense_2"]
         assert all(0 < v < 0.5 for v in r["kernel_relative_error_mean"].values())
     with pytest.raises(SystemExit):
