@@ -62,9 +62,11 @@ Speed (experiments/bench/cql_speed.py measures each choice):
   67.1 ± 18.8 at float32 (H200, 100k updates, 3 seeds, each bf16 seed below every float32 seed;
   `experiments/bench/results/2026-12-24j_*`). Neither the rounding nor the bf16 hidden layers look
   like the cause: on a critic fitted to hopper's returns, bf16's error in Q is about 0.5 RMS (0.4%),
-  the old output rounding adding about 0.1, against TD errors near 4 RMS in that run
-  (`experiments/bench/bf16_critic_error.py`). The float32 output is not yet measured on the GPU,
-  nor timed.
+  the old output rounding adding about 0.1, against TD errors near 4 RMS in that run, and its
+  parameter gradients (TD-shaped loss and penalty) have cosine 0.99 or more with float32's, against
+  0.23 to 0.47 between two float32 batches (`experiments/bench/bf16_critic_error.py`). A bias that
+  adds up over updates, or seed noise, is not ruled out. The float32 output is not yet measured on
+  the GPU, nor timed.
 
 Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
 and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,
