@@ -22,8 +22,8 @@ gradient, over `--grad-batches` batches: the regression loss (the TD loss's shap
 against the fitted targets plus noise of the TD errors' size, `--td-noise`) and a CQL-style penalty
 (logsumexp of Q over 10 uniform actions minus Q at the dataset action). Beside it, the cosine
 between float32's gradients on two different batches: the minibatch noise every update already
-carries, the scale bf16's error is to be read against. On the CPU XLA accumulates bf16 products in float32, as
-the GPU's tensor cores do; the rounding of every stored activation is the same on both.
+carries, the scale bf16's error is to be read against. On the CPU XLA accumulates bf16 products in
+float32, as the GPU's tensor cores do; the rounding of every stored activation is the same on both.
 """
 from __future__ import annotations
 
@@ -84,11 +84,12 @@ def parameter_gradients(net32, net16, params, obs, act, rtg, key, args) -> dict:
             f16, _ = jax.flatten_util.ravel_pytree(g16)
             f32_other, _ = jax.flatten_util.ravel_pytree(g32_other)
             mlp32, mlp16 = g32["params"]["VmapQNetwork_0"]["MLP_0"], g16["params"]["VmapQNetwork_0"]["MLP_0"]
+            layers = sorted(mlp32, key=lambda name: int(name.split("_")[1]))  # Dense_0, Dense_1, ..., Dense_10
             out[name] = {
                 "cosine": cosine(f32, f16), "cosine_float32_other_batch": cosine(f32, f32_other),
                 "kernel_relative_error": {
                     layer: jnp.linalg.norm(mlp16[layer]["kernel"] - mlp32[layer]["kernel"])
-                    / (jnp.linalg.norm(mlp32[layer]["kernel"]) + 1e-30) for layer in sorted(mlp32)}}
+                    / (jnp.linalg.norm(mlp32[layer]["kernel"]) + 1e-30) for layer in layers}}
         return out
 
     per = jax.jit(jax.vmap(one))(jnp.arange(args.grad_batches))
