@@ -50,8 +50,7 @@ def _gated_matmul(x, w, gate, out_dtype):
 
 def _gated_fwd(x, w, gate, out_dtype):
     rows = jnp.broadcast_shapes(x.shape[:-1], gate.shape)
-    y = x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
-    return jnp.broadcast_to(y, rows + w.shape[-1:]), (x, w, gate)
+    return jnp.broadcast_to(_plain_matmul(x, w, out_dtype), rows + w.shape[-1:]), (x, w, gate)
 
 
 def _gated_bwd(out_dtype, res, g):
@@ -68,11 +67,14 @@ def _gated_bwd(out_dtype, res, g):
 _gated_matmul.defvjp(_gated_fwd, _gated_bwd)
 
 
+def _plain_matmul(x: jax.Array, w: jax.Array, out_dtype: Any = None) -> jax.Array:
+    """`x @ w`, accumulated and returned in `out_dtype` when it is given."""
+    return x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
+
+
 def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None, out_dtype: Any = None) -> jax.Array:
     """`x @ w`, gated (see `gated_matmul`) unless `gate` is None; `out_dtype`: accumulate and return in it."""
-    if gate is not None:
-        return gated_matmul(x, w, gate, out_dtype)
-    return x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
+    return _plain_matmul(x, w, out_dtype) if gate is None else gated_matmul(x, w, gate, out_dtype)
 
 
 @jax.custom_vjp
@@ -114,9 +116,8 @@ class GatedDense(nn.Module):
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(x, jnp.float32)
-        out_dtype = self.out_dtype or dtype
-        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate, out_dtype)
-        return _add_bias(y, bias.astype(out_dtype), param_grad_gate)
+        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate, self.out_dtype)
+        return _add_bias(y, bias.astype(self.out_dtype or dtype), param_grad_gate)
 
 
 class ConcatDense(nn.Module):
