@@ -58,15 +58,15 @@ Speed (experiments/bench/cql_speed.py measures each choice):
   parameters and losses. The output layer takes bf16 operands but accumulates, adds its bias and
   returns Q in float32 (since the sixtieth session): bf16 keeps 8 significant bits, so a bf16 Q near
   240 (hopper's discounted returns) sits on whole numbers, a rounding error of up to 0.5 in every TD
-  target and penalty term. With the bf16 output, hopper medium-replay's CQL scored 40.6 ± 7.8 against
-  67.1 ± 18.8 at float32 (H200, 100k updates, 3 seeds, each bf16 seed below every float32 seed;
-  `experiments/bench/results/2026-12-24j_*`). Neither the rounding nor the bf16 hidden layers look
-  like the cause: on a critic fitted to hopper's returns, bf16's error in Q is about 0.5 RMS (0.4%),
-  the old output rounding adding about 0.1, against TD errors near 4 RMS in that run, and its
-  parameter gradients (TD-shaped loss and penalty) have cosine 0.99 or more with float32's, against
-  0.23 to 0.47 between two float32 batches (`experiments/bench/bf16_critic_error.py`). A bias that
-  adds up over updates, or seed noise, is not ruled out. The float32 output is not yet measured on
-  the GPU, nor timed.
+  target and penalty term. Measured with the float32 output at 6 seeds a side in one call (H200,
+  hopper medium-replay, 100k updates; `experiments/bench/results/2026-12-24o_*`): bf16 61.8 ± 19.7
+  against float32's 62.8 ± 18.6 (Welch p = 0.94), both Q(s0) at or below their returns, and its
+  speed as before (3,413 updates/s for one seed, 11,233 for 32). The earlier 3-seed gap (40.6
+  against 67.1, `2026-12-24j_*`) had the bf16 output, so these runs do not say whether the output
+  or seed noise made it; its three seeds (41, 50, 31) lie inside float32's 6-seed spread (31 to 85),
+  and on the CPU the output's rounding adds only about 0.1 RMS to bf16's 0.5 in Q near 145, whose
+  parameter gradients have cosine 0.99 or more with float32's (`experiments/bench/bf16_critic_error.py`).
+  Measured on hopper medium-replay only.
 
 Defaults (`CQLConfig`, `CQLHparams`) follow the paper's MuJoCo settings (Kumar et al. 2020, app. F)
 and the authors' released code: 3x256 networks, batch 256, actor lr 1e-4, critic lr 3e-4,

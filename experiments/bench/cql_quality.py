@@ -70,15 +70,19 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
             lines.append(line)
     over = [(e, d) for e, d in pairs
             if (s := by.get((e, d, "sac", ""))) and overestimates(s["q_s0"], s["mc"], factor)]
-    lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
-                 f"{len(over)} datasets {over}")
+    sacs = [(e, d) for e, d in pairs if (e, d, "sac", "") in by]
+    if sacs:  # the target is over the whole table: a call that ran SAC on one dataset cannot pass it alone
+        lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
+                     f"{len(over)} datasets {over} (of {len(sacs)} with an offline SAC entry)")
+    else:
+        lines.append("NOT CHECKED offline SAC's overestimate: no offline SAC entry")
     for label in sorted({k[3] for k in cqls}):
         mine = [by[k] for k in cqls if k[3] == label]
         ok = [(r["env"], r["dataset"]) for r in mine if r["q_s0"] <= r["mc"]]
         lines.append(f"{'PASS' if len(ok) == len(mine) else 'FAIL'} {_name(mine[0]).upper()}'s Q(s0,π) at or below "
                      f"its MC return on {len(ok)}/{len(mine)} datasets")
     if not cqls:
-        lines.append("FAIL no CQL entry finished")
+        lines.append("NOT CHECKED CQL's targets: no CQL entry finished")
     return lines
 
 

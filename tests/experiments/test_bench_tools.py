@@ -109,6 +109,9 @@ def test_cql_quality_targets_hold_for_negative_returns_too():
     assert lines[0].startswith("PASS e-medium:") and lines[1].startswith("FAIL e-medium-replay")  # +10 needed
     assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # -3 against -4 is no 3x overestimate
     assert lines[3].startswith("PASS") and "2/2" in lines[3]
+    lines = cq.check_targets([x for x in rows if x["algo"] == "bc"], 3.0)  # one process's file: BC alone
+    assert lines == ["NOT CHECKED offline SAC's overestimate: no offline SAC entry",
+                     "NOT CHECKED CQL's targets: no CQL entry finished"]
 
 
 def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tmp_path, capsys):
