@@ -314,7 +314,8 @@ def main(argv=None) -> dict:
                "seed_list": seed_list(args),  # for compare_seeds, which refuses to pool a seed twice
                "updates": args.steps, "device": jax.devices()[0].device_kind, "final": final, "reward_scale": scale,
                "compiled_step_traces": result.trace_count,
-               "per_seed_curve": per_seed_curve(result.history, score, args.seeds)}
+               "per_seed_curve": per_seed_curve(result.history, score, args.seeds),
+               "q_curve": q_curve(result.history)}
     if eval_fn.last_per_run is not None:  # the last evaluation, one value per seed
         summary["final_per_seed"] = {k: v.tolist() for k, v in eval_fn.last_per_run.items()}
     if jax.process_index() == 0:  # of several processes, one writes (they share --log-dir)
@@ -333,6 +334,16 @@ def per_seed_curve(history: list[dict], score: str, seeds: int, prefix: str = ""
     cols = [f"eval/{prefix}{score}_seed{i}" for i in range(seeds)]
     rows = [r for r in history if all(c in r for c in cols)]
     return {"updates": [int(r["iteration"]) for r in rows], score: [[float(r[c]) for c in cols] for r in rows]}
+
+
+def q_curve(history: list[dict], prefix: str = "") -> dict:
+    """The conservatism diagnostic at every evaluation, as means over seeds: {"updates": [U], "q_s0": [U],
+    "mc_discounted_return": [U]} from the history's `eval/<prefix>q_s0` and `eval/<prefix>mc_discounted_return`
+    (empty lists for an algorithm without a critic, BC). Q(s0) keeps rising for tens of thousands of updates
+    while values propagate, so a verdict over the last few evaluations is steadier than the last one's."""
+    keys = ("q_s0", "mc_discounted_return")
+    rows = [r for r in history if all(f"eval/{prefix}{k}" in r for k in keys)]
+    return {"updates": [int(r["iteration"]) for r in rows], **{k: [float(r[f"eval/{prefix}{k}"]) for r in rows] for k in keys}}
 
 
 def finished_report(args, result, report: str) -> dict | None:

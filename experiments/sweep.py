@@ -185,6 +185,7 @@ def main(argv=None) -> dict:
         if inner.last_per_run is not None:  # the last evaluation, one value per seed
             row["per_seed"] = {k: np.asarray(v)[i].tolist() for k, v in inner.last_per_run.items()}
         row["per_seed_curve"] = cql_cmd.per_seed_curve(result.history, score, args.seeds, prefix=f"cfg{i}/")
+        row["q_curve"] = cql_cmd.q_curve(result.history, prefix=f"cfg{i}/")
         if "per_seed" not in row and row["per_seed_curve"]["updates"]:  # a report rebuilt from the log
             row["per_seed"] = {score: row["per_seed_curve"][score][-1]}
         if training is not None:
@@ -218,7 +219,7 @@ def write(args, rows, metric, summary):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    reported = ("q_s0", "mc_discounted_return", "per_seed", "per_seed_curve", "training")
+    reported = ("q_s0", "mc_discounted_return", "per_seed", "per_seed_curve", "q_curve", "training")
     names = [k for k in rows[0] if not k.endswith(("_mean", "_std")) and k not in reported]
     labels = [", ".join(f"{n}={_fmt(r[n])}" for n in names) for r in rows]
     # the training metrics that differ between a sweep's configurations and explain its scores

@@ -79,8 +79,14 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
     for label in sorted({k[3] for k in cqls}):
         mine = [by[k] for k in cqls if k[3] == label]
         ok = [(r["env"], r["dataset"]) for r in mine if r["q_s0"] <= r["mc"]]
-        lines.append(f"{'PASS' if len(ok) == len(mine) else 'FAIL'} {_name(mine[0]).upper()}'s Q(s0,π) at or below "
-                     f"its MC return on {len(ok)}/{len(mine)} datasets")
+        line = (f"{'PASS' if len(ok) == len(mine) else 'FAIL'} {_name(mine[0]).upper()}'s Q(s0,π) at or below "
+                f"its MC return on {len(ok)}/{len(mine)} datasets")
+        last = [last_q(r) for r in mine]
+        if all(x is not None for x in last):  # rows written before q_curve existed have only the last reading
+            ok3 = sum(q <= mc for q, mc in last)
+            line += (f"; over the last 3 evaluations (mean Q against mean return) {ok3}/{len(mine)}: "
+                     f"{'PASS' if ok3 == len(mine) else 'FAIL'}")
+        lines.append(line)
     if not cqls:
         lines.append("NOT CHECKED CQL's targets: no CQL entry finished")
     return lines
@@ -162,6 +168,7 @@ def main(argv=None):
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
                              "per_seed": s.get("final_per_seed", {}), "per_seed_curve": s.get("per_seed_curve"),
+                             "q_curve": s.get("q_curve"),
                              "device": jax.devices()[0].device_kind,
                              "seconds": time.monotonic() - t0})  # compilation, training and evaluations
                 write_json(args.results, rows)
@@ -197,7 +204,7 @@ def vmapped_entries(args, env: str, algo: str, todo: list[str]) -> list[dict]:
              "seeds": args.seeds, "updates": args.steps, "vmapped_with": todo,
              "score": c.get("normalized_score_mean", float("nan")), "score_std": c.get("normalized_score_std", float("nan")),
              "q_s0": c.get("q_s0", float("nan")), "mc": c["mc_discounted_return"],
-             "per_seed": c.get("per_seed", {}), "per_seed_curve": c.get("per_seed_curve"),
+             "per_seed": c.get("per_seed", {}), "per_seed_curve": c.get("per_seed_curve"), "q_curve": c.get("q_curve"),
              "device": jax.devices()[0].device_kind,
              "seconds": time.monotonic() - t0}  # the whole program's, every dataset's row the same
             for c in s["configs"]]
@@ -228,6 +235,16 @@ def last_mean(row: dict, n: int = 3) -> float | None:
     """The mean over seeds of each seed's mean over its last `n` evaluations; None without a curve."""
     got = _last_values(row, n)
     return None if got is None else float(got[0].mean())
+
+
+def last_q(row: dict, n: int = 3) -> tuple[float, float] | None:
+    """(mean Q(s0, π(s0)), mean MC return) over the row's last min(n, evaluations) evaluations, from its
+    `q_curve`; None for a row without one (BC, or a row written before the field existed)."""
+    curve = row.get("q_curve") or {}
+    if not curve.get("updates"):
+        return None
+    k = min(n, len(curve["updates"]))
+    return float(sum(curve["q_s0"][-k:]) / k), float(sum(curve["mc_discounted_return"][-k:]) / k)
 
 
 def last_evals(row: dict, n: int = 3) -> str:

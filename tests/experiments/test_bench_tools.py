@@ -139,6 +139,14 @@ def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tm
     assert lines[1].startswith("PASS e-medium-replay: CQL (BF16) 90.0 vs BC 75.0")
     assert lines[2].startswith("FAIL") and "on 1 datasets" in lines[2]  # offline SAC: 40 against -4
     assert lines[3].startswith("PASS CQL's Q") and lines[4].startswith("PASS CQL (BF16)'s Q")
+    assert "last 3 evaluations" not in lines[3]  # rows without a q_curve: the last reading only
+    # with each evaluation's Q: below the return at the last one, above it on the mean of the last three
+    rows[1]["q_curve"] = {"updates": [1, 2, 3, 4], "q_s0": [0.0, -4.0, -5.0, -13.0], "mc_discounted_return": [-9.0] * 4}
+    rows[2]["q_curve"] = {"updates": [1], "q_s0": [-20.0], "mc_discounted_return": [-9.0]}  # one evaluation: that one
+    lines = cq.check_targets(rows, 3.0)
+    assert lines[3] == ("PASS CQL's Q(s0,π) at or below its MC return on 1/1 datasets; over the last 3 evaluations "
+                        "(mean Q against mean return) 0/1: FAIL")
+    assert lines[4].endswith("over the last 3 evaluations (mean Q against mean return) 1/1: PASS")
     rows[0]["per_seed_curve"] = {"updates": [1, 2, 3], "normalized_score": [[0, 0], [10, 10], [20, 20]]}  # BC: 10
     assert cq.check_targets(rows, 3.0)[0] == ("FAIL e-medium-replay: CQL 80.0 vs BC 75.0 (+10 required); over the "
                                               "last 3 evaluations 30.0 vs 10.0: PASS")

@@ -44,6 +44,12 @@ def test_command_runs_end_to_end_and_writes_report(dataset_path, tmp_path, algo)
     assert curve["updates"] == [30, 60] and np.shape(curve["normalized_score"]) == (2, 2)
     assert curve["normalized_score"][-1] == pytest.approx(per_seed["normalized_score"], rel=1e-6)
     assert "normalized_score_seed0" not in final
+    q = summary["q_curve"]  # the conservatism diagnostic at every evaluation (none for BC, which has no critic)
+    if algo == "bc":
+        assert q["updates"] == [] and q["q_s0"] == []
+    else:
+        assert q["updates"] == [30, 60] and q["q_s0"][-1] == pytest.approx(final["q_s0"], rel=1e-6)
+        assert q["mc_discounted_return"][-1] == pytest.approx(final["mc_discounted_return"], rel=1e-6)
     for f in ("curves.png", "results.md", "results.json", "metrics.csv"):
         assert os.path.exists(os.path.join(log, f))
     assert json.load(open(os.path.join(log, "results.json")))["algo"] == algo
@@ -131,7 +137,9 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
         curve = r["per_seed_curve"]
         assert curve["updates"] == [30, 60] and np.shape(curve["normalized_score"]) == (2, 2)
         np.testing.assert_allclose(curve["normalized_score"][-1], r["per_seed"]["normalized_score"], rtol=1e-6)
+        assert r["q_curve"]["updates"] == [30, 60] and r["q_curve"]["q_s0"][-1] == pytest.approx(r["q_s0"], rel=1e-6)
     assert summary["grid"] == ["cql_alpha"]
+    assert "q_curve" not in (tmp_path / "sweep.md").read_text()  # a reported field, not a grid column
     # the sweep's configurations compare seed by seed
     from experiments import compare_seeds
     cmp = compare_seeds.main([str(tmp_path), "--last", "2"])
