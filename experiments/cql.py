@@ -343,7 +343,8 @@ def q_curve(history: list[dict], prefix: str = "") -> dict:
     while values propagate, so a verdict over the last few evaluations is steadier than the last one's."""
     keys = ("q_s0", "mc_discounted_return")
     rows = [r for r in history if all(f"eval/{prefix}{k}" in r for k in keys)]
-    return {"updates": [int(r["iteration"]) for r in rows], **{k: [float(r[f"eval/{prefix}{k}"]) for r in rows] for k in keys}}
+    curve = {k: [float(r[f"eval/{prefix}{k}"]) for r in rows] for k in keys}
+    return {"updates": [int(r["iteration"]) for r in rows], **curve}
 
 
 def finished_report(args, result, report: str) -> dict | None:
