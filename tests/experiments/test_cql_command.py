@@ -166,6 +166,7 @@ def test_sweep_command_trains_a_grid_in_one_program(dataset_path, tmp_path):
         np.testing.assert_allclose(again["per_seed_curve"]["normalized_score"], r["per_seed_curve"]["normalized_score"],
                                    rtol=1e-6)
         np.testing.assert_allclose(again["per_seed"]["normalized_score"], r["per_seed"]["normalized_score"], rtol=1e-6)
+        np.testing.assert_allclose(again["q_curve"]["q_s0"], r["q_curve"]["q_s0"], rtol=1e-6)
         # and the per-configuration training metrics from the driver's per-run history (run_history.npz)
         for name, t in r["training"].items():
             np.testing.assert_allclose(again["training"][name]["per_seed"], t["per_seed"], rtol=1e-6)
