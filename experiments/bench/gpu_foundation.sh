@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|sac|goal|quality|pref|scaling
+#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|cqlxla|sac|goal|quality|pref|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -68,6 +68,23 @@ case $part in
     wait
     for f in "$OUT"/cql_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
     grep -h "updates/s\|vs host\|kernels" "$OUT"/cql_*.log ;;
+  cqlxla)
+    # the bf16 CQL update under XLA's two GEMM paths, one process each (XLA_FLAGS is per process), compiling
+    # side by side and timing one at a time: Triton GEMM fusions (XLA's default on Hopper; the one-seed profile's
+    # largest kernels are gemm_fusion_dot_*, 10 to 15 us per call for about 1 GFLOP, 2026-12-22) against
+    # --xla_gpu_enable_triton_gemm=false (cuBLASLt for every dot); each at unroll 4 and 8. An unknown flag makes
+    # XLA abort its process at start; the other then times after the barrier's timeout.
+    rm -rf /tmp/cql_barrier
+    common="--updates 1000 --seeds 1 32 --unroll 4 8 --precision bf16-critic --variant fused --no-host-loop --barrier /tmp/cql_barrier --barrier-count 2 --barrier-timeout 200"
+    L=${CQL_LIMIT:-540}
+    for setting in default:"" cublas:"--xla_gpu_enable_triton_gemm=false"; do
+      name=${setting%%:*}; flags=${setting#*:}
+      XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common \
+        --label "gemm=$name" --out "$OUT/cql_speed_gemm_$name.json" > "$OUT/cqlxla_$name.raw.log" 2>&1 &
+    done
+    wait
+    for f in "$OUT"/cqlxla_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
+    grep -h "updates/s\|Unknown\|rror" "$OUT"/cqlxla_*.log ;;
   sac)  # hopper and halfcheetah side by side on the one GPU (each wall-clock is with the other running)
     for env in hopper halfcheetah; do
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout ${SAC_LIMIT:-540} python -m experiments.bench.sac_learning --envs $env \
