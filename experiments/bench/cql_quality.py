@@ -68,9 +68,8 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
             if lc is not None and lb is not None:
                 line += f"; over the last 3 evaluations {lc:.1f} vs {lb:.1f}: {'PASS' if lc >= lb + margin else 'FAIL'}"
             lines.append(line)
-    over = [(e, d) for e, d in pairs
-            if (s := by.get((e, d, "sac", ""))) and overestimates(s["q_s0"], s["mc"], factor)]
     sacs = [(e, d) for e, d in pairs if (e, d, "sac", "") in by]
+    over = [(e, d) for e, d in sacs if overestimates(by[e, d, "sac", ""]["q_s0"], by[e, d, "sac", ""]["mc"], factor)]
     if sacs:  # the target is over the whole table: a call that ran SAC on one dataset cannot pass it alone
         lines.append(f"{'PASS' if len(over) >= 2 else 'FAIL'} offline SAC overestimates by >{factor:g}x on "
                      f"{len(over)} datasets {over} (of {len(sacs)} with an offline SAC entry)")
