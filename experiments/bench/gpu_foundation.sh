@@ -77,11 +77,13 @@ case $part in
     # is 70 to 100 TFLOP/s, so the GEMM tiling is the next thing to try, e.g.
     #   CQLXLA_SETTINGS="default: exhaustive:--xla_gpu_exhaustive_tiling_search=true any:--xla_gpu_triton_gemm_any=true"
     # An unknown flag makes XLA abort its process at start; the others then time after the barrier's timeout.
+    # On an H200 (2026-12-25) triton_gemm_any equalled the default and the exhaustive search did not compile in
+    # 380 s (the default: 41 s); CQLXLA_SEEDS=1 times the one-seed program alone, to give that search a whole call.
     rm -rf /tmp/cql_barrier
     settings=${CQLXLA_SETTINGS:-"default: cublas:--xla_gpu_enable_triton_gemm=false"}
     n=$(wc -w <<< "$settings")
     frac=$(python -c "print(round(0.8 / $n, 2))")
-    common="--updates 1000 --seeds 1 32 --unroll ${CQLXLA_UNROLL:-4 8} --precision bf16-critic --variant fused --no-host-loop --barrier /tmp/cql_barrier --barrier-count $n --barrier-timeout 200"
+    common="--updates 1000 --seeds ${CQLXLA_SEEDS:-1 32} --unroll ${CQLXLA_UNROLL:-4 8} --precision bf16-critic --variant fused --no-host-loop --barrier /tmp/cql_barrier --barrier-count $n --barrier-timeout 200"
     L=${CQL_LIMIT:-540}
     for setting in $settings; do
       name=${setting%%:*}; flags=${setting#*:}; flags=${flags//,/ }

@@ -34,6 +34,7 @@ import numpy as np
 
 from agents.preference import SELECTIONS, PreferenceHparams
 from agents.sac import SACHparams
+from experiments.compare_seeds import permutation_test
 from experiments.preferences import (PrefLoopConfig, default_reward_shift, make_preference_rl, make_teacher,
                                      train_ai_labeller)
 from rl_core import driver, sweep
@@ -87,6 +88,7 @@ def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> lis
             out.append({"env": env, "kind": kind, "value": v, **{k: knobs.get(k) for k in KNOBS},
                         "seeds": seeds, "env_steps": steps,
                         "true_return_mean": float(ret.mean()), "true_return_std": float(ret.std()),
+                        "true_return_per_seed": ret.tolist(),  # for a permutation test against the control
                         "true_return_curve": [mean(r, "true_return") for r in run_history],
                         "heldout_accuracy": mean(last, "heldout_accuracy"),
                         "queries_used": mean(last, "queries_used_total"),
@@ -152,29 +154,55 @@ CONTROLS = {"teacher": "oracle", "selection": "disagreement"}  # the budget entr
 def table(rows: list, top_budget: int) -> str:
     base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
     # the control of an ablation program that ran one (teacher=oracle, selection=disagreement): same seeds, same program
-    control = {(r["env"], r["program"]): r["true_return_mean"] for r in rows
+    control = {(r["env"], r["program"]): r for r in rows
                if "program" in r and r["value"] == CONTROLS.get(r["kind"])}
-    lines = ["| env | run | true return | vs true reward | vs the program's control | held-out acc. "
+    lines = ["| env | run | true return | vs true reward | vs the program's control (p) | held-out acc. "
              "| labels agree with oracle | queries | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         # a ratio of returns means "fraction of the baseline" only when the baseline return is positive
         ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"], 0.0) > 0 else float("nan")
-        c = control.get((r["env"], r.get("program")), 0.0)
-        vs_control = f"{r['true_return_mean'] / c:.2f}" if c > 0 else ""
-        cut = " (partial: killed before the end)" if r.get("partial") else ""
-        # the true-reward run has no reward model and asks no teacher: its accuracy columns are empty
-        acc, agree = ("", "") if r["kind"] == "true-reward" else \
-            (f"{r['heldout_accuracy']:.3f}", f"{r.get('labeller_agreement', float('nan')):.2f}")
-        lines.append(f"| {r['env']} | {label(r)}{cut} | {r['true_return_mean']:.1f} ± "
-                     f"{r['true_return_std']:.1f} | {ratio:.2f} | {vs_control} | {acc} | {agree} | {queries(r)} "
+        lines.append(f"| {r['env']} | {label(r)}{' (partial: killed before the end)' if r.get('partial') else ''} "
+                     f"| {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} | {ratio:.2f} "
+                     f"| {vs_control(r, control.get((r['env'], r.get('program'))))} | {accuracies(r)} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
-    passing = [r for r in rows if r["kind"] == "budget" and r["value"] == top_budget
-               and base.get(r["env"], 0.0) > 0 and not r.get("partial") and r["true_return_mean"] >= 0.7 * base[r["env"]]]
+    return "\n".join(lines + ["", target_line(rows, base, top_budget)])
+
+
+def accuracies(r: dict) -> str:
+    """Held-out accuracy and agreement with the oracle; the true-reward run has no reward model and asks no
+    teacher, so both are empty."""
+    if r["kind"] == "true-reward":
+        return " | "
+    return f"{r['heldout_accuracy']:.3f} | {r.get('labeller_agreement', float('nan')):.2f}"
+
+
+def vs_control(r: dict, c: dict | None) -> str:
+    """The ratio of a row's return to its program's control, and the two-sided permutation test's p over the
+    seeds where both rows kept their per-seed returns (rows written before they did: the ratio alone)."""
+    if c is None or c["true_return_mean"] <= 0:
+        return ""
+    out = f"{r['true_return_mean'] / c['true_return_mean']:.2f}"
+    if r is not c and "true_return_per_seed" in r and "true_return_per_seed" in c:
+        test = permutation_test(np.asarray(r["true_return_per_seed"]), np.asarray(c["true_return_per_seed"]))
+        out += f" (p {test['p']:.2f})"
+    return out
+
+
+def target_line(rows: list, base: dict, top_budget: int) -> str:
+    """>= 70% of the true-reward return with the largest budget of oracle queries, on at least two
+    environments. An environment counts only with a true-reward run of positive return (a ratio of negative
+    returns says nothing) and a finished budget run at that budget; none such: not checked, rather than failed."""
+    finished = [r for r in rows if r["kind"] == "budget" and r["value"] == top_budget and not r.get("partial")]
+    checkable = sorted({r["env"] for r in finished if base.get(r["env"], 0.0) > 0})
+    what = f">= 70% of the true-reward return with {top_budget} oracle queries"
+    if not checkable:
+        return (f"NOT CHECKED {what}: no environment has both a true-reward entry of positive return and a "
+                f"finished budget={top_budget} entry")
+    passing = [r for r in finished if r["env"] in checkable and r["true_return_mean"] >= 0.7 * base[r["env"]]]
     hits, envs_hit = [f"{r['env']} ({label(r)})" for r in passing], {r["env"] for r in passing}
-    lines += ["", f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} >= 70% of the true-reward return with {top_budget} "
-                  f"oracle queries on {len(envs_hit)} environment(s): {hits}"]
-    return "\n".join(lines)
+    return (f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} {what} on {len(envs_hit)} environment(s) of "
+            f"{len(checkable)} checked ({', '.join(checkable)}): {hits}")
 
 
 def main(argv=None):

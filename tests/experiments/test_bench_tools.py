@@ -62,11 +62,25 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     assert "| 0.80 |  | 0.900 |" in out  # 800 / 1000 of the true-reward run (no control), its reward model's accuracy
     assert "| true-reward=sac | 1000.0 ± 1.0 | 1.00 |  |  |  |" in out  # no reward model: no accuracy
     assert json.loads((tmp_path / "all.json").read_text()) == rows
-    # a partial (killed) budget run never counts towards the target
-    assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith("[]")
+    # a partial (killed) budget run never counts towards the target: with no finished one, nothing is checked
+    assert pb.table([entry("true-reward", "sac", 1.0), entry("budget", 1000, 1.0, True)], 1000).endswith(
+        "NOT CHECKED >= 70% of the true-reward return with 1000 oracle queries: no environment has both a "
+        "true-reward entry of positive return and a finished budget=1000 entry")
     # negative returns (point_mass): no ratio, and a worse run never passes for "more than 70%"
     neg = pb.table([entry("true-reward", "sac", -6.0), entry("budget", 1000, -9.0)], 1000)
-    assert "| nan |" in neg and neg.endswith("[]")
+    assert "| nan |" in neg and "NOT CHECKED" in neg.splitlines()[-1]
+    # an ablation program without a true-reward run: not checked rather than failed; a row beside its
+    # program's control gets the ratio and the permutation test's p over its seeds (4 a side: 70 splits)
+    prog = [{**entry("teacher", v, ret), "program": "teacher=oracle+mistake", "true_return_per_seed": seeds}
+            for v, ret, seeds in [("oracle", 800.0, [700.0, 750.0, 850.0, 900.0]),
+                                  ("mistake", 400.0, [350.0, 380.0, 420.0, 450.0])]]
+    ablation = pb.table(prog, 1000)
+    assert "| teacher=oracle | 800.0 ± 1.0 | nan | 1.00 |" in ablation  # the control: no test against itself
+    assert "| teacher=mistake | 400.0 ± 1.0 | nan | 0.50 (p 0.03) |" in ablation  # 2 of 70 splits as extreme
+    assert ablation.splitlines()[-1].startswith("NOT CHECKED")
+    # rows written before the per-seed returns were kept: the ratio alone
+    old_rows = [{k: v for k, v in r.items() if k != "true_return_per_seed"} for r in prog]
+    assert "| teacher=mistake | 400.0 ± 1.0 | nan | 0.50 |" in pb.table(old_rows, 1000)
     # a teacher that skipped: shown and answered queries both appear
     skip = {**entry("teacher", "skip", 500.0), "labels_stored": 850.0}
     assert "| 1000 (850 answered) |" in pb.table([entry("true-reward", "sac", 1000.0), skip], 1000)
@@ -304,7 +318,10 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
         assert r["program"] == "teacher=oracle+mistake+skip+equal" and r["seeds"] == 3 and not r["partial"]
     # the table sets each teacher against the oracle teacher of its own program: (100 eps + 11) / 11
     lines = {line.split(" | ")[1]: line.split(" | ") for line in pb.table(rows, 20).splitlines() if "teacher=" in line}
-    assert float(lines["teacher=mistake"][4]) == pytest.approx(21 / 11, abs=0.005) and lines["teacher=oracle"][4] == "1.00"
+    # and the permutation test over their seeds: 20, 21, 22 against 10, 11, 12 is the most extreme of 20 splits
+    # either way, p = 2/20
+    assert by["mistake"]["true_return_per_seed"] == pytest.approx([20.0, 21.0, 22.0])
+    assert lines["teacher=mistake"][4] == "1.91 (p 0.10)" and lines["teacher=oracle"][4] == "1.00"
     # a rerun skips the finished entries: only the true-reward and budget entries run, one program each, and
     # the two selections together in a third
     built.clear()
