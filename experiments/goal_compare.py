@@ -59,6 +59,7 @@ import numpy as np
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
+from experiments.compare_seeds import permutation_test
 from experiments.goal_classifier import (MIXED, GoalConfig, goal_variant, ignore_arg, make_goal_eval_fn, make_goal_rl,
                                          unregularised)
 from rl_core import driver, sweep
@@ -347,11 +348,34 @@ def final(row: dict, key: str, chunks: int, end: int | None = None) -> tuple[flo
     value moves between chunks)."""
     c = row["curves"][key]
     end = len(c["mean"]) if end is None else end
+    seeds = per_seed(row, key, chunks, end)
+    if seeds is not None:
+        return float(seeds.mean()), float(seeds.std())
     start = max(end - chunks, 0)
-    if "per_run" in c:
-        per_seed = np.mean(np.asarray(c["per_run"][start:end], float), axis=0)
-        return float(per_seed.mean()), float(per_seed.std())
     return float(np.mean(c["mean"][start:end])), float(np.mean(c["std"][start:end]))
+
+
+def per_seed(row: dict, key: str, chunks: int, end: int | None = None) -> np.ndarray | None:
+    """Each seed's mean over the last `chunks` chunks (of the first `end`), or None for rows written
+    before `per_run` existed."""
+    c = row["curves"][key]
+    if "per_run" not in c:
+        return None
+    end = len(c["per_run"]) if end is None else end
+    return np.mean(np.asarray(c["per_run"][max(end - chunks, 0):end], float), axis=0)
+
+
+def p_against(row: dict, reference: dict, key: str, chunks: int) -> str:
+    """The two-sided permutation test of the row's seeds against the reference row's over the same last
+    chunks, as " (p 0.10)", when both kept their seeds' values at the same env steps; else "" (older
+    rows, other budgets, or the reference itself)."""
+    if row is reference or key not in row["curves"] or key not in reference["curves"] \
+            or list(row["env_steps"]) != list(reference["env_steps"]):
+        return ""
+    x, y = per_seed(row, key, chunks), per_seed(reference, key, chunks)
+    if x is None or y is None:
+        return ""
+    return f" (p {permutation_test(x, y)['p']:.2f})"
 
 
 EVAL = "eval/success_rate"
@@ -504,7 +528,10 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     png = os.path.join(out, f"{task}-goal-compare.png")
     save_figure(fig, png, dpi=120)
     plt.close(fig)
-    lines = ["| variant | eval success (deterministic) | episodes ending in success | true success while training "
+    # the permutation test's p against the adversarial row, the one #4's comparisons are about
+    reference = rows.get("adversarial")
+    lines = ["| variant | eval success (deterministic; p against adversarial) | episodes ending in success "
+             "| true success while training "
              "| classifier reward | policy-state accuracy | task reward per step (first -> last; Σa²: squared action) "
              "| true-success labels queried | seeds | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -512,6 +539,8 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         s, c, acc = (final(r, k, chunks) for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy"))
         ev, fin = ("n/a" if k not in r["curves"] else "{:.3f} ± {:.3f}".format(*final(r, k, chunks))
                    for k in (EVAL, "eval/final_success"))
+        if reference is not None and ev != "n/a":
+            ev += p_against(r, reference, EVAL, chunks)
         label = f"{name} (partial: killed before the end)" if r.get("partial") else name
         cost = r.get("goal_config", {}).get("action_cost", 0.0)
         label += f" (action cost {cost:g})" if cost else ""

@@ -330,3 +330,25 @@ def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_r
     with pytest.raises(ValueError, match="must share classifier_dropout: 0.1 against 0.0"):
         gc.program_config([gc.variant_config(n, base._replace(classifier_dropout=0.1))[0]
                            for n in ("adversarial", "no-regularisation")])
+
+
+def test_report_tests_each_row_against_the_adversarial_one_over_its_seeds(tmp_path):
+    def with_eval(per_run):  # chunks x seeds of the deterministic evaluation's success
+        row = _row([0.1] * len(per_run), [0.0] * len(per_run))
+        row["seeds"] = len(per_run[0])
+        row["curves"]["eval/success_rate"] = {"mean": np.mean(per_run, 1).tolist(), "std": np.std(per_run, 1).tolist(),
+                                              "per_run": per_run}
+        return row
+    rows = {"adversarial": with_eval([[0.0, 0.0, 0.0], [0.5, 0.6, 0.7]]),
+            "no-regularisation": with_eval([[0.0, 0.0, 0.0], [0.8, 0.9, 1.0]]),
+            "raq": with_eval([[0.0, 0.0, 0.0], [0.55, 0.6, 0.65]])}
+    md = gc.write_report(rows, str(tmp_path), "point_mass", 1)
+    # the last chunk: 0.8, 0.9, 1.0 against 0.5, 0.6, 0.7 is the most extreme of 20 splits either way
+    assert "| no-regularisation | 0.900 ± 0.082 (p 0.10) |" in md
+    assert "| raq | 0.600 ± 0.041 (p 1.00) |" in md  # the same mean: every split at least as extreme
+    assert "| adversarial | 0.600 ± 0.082 |" in md  # no test against itself
+    # rows without their seeds' values, or logged at other env steps, get no p
+    old = {**rows["raq"], "curves": {**rows["raq"]["curves"], "eval/success_rate": {
+        k: v for k, v in rows["raq"]["curves"]["eval/success_rate"].items() if k != "per_run"}}}
+    assert gc.p_against(old, rows["adversarial"], gc.EVAL, 1) == ""
+    assert gc.p_against({**rows["raq"], "env_steps": [2, 4]}, rows["adversarial"], gc.EVAL, 1) == ""
