@@ -530,8 +530,8 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
     plt.close(fig)
     # the permutation test's p against the adversarial row, the one #4's comparisons are about
     reference = rows.get("adversarial")
-    lines = ["| variant | eval success (deterministic; p against adversarial) | episodes ending in success "
-             "| true success while training "
+    lines = [f"| variant | eval success (deterministic{'; p against adversarial' if reference else ''}) "
+             "| episodes ending in success | true success while training "
              "| classifier reward | policy-state accuracy | task reward per step (first -> last; Σa²: squared action) "
              "| true-success labels queried | seeds | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -225,8 +225,48 @@ def table(rows: list[dict], factor: float) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {r['env']} | {r['dataset']} | {_name(r)} | {r['score']:.1f} ± {r['score_std']:.1f} | {last_evals(r)} | "
               f"{r['q_s0']:.2f} | {r['mc']:.2f} |" for r in rows]
-    lines += [""] + check_targets(rows, factor)
+    lines += [""] + check_targets(rows, factor) + grid_lines(rows)
     return "\n".join(lines)
+
+
+def grid_lines(rows: list[dict]) -> list[str]:
+    """For each dataset's --grid settings of one algorithm (rows labelled like 'alpha cql_alpha=10'), each
+    setting's score difference from the grid's smallest setting, at the last evaluation and over the last
+    3, with the two-sided permutation test's p over the seeds (exact for 3 seeds a side: its smallest p is
+    0.1). Rows without per-seed scores are left out."""
+    groups: dict[tuple, list[tuple[tuple, dict]]] = {}
+    for r in rows:
+        words = r.get("label", "").split()
+        values = [w for w in words if "=" in w]
+        scores = (r.get("per_seed") or {}).get("normalized_score")
+        if not values or not scores:
+            continue
+        try:
+            setting = tuple(float(w.split("=", 1)[1]) for w in values)
+        except ValueError:
+            continue
+        key = (r["env"], r["dataset"], r["algo"], " ".join(w for w in words if "=" not in w),
+               tuple(w.split("=", 1)[0] for w in values))
+        groups.setdefault(key, []).append((setting, r))
+    lines = []
+    for (env, dataset, algo, base, names), members in groups.items():
+        if len(members) < 2:
+            continue
+        members.sort(key=lambda m: m[0])
+        ref = members[0][1]
+        ref_name = " ".join(w for w in ref["label"].split() if "=" in w)
+        for _, r in members[1:]:
+            x, y = np.asarray(r["per_seed"]["normalized_score"]), np.asarray(ref["per_seed"]["normalized_score"])
+            test = compare_seeds.permutation_test(x, y)
+            name = " ".join(w for w in r["label"].split() if "=" in w)
+            line = (f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
+                    f"{x.mean() - y.mean():+.1f} (p {test['p']:.2f}, {len(x)} and {len(y)} seeds)")
+            a, b = _last_values(r, 3), _last_values(ref, 3)
+            if a is not None and b is not None:
+                last = compare_seeds.permutation_test(a[0], b[0])
+                line += f"; over the last {min(a[1], b[1])} evaluations {a[0].mean() - b[0].mean():+.1f} (p {last['p']:.2f})"
+            lines.append(line)
+    return lines
 
 
 def _last_values(row: dict, n: int):

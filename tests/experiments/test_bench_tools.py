@@ -193,6 +193,27 @@ def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tm
         cq.merge([str(tmp_path / "other.json")])
 
 
+def test_cql_quality_sets_each_grid_setting_against_the_smallest_over_the_seeds():
+    from experiments.bench import cql_quality as cq
+
+    def r(label, last, curve=None):
+        return {"env": "e", "dataset": "medium", "algo": "cql", "label": label, "score": float(np.mean(last)),
+                "score_std": 1.0, "q_s0": 0.0, "mc": 1.0, "per_seed": {"normalized_score": last},
+                "per_seed_curve": curve}
+    curve = {"updates": [1, 2, 3], "normalized_score": [[0, 0, 0], [10, 10, 10], [20, 20, 20]]}  # last 3: 10 a seed
+    rows = [r("alpha cql_alpha=10", [40.0, 50.0, 60.0]),
+            r("alpha cql_alpha=5", [10.0, 20.0, 30.0], curve),  # the smallest value is the reference, whatever the order
+            r("alpha cql_alpha=20", [20.0, 20.0, 20.0], curve),
+            r("", [1.0, 2.0, 3.0]), r("bf16", [1.0, 2.0, 3.0])]  # no grid values: not compared
+    lines = cq.grid_lines(rows)
+    # 40, 50, 60 against 10, 20, 30: the most extreme of the 20 splits of 3 a side, either way
+    assert lines == ["GRID e-medium cql (alpha): cql_alpha=10 against cql_alpha=5: +30.0 (p 0.10, 3 and 3 seeds)",
+                     "GRID e-medium cql (alpha): cql_alpha=20 against cql_alpha=5: +0.0 (p 1.00, 3 and 3 seeds); "
+                     "over the last 3 evaluations +0.0 (p 1.00)"]
+    assert lines[0] in cq.table(rows, 3.0).splitlines()
+    assert cq.grid_lines(rows[:1] + rows[3:]) == []  # one setting: nothing to compare
+
+
 def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_path):
     from experiments.bench import classifier_shape
     out = tmp_path / "shape.json"
