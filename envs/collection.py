@@ -7,6 +7,7 @@ marked `timeouts=True` unless it was terminal, so no episode silently runs into 
 from __future__ import annotations
 
 import importlib.metadata as md
+import platform
 from typing import Callable
 
 import jax
@@ -50,6 +51,20 @@ def versions() -> dict[str, str]:
             out[p] = md.version(p)
         except md.PackageNotFoundError:
             pass
+    return out
+
+
+def hardware() -> dict[str, str]:
+    """The device the data was simulated on and, for the CPU, its model: XLA's CPU code differs between
+    processors (vector instructions), so the same command and versions give other floating-point
+    results, and a SAC run that diverges from them gives other datasets, on another CPU model."""
+    out = {"device": jax.devices()[0].device_kind, "machine": platform.machine()}
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        model = ""
+    out["cpu"] = model or platform.processor() or "unknown"
     return out
 
 

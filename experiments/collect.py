@@ -25,7 +25,7 @@ import numpy as np
 
 import envs
 from agents.sac import SACConfig, SACHparams, load_agent, make_sac, save_agent
-from envs.collection import collect_dataset, flatten_time_major, uniform_policy, versions
+from envs.collection import collect_dataset, flatten_time_major, hardware, uniform_policy, versions
 from rl_core import datasets, driver
 from rl_core.evaluation import evaluate
 from rl_core.logging import write_json
@@ -76,7 +76,7 @@ def parse(argv=None):
 
 # the generation's own fields every dataset's metadata starts with (the keys of main's base_meta; the collect
 # test compares a rebuilt medium-expert's metadata with the generation's, so the two lists cannot drift apart)
-BASE_META = ("env", "backend", "versions", "seed", "max_episode_steps", "sac_env_steps")
+BASE_META = ("env", "backend", "versions", "hardware", "seed", "max_episode_steps", "sac_env_steps")
 
 
 def join_medium_expert(medium: datasets.OfflineDataset, expert: datasets.OfflineDataset) -> datasets.OfflineDataset:
@@ -202,8 +202,9 @@ def main(argv=None) -> dict:
 
     key = jax.random.PRNGKey(args.seed + 100)
     k_rand, k_med, k_exp = jax.random.split(key, 3)
-    base_meta = {"env": args.env, "backend": args.backend, "versions": versions(), "seed": args.seed,
-                 "max_episode_steps": env.max_episode_steps, "sac_env_steps": iterations * args.num_envs}
+    base_meta = {"env": args.env, "backend": args.backend, "versions": versions(), "hardware": hardware(),
+                 "seed": args.seed, "max_episode_steps": env.max_episode_steps,
+                 "sac_env_steps": iterations * args.num_envs}
     random_ds = collect_dataset(env, uniform_policy(env), k_rand, args.size, {**base_meta, "policy": "uniform random"})
     r_random = float(random_ds.episode_returns().mean())
     r_expert = snapshots[-1][1]
@@ -230,14 +231,16 @@ def main(argv=None) -> dict:
                                                               f"medium snapshot ({replay_rows * args.num_envs} transitions)"})
     out["medium-expert"] = join_medium_expert(out["medium"], out["expert"])
     summary = {"env": args.env, "R_random": r_random, "R_medium_eval": r_medium, "R_expert_eval": r_expert,
-               "snapshots": snapshots, "files": {}}
+               "snapshots": snapshots, "hardware": base_meta["hardware"], "files": {}}
     os.makedirs(args.out, exist_ok=True)
     for kind in KINDS:
         ds = out[kind]
         path = os.path.join(args.out, f"{args.env}-{kind}.h5")
         _save_with_returns(path, ds, refs, compact=args.compact)
+        # the fingerprint a results row records, so that rows can be told apart by the data they trained on
         summary["files"][kind] = {"path": path, "transitions": ds.size,
-                                  "mean_episode_return": ds.metadata["policy_returns"]["mean"]}
+                                  "mean_episode_return": ds.metadata["policy_returns"]["mean"],
+                                  "sha256": ds.fingerprint()}
     agent_path = os.path.join(args.out, f"{args.env}-expert-sac.msgpack")
     save_agent(agent_path, sac_config, jax.device_get(final.agent),
                {"backend": args.backend, "policy_eval_return": r_expert, "sac_env_steps": iterations * args.num_envs})

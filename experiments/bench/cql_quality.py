@@ -36,6 +36,7 @@ import numpy as np
 from experiments import collect, compare_seeds
 from experiments import cql as cql_cmd
 from experiments import sweep as sweep_cmd
+from rl_core import datasets
 from rl_core.logging import read_json, write_json
 
 
@@ -63,7 +64,10 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
     cqls = sorted((k for k in by if k[2] == "cql"), key=lambda k: (k[3], k[0], k[1]))
     for k in cqls:
         c, b = by[k], by.get((k[0], k[1], "bc", ""))
-        if b:
+        if b and other_data(c, b):
+            lines.append(f"NO VERDICT {k[0]}-{k[1]}: {_name(c).upper()} {c['score']:.1f} vs BC {b['score']:.1f}: "
+                         f"{other_data(c, b)}")
+        elif b:
             margin = 10.0 if k[1] == "medium-replay" else 0.0
             ok = c["score"] >= b["score"] + margin
             line = (f"{'PASS' if ok else 'FAIL'} {k[0]}-{k[1]}: {_name(c).upper()} {c['score']:.1f} vs BC "
@@ -177,12 +181,26 @@ def main(argv=None):
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
                              "per_seed": s.get("final_per_seed", {}), "per_seed_curve": s.get("per_seed_curve"),
-                             "q_curve": s.get("q_curve"),
+                             "q_curve": s.get("q_curve"), "dataset_sha256": dataset_sha256(args.data_dir, env, d),
                              "device": jax.devices()[0].device_kind,
                              "seconds": time.monotonic() - t0})  # compilation, training and evaluations
                 write_json(args.results, rows)
     print(table(rows, args.overestimate_factor))
     return rows
+
+
+def dataset_sha256(data_dir: str, env: str, dataset: str) -> str:
+    """The trained-on file's fingerprint (`OfflineDataset.fingerprint`, over its arrays), kept in each row:
+    the same collection command gives other datasets on another CPU model, so rows of different calls
+    compare only where their fingerprints match."""
+    return datasets.load(os.path.join(data_dir, f"{env}-{dataset}.h5")).fingerprint()
+
+
+def other_data(c: dict, b: dict) -> str:
+    """Why two rows' scores cannot be compared, when both recorded fingerprints and these differ; else ""
+    (rows written before the field existed are taken to share their data, as they did until then)."""
+    x, y = c.get("dataset_sha256"), b.get("dataset_sha256")
+    return f"different datasets (sha256 {x[:12]} against {y[:12]})" if x and y and x != y else ""
 
 
 def grid_label(label: str, values: dict) -> str:
@@ -214,6 +232,7 @@ def vmapped_entries(args, env: str, algo: str, todo: list[str]) -> list[dict]:
              "score": c.get("normalized_score_mean", float("nan")), "score_std": c.get("normalized_score_std", float("nan")),
              "q_s0": c.get("q_s0", float("nan")), "mc": c["mc_discounted_return"],
              "per_seed": c.get("per_seed", {}), "per_seed_curve": c.get("per_seed_curve"), "q_curve": c.get("q_curve"),
+             "dataset_sha256": dataset_sha256(args.data_dir, env, c["dataset"]),
              "device": jax.devices()[0].device_kind,
              "seconds": time.monotonic() - t0}  # the whole program's, every dataset's row the same
             for c in s["configs"]]
@@ -257,14 +276,19 @@ def grid_lines(rows: list[dict]) -> list[str]:
         ref_name = " ".join(w for w in ref["label"].split() if "=" in w)
         for _, r in members[1:]:
             x, y = np.asarray(r["per_seed"]["normalized_score"]), np.asarray(ref["per_seed"]["normalized_score"])
-            test = compare_seeds.permutation_test(x, y)
             name = " ".join(w for w in r["label"].split() if "=" in w)
+            if other_data(r, ref):
+                lines.append(f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
+                             f"NO VERDICT, {other_data(r, ref)}")
+                continue
+            test = compare_seeds.permutation_test(x, y)
             line = (f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
                     f"{x.mean() - y.mean():+.1f} (p {test['p']:.2f}, {len(x)} and {len(y)} seeds)")
             a, b = _last_values(r, 3), _last_values(ref, 3)
             if a is not None and b is not None:
                 last = compare_seeds.permutation_test(a[0], b[0])
-                line += f"; over the last {min(a[1], b[1])} evaluations {a[0].mean() - b[0].mean():+.1f} (p {last['p']:.2f})"
+                line += (f"; over the last {min(a[1], b[1])} evaluations {a[0].mean() - b[0].mean():+.1f} "
+                         f"(p {last['p']:.2f})")
             lines.append(line)
     return lines
 

@@ -212,6 +212,16 @@ def test_cql_quality_sets_each_grid_setting_against_the_smallest_over_the_seeds(
                      "over the last 3 evaluations +0.0 (p 1.00)"]
     assert lines[0] in cq.table(rows, 3.0).splitlines()
     assert cq.grid_lines(rows[:1] + rows[3:]) == []  # one setting: nothing to compare
+    # rows that recorded different datasets (another collection) are not compared; unrecorded ones are
+    rows[0]["dataset_sha256"], rows[1]["dataset_sha256"] = "a" * 64, "b" * 64
+    assert cq.grid_lines(rows)[0] == ("GRID e-medium cql (alpha): cql_alpha=10 against cql_alpha=5: NO VERDICT, "
+                                      "different datasets (sha256 aaaaaaaaaaaa against bbbbbbbbbbbb)")
+    assert cq.grid_lines(rows)[1].endswith("(p 1.00)")  # alpha=20 recorded none
+    bc = {**r("", [1.0, 2.0, 3.0]), "algo": "bc", "label": "", "dataset_sha256": "c" * 64}
+    assert cq.check_targets([rows[1], bc], 3.0)[0] == (
+        "NO VERDICT e-medium: CQL (ALPHA CQL_ALPHA=5) 20.0 vs BC 2.0: different datasets (sha256 bbbbbbbbbbbb against "
+        "cccccccccccc)")
+    assert cq.check_targets([rows[2], bc], 3.0)[0].startswith("PASS e-medium: CQL (ALPHA CQL_ALPHA=20) 20.0 vs BC 2.0")
 
 
 def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_path):

@@ -25,6 +25,8 @@ def test_collect_writes_all_five_d4rl_style_datasets(tmp_path):
         meta = ds.metadata
         assert meta["env"] == "point_mass" and meta["backend"] == "jax"
         assert {"jax", "brax", "mujoco"} <= set(meta["versions"])
+        assert meta["hardware"]["device"] and meta["hardware"]["cpu"]  # the CPU model shapes the data too
+        assert summary["files"][kind]["sha256"] == ds.fingerprint()  # the file as written, read back
         assert meta["ref_min_score"] == summary["R_random"] and meta["ref_max_score"] == summary["R_expert_eval"]
         assert "policy_returns" in meta and meta["policy"]
     assert loaded["random"].size == loaded["medium"].size == loaded["expert"].size == 800

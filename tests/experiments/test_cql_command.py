@@ -358,6 +358,9 @@ def test_quality_grid_entries_are_one_program_labelled_by_their_values(dataset_p
     program = json.load(open(results.parent / "bc-inverted_pendulum-medium-lr-grid" / "sweep.json"))
     assert program["runs"] == 4 and program["compiled_step_traces"] == 1
     assert rows[0]["per_seed"]["return"] != rows[1]["per_seed"]["return"]  # two learning rates, two results
+    # each row names the data it trained on by its fingerprint
+    assert rows[0]["dataset_sha256"] == rows[1]["dataset_sha256"] == datasets.load(
+        str(data / "inverted_pendulum-medium.h5")).fingerprint()
     stamp = os.path.getmtime(results.parent / "bc-inverted_pendulum-medium-lr-grid" / "sweep.json")
     again = cql_quality.main(argv)  # done: nothing trains again
     assert [(r["label"], r["score"]) for r in again] == [(r["label"], r["score"]) for r in rows]
