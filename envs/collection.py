@@ -55,9 +55,9 @@ def versions() -> dict[str, str]:
 
 
 def hardware() -> dict[str, str]:
-    """The device the data was simulated on and, for the CPU, its model: XLA's CPU code differs between
-    processors (vector instructions), so the same command and versions give other floating-point
-    results, and a SAC run that diverges from them gives other datasets, on another CPU model."""
+    """The device the data was simulated on and, for the CPU, its model. XLA's CPU code follows the
+    processor (its vector instructions), and the same command, commit and versions have given other
+    datasets on another machine (benchmark notes, sixty-fifth session)."""
     out = {"device": jax.devices()[0].device_kind, "machine": platform.machine()}
     try:
         with open("/proc/cpuinfo") as f:

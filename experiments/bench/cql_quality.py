@@ -36,7 +36,7 @@ import numpy as np
 from experiments import collect, compare_seeds
 from experiments import cql as cql_cmd
 from experiments import sweep as sweep_cmd
-from rl_core import datasets
+from rl_core import driver
 from rl_core.logging import read_json, write_json
 
 
@@ -181,7 +181,7 @@ def main(argv=None):
                              "score_std": f.get("normalized_score_std", float("nan")),
                              "q_s0": f.get("q_s0", float("nan")), "mc": f["mc_discounted_return"],
                              "per_seed": s.get("final_per_seed", {}), "per_seed_curve": s.get("per_seed_curve"),
-                             "q_curve": s.get("q_curve"), "dataset_sha256": dataset_sha256(args.data_dir, env, d),
+                             "q_curve": s.get("q_curve"), "dataset_sha256": dataset_sha256(log_dir, d),
                              "device": jax.devices()[0].device_kind,
                              "seconds": time.monotonic() - t0})  # compilation, training and evaluations
                 write_json(args.results, rows)
@@ -189,11 +189,18 @@ def main(argv=None):
     return rows
 
 
-def dataset_sha256(data_dir: str, env: str, dataset: str) -> str:
-    """The trained-on file's fingerprint (`OfflineDataset.fingerprint`, over its arrays), kept in each row:
-    the same collection command gives other datasets on another CPU model, so rows of different calls
-    compare only where their fingerprints match."""
-    return datasets.load(os.path.join(data_dir, f"{env}-{dataset}.h5")).fingerprint()
+def dataset_sha256(log_dir: str, dataset: str) -> str:
+    """The fingerprint (`OfflineDataset.fingerprint`, over the arrays) of the data a run trained on, as
+    `experiments.cql` or `experiments.sweep --datasets` recorded it in the run's `run_settings.json`
+    (a list beside `datasets` for the latter). Kept in each row: the same collection command has given
+    other datasets on another machine, so rows of different calls compare only where these match."""
+    settings = read_json(os.path.join(log_dir, driver.SETTINGS_FILE), {})
+    sha = settings.get("dataset_sha256")
+    if isinstance(sha, list):
+        sha = sha[settings["datasets"].index(dataset)]
+    if not sha:
+        raise ValueError(f"{log_dir}: its {driver.SETTINGS_FILE} records no dataset_sha256")
+    return sha
 
 
 def other_data(c: dict, b: dict) -> str:
@@ -232,7 +239,7 @@ def vmapped_entries(args, env: str, algo: str, todo: list[str]) -> list[dict]:
              "score": c.get("normalized_score_mean", float("nan")), "score_std": c.get("normalized_score_std", float("nan")),
              "q_s0": c.get("q_s0", float("nan")), "mc": c["mc_discounted_return"],
              "per_seed": c.get("per_seed", {}), "per_seed_curve": c.get("per_seed_curve"), "q_curve": c.get("q_curve"),
-             "dataset_sha256": dataset_sha256(args.data_dir, env, c["dataset"]),
+             "dataset_sha256": dataset_sha256(log_dir, c["dataset"]),
              "device": jax.devices()[0].device_kind,
              "seconds": time.monotonic() - t0}  # the whole program's, every dataset's row the same
             for c in s["configs"]]
@@ -275,15 +282,14 @@ def grid_lines(rows: list[dict]) -> list[str]:
         ref = members[0][1]
         ref_name = " ".join(w for w in ref["label"].split() if "=" in w)
         for _, r in members[1:]:
-            x, y = np.asarray(r["per_seed"]["normalized_score"]), np.asarray(ref["per_seed"]["normalized_score"])
-            name = " ".join(w for w in r["label"].split() if "=" in w)
+            head = (f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: "
+                    f"{' '.join(w for w in r['label'].split() if '=' in w)} against {ref_name}: ")
             if other_data(r, ref):
-                lines.append(f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
-                             f"NO VERDICT, {other_data(r, ref)}")
+                lines.append(head + f"NO VERDICT, {other_data(r, ref)}")
                 continue
+            x, y = np.asarray(r["per_seed"]["normalized_score"]), np.asarray(ref["per_seed"]["normalized_score"])
             test = compare_seeds.permutation_test(x, y)
-            line = (f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
-                    f"{x.mean() - y.mean():+.1f} (p {test['p']:.2f}, {len(x)} and {len(y)} seeds)")
+            line = head + f"{x.mean() - y.mean():+.1f} (p {test['p']:.2f}, {len(x)} and {len(y)} seeds)"
             a, b = _last_values(r, 3), _last_values(ref, 3)
             if a is not None and b is not None:
                 last = compare_seeds.permutation_test(a[0], b[0])
