@@ -152,7 +152,8 @@ CONTROLS = {"teacher": "oracle", "selection": "disagreement"}  # the budget entr
 
 
 def table(rows: list, top_budget: int) -> str:
-    base = {r["env"]: r["true_return_mean"] for r in rows if r["kind"] == "true-reward"}
+    baselines = {r["env"]: r for r in rows if r["kind"] == "true-reward"}
+    base = {env: r["true_return_mean"] for env, r in baselines.items()}
     # the control of an ablation program that ran one (teacher=oracle, selection=disagreement): same seeds, same program
     control = {(r["env"], r["program"]): r for r in rows
                if "program" in r and r["value"] == CONTROLS.get(r["kind"])}
@@ -160,10 +161,11 @@ def table(rows: list, top_budget: int) -> str:
              "| labels agree with oracle | queries | env steps | wall (s) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        # a ratio of returns means "fraction of the baseline" only when the baseline return is positive
-        ratio = r["true_return_mean"] / base[r["env"]] if base.get(r["env"], 0.0) > 0 else float("nan")
+        # a ratio of returns means "fraction of the baseline" only when the baseline return is positive; with
+        # both rows' per-seed returns, the permutation test's p beside it (as against a program's control)
+        ratio = vs_control(r, baselines[r["env"]]) if base.get(r["env"], 0.0) > 0 else "nan"
         lines.append(f"| {r['env']} | {label(r)}{' (partial: killed before the end)' if r.get('partial') else ''} "
-                     f"| {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} | {ratio:.2f} "
+                     f"| {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} | {ratio} "
                      f"| {vs_control(r, control.get((r['env'], r.get('program'))))} | {accuracies(r)} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
     return "\n".join(lines + ["", target_line(rows, base, top_budget)])
@@ -178,8 +180,9 @@ def accuracies(r: dict) -> str:
 
 
 def vs_control(r: dict, c: dict | None) -> str:
-    """The ratio of a row's return to its program's control, and the two-sided permutation test's p over the
-    seeds where both rows kept their per-seed returns (rows written before they did: the ratio alone)."""
+    """The ratio of a row's return to its program's control (or to the true-reward run), and the two-sided
+    permutation test's p over the seeds where both rows kept their per-seed returns (rows written before they
+    did: the ratio alone)."""
     if c is None or c["true_return_mean"] <= 0:
         return ""
     out = f"{r['true_return_mean'] / c['true_return_mean']:.2f}"
@@ -192,17 +195,22 @@ def vs_control(r: dict, c: dict | None) -> str:
 def target_line(rows: list, base: dict, top_budget: int) -> str:
     """>= 70% of the true-reward return with the largest budget of oracle queries, on at least two
     environments. An environment counts only with a true-reward run of positive return (a ratio of negative
-    returns says nothing) and a finished budget run at that budget; none such: not checked, rather than failed."""
+    returns says nothing) and a finished budget run at that budget; none such: not checked, rather than failed.
+    With one such environment the target cannot pass: NOT CHECKED, saying how that environment did."""
     finished = [r for r in rows if r["kind"] == "budget" and r["value"] == top_budget and not r.get("partial")]
     checkable = sorted({r["env"] for r in finished if base.get(r["env"], 0.0) > 0})
     what = f">= 70% of the true-reward return with {top_budget} oracle queries"
     if not checkable:
         return (f"NOT CHECKED {what}: no environment has both a true-reward entry of positive return and a "
                 f"finished budget={top_budget} entry")
-    passing = [r for r in finished if r["env"] in checkable and r["true_return_mean"] >= 0.7 * base[r["env"]]]
-    hits, envs_hit = [f"{r['env']} ({label(r)})" for r in passing], {r["env"] for r in passing}
+    ratios = [(r, r["true_return_mean"] / base[r["env"]]) for r in finished if r["env"] in checkable]
+    shown = ", ".join(f"{r['env']} ({label(r)}) {ratio:.2f} {'passes' if ratio >= 0.7 else 'fails'}"
+                      for r, ratio in ratios)
+    envs_hit = {r["env"] for r, ratio in ratios if ratio >= 0.7}
+    if len(checkable) < 2:
+        return f"NOT CHECKED {what} on two environments: only {checkable[0]} has both entries; {shown}"
     return (f"{'PASS' if len(envs_hit) >= 2 else 'FAIL'} {what} on {len(envs_hit)} environment(s) of "
-            f"{len(checkable)} checked ({', '.join(checkable)}): {hits}")
+            f"{len(checkable)} checked: {shown}")
 
 
 def main(argv=None):

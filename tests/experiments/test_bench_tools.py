@@ -81,6 +81,10 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     # rows written before the per-seed returns were kept: the ratio alone
     old_rows = [{k: v for k, v in r.items() if k != "true_return_per_seed"} for r in prog]
     assert "| teacher=mistake | 400.0 ± 1.0 | nan | 0.50 |" in pb.table(old_rows, 1000)
+    # against the true-reward run, too, the p over both rows' seeds (4 a side, identical: p 1)
+    per_seed = [{**entry(k, v, 800.0), "true_return_per_seed": [700.0, 750.0, 850.0, 900.0]}
+                for k, v in [("true-reward", "sac"), ("budget", 1000)]]
+    assert "| budget=1000 | 800.0 ± 1.0 | 1.00 (p 1.00) |" in pb.table(per_seed, 1000)
     # a teacher that skipped: shown and answered queries both appear
     skip = {**entry("teacher", "skip", 500.0), "labels_stored": 850.0}
     assert "| 1000 (850 answered) |" in pb.table([entry("true-reward", "sac", 1000.0), skip], 1000)
@@ -91,7 +95,16 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     assert sorted(r["true_return_mean"] for r in rows if r["kind"] == "budget") == [800.0, 900.0]
     out = capsys.readouterr().out
     assert "| budget=1000 shift=1 | 900.0 ± 1.0 | 0.90 |" in out
-    assert "PASS" not in out and "on 1 environment(s)" in out
+    # one environment can pass its own 70% but not the two-environment target: not checked, and it says so
+    assert ("NOT CHECKED >= 70% of the true-reward return with 1000 oracle queries on two environments: only hopper "
+            "has both entries; hopper (budget=1000) 0.80 passes, hopper (budget=1000 shift=1) 0.90 passes") in out
+    two = [entry("true-reward", "sac", 1000.0), entry("budget", 1000, 800.0),
+           {**entry("true-reward", "sac", 500.0), "env": "walker2d"}, {**entry("budget", 1000, 300.0), "env": "walker2d"}]
+    assert pb.table(two, 1000).splitlines()[-1] == (
+        "FAIL >= 70% of the true-reward return with 1000 oracle queries on 1 environment(s) of 2 checked: "
+        "hopper (budget=1000) 0.80 passes, walker2d (budget=1000) 0.60 fails")
+    two[-1]["true_return_mean"] = 400.0
+    assert pb.table(two, 1000).splitlines()[-1].startswith("PASS")
     other = {**entry("budget", 1000, 1.0), "reward_shift": 0.0, "reward_output": "linear", "reward_updates": 200}
     assert pb.label(other) == "budget=1000 output=linear rm-updates=200"
     assert pb.entry_key(other) != pb.entry_key(entry("budget", 1000, 1.0))
