@@ -170,6 +170,42 @@ def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, se
     return {"difference": float(observed), "p": p, "splits": int(splits), "kind": kind}
 
 
+def stratified_permutation_test(groups: list[tuple[np.ndarray, np.ndarray]], max_splits: int = 200_000,
+                                seed: int = 0) -> dict:
+    """Two-sided permutation test of the mean over strata of mean(x) - mean(y), with the values permuted
+    only within each stratum (x and y of one dataset, say), so that strata of other scales or other seeds'
+    spreads each keep their own. Exact when the product of the strata's split counts is at most
+    max_splits, else over max_splits random draws of one split per stratum (plus the observed one)."""
+    if not groups:
+        raise ValueError("stratified_permutation_test needs at least one stratum")
+    per = []  # each stratum's differences of means over its splits, and its observed difference
+    for x, y in groups:
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        if len(x) < 1 or len(y) < 1:
+            raise ValueError("stratified_permutation_test needs at least one value in each group of every stratum")
+        both = np.concatenate([x, y])
+        n, k = len(both), len(x)
+        idx = np.array(list(itertools.combinations(range(n), k)), np.int64)
+        sums = both[idx].sum(1)
+        per.append((sums / k - (both.sum() - sums) / (n - k), x.mean() - y.mean()))
+    observed = float(np.mean([o for _, o in per]))
+    splits = math.prod(len(d) for d, _ in per)
+    if splits <= max_splits:
+        total = np.zeros(1)
+        for d, _ in per:  # every combination of one split per stratum
+            total = (total[:, None] + d[None, :]).ravel()
+        kind = "exact"
+    else:
+        rng = np.random.default_rng(seed)
+        total = sum(d[rng.integers(len(d), size=max_splits)] for d, _ in per)
+        total = np.concatenate([total, [sum(o for _, o in per)]])
+        kind = "monte-carlo"
+        splits = max_splits + 1
+    diffs = total / len(per)
+    p = float(np.mean(np.abs(diffs) >= abs(observed) - 1e-9 * max(1.0, abs(observed))))
+    return {"difference": observed, "p": p, "splits": int(splits), "kind": kind, "strata": len(per)}
+
+
 def parse_group(text: str) -> list[tuple[str, list[str]]]:
     """`label=DIR[,DIR...]` -> one group; a bare run directory -> a group labelled by its name; a bare sweep
     directory -> one group per configuration, labelled by its grid values (e.g. "cql_alpha=5")."""

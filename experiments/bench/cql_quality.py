@@ -75,7 +75,7 @@ def check_targets(rows: list[dict], factor: float) -> list[str]:
             lc, lb = last_mean(c), last_mean(b)  # the steadier reading, beside the last evaluation's
             if lc is not None and lb is not None:
                 line += f"; over the last 3 evaluations {lc:.1f} vs {lb:.1f}: {'PASS' if lc >= lb + margin else 'FAIL'}"
-            lines.append(line)
+            lines.append(line + unverified(c, b))
     sacs = [(e, d) for e, d in pairs if (e, d, "sac", "") in by]
     over = [(e, d) for e, d in sacs if overestimates(by[e, d, "sac", ""]["q_s0"], by[e, d, "sac", ""]["mc"], factor)]
     if sacs:  # the target is over the whole table: a call that ran SAC on one dataset cannot pass it alone
@@ -210,6 +210,13 @@ def other_data(c: dict, b: dict) -> str:
     return f"different datasets (sha256 {x[:12]} against {y[:12]})" if x and y and x != y else ""
 
 
+def unverified(c: dict, b: dict) -> str:
+    """A note for a verdict between a row that recorded its dataset's fingerprint and one that did not (written
+    before the field existed): the two may have trained on other collections of the same command."""
+    recorded = [bool(r.get("dataset_sha256")) for r in (c, b)]
+    return " (same data unverified: only one row records its dataset's sha256)" if recorded[0] != recorded[1] else ""
+
+
 def grid_label(label: str, values: dict) -> str:
     """--label followed by one configuration's grid values: ('alpha', {'cql_alpha': 1.0}) -> 'alpha cql_alpha=1'."""
     return " ".join([label] * bool(label) + [f"{k}={float(v):g}" for k, v in values.items()])
@@ -275,15 +282,17 @@ def grid_lines(rows: list[dict]) -> list[str]:
                tuple(w.split("=", 1)[0] for w in values))
         groups.setdefault(key, []).append((setting, r))
     lines = []
+    # (algo, base, names, setting, reference setting) -> [(dataset name, x, y, last-3 pair or None)]
+    pooled: dict[tuple, list] = {}
     for (env, dataset, algo, base, names), members in groups.items():
         if len(members) < 2:
             continue
         members.sort(key=lambda m: m[0])
         ref = members[0][1]
         ref_name = " ".join(w for w in ref["label"].split() if "=" in w)
-        for _, r in members[1:]:
-            head = (f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: "
-                    f"{' '.join(w for w in r['label'].split() if '=' in w)} against {ref_name}: ")
+        for setting, r in members[1:]:
+            name = " ".join(w for w in r["label"].split() if "=" in w)
+            head = f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
             if other_data(r, ref):
                 lines.append(head + f"NO VERDICT, {other_data(r, ref)}")
                 continue
@@ -291,11 +300,35 @@ def grid_lines(rows: list[dict]) -> list[str]:
             test = compare_seeds.permutation_test(x, y)
             line = head + f"{x.mean() - y.mean():+.1f} (p {test['p']:.2f}, {len(x)} and {len(y)} seeds)"
             a, b = _last_values(r, 3), _last_values(ref, 3)
+            last3 = None
             if a is not None and b is not None:
                 last = compare_seeds.permutation_test(a[0], b[0])
                 line += (f"; over the last {min(a[1], b[1])} evaluations {a[0].mean() - b[0].mean():+.1f} "
                          f"(p {last['p']:.2f})")
-            lines.append(line)
+                last3 = (a[0], b[0])
+            lines.append(line + unverified(r, ref))
+            pooled.setdefault((algo, base, names, setting, members[0][0], name, ref_name), []).append(
+                (f"{env}-{dataset}", x, y, last3))
+    return lines + pooled_lines(pooled)
+
+
+def pooled_lines(pooled: dict) -> list[str]:
+    """One line per grid setting compared on two or more datasets: the mean over datasets of its score
+    difference from the reference setting, on how many datasets it scored higher, and the stratified
+    permutation test's p (seeds permuted within each dataset only); the same over the last 3 evaluations
+    where every dataset's rows keep their curves."""
+    lines = []
+    for (algo, base, _, _, _, name, ref_name), sets in pooled.items():
+        if len(sets) < 2:
+            continue
+        test = compare_seeds.stratified_permutation_test([(x, y) for _, x, y, _ in sets])
+        higher = sum(x.mean() > y.mean() for _, x, y, _ in sets)
+        line = (f"GRID over {len(sets)} datasets {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
+                f"mean {test['difference']:+.1f}, higher on {higher} of {len(sets)} (stratified p {test['p']:.2f})")
+        if all(last3 is not None for *_, last3 in sets):
+            last = compare_seeds.stratified_permutation_test([last3 for *_, last3 in sets])
+            line += f"; over the last 3 evaluations mean {last['difference']:+.1f} (stratified p {last['p']:.2f})"
+        lines.append(line + f" [{', '.join(d for d, *_ in sets)}]")
     return lines
 
 

@@ -207,6 +207,7 @@ def test_cql_quality_merges_per_process_files_and_checks_labelled_cql_entries(tm
 
 
 def test_cql_quality_sets_each_grid_setting_against_the_smallest_over_the_seeds():
+    from experiments import compare_seeds as cs
     from experiments.bench import cql_quality as cq
 
     def r(label, last, curve=None):
@@ -225,16 +226,35 @@ def test_cql_quality_sets_each_grid_setting_against_the_smallest_over_the_seeds(
                      "over the last 3 evaluations +0.0 (p 1.00)"]
     assert lines[0] in cq.table(rows, 3.0).splitlines()
     assert cq.grid_lines(rows[:1] + rows[3:]) == []  # one setting: nothing to compare
+    # the same grid on a second dataset: one pooled line per setting, seeds permuted within each dataset
+    shifted = {"alpha cql_alpha=10": [15.0, 25.0, 35.0], "alpha cql_alpha=5": [10.0, 20.0, 30.0],
+               "alpha cql_alpha=20": [10.0, 10.0, 10.0]}
+    other = [{**row, "dataset": "medium-replay", "per_seed": {"normalized_score": shifted[row["label"]]}}
+             for row in rows[:3]]
+    pooled = cq.grid_lines(rows + other)[-2:]
+    p = cs.stratified_permutation_test([([40.0, 50.0, 60.0], [10.0, 20.0, 30.0]),
+                                        ([15.0, 25.0, 35.0], [10.0, 20.0, 30.0])])["p"]
+    assert pooled[0] == ("GRID over 2 datasets cql (alpha): cql_alpha=10 against cql_alpha=5: mean +17.5, "
+                         f"higher on 2 of 2 (stratified p {p:.2f}) [e-medium, e-medium-replay]")  # (30 + 5) / 2
+    p = cs.stratified_permutation_test([([20.0] * 3, [10.0, 20.0, 30.0]), ([10.0] * 3, [10.0, 20.0, 30.0])])["p"]
+    assert 0.1 < p < 1.0  # (0 - 10) / 2
+    assert pooled[1] == ("GRID over 2 datasets cql (alpha): cql_alpha=20 against cql_alpha=5: mean -5.0, "
+                         f"higher on 0 of 2 (stratified p {p:.2f}); over the last 3 evaluations mean +0.0 (stratified "
+                         "p 1.00) [e-medium, e-medium-replay]")
     # rows that recorded different datasets (another collection) are not compared; unrecorded ones are
     rows[0]["dataset_sha256"], rows[1]["dataset_sha256"] = "a" * 64, "b" * 64
     assert cq.grid_lines(rows)[0] == ("GRID e-medium cql (alpha): cql_alpha=10 against cql_alpha=5: NO VERDICT, "
                                       "different datasets (sha256 aaaaaaaaaaaa against bbbbbbbbbbbb)")
-    assert cq.grid_lines(rows)[1].endswith("(p 1.00)")  # alpha=20 recorded none
+    # alpha=20 recorded none: compared, and the line says the data are not verified to be the same
+    assert cq.grid_lines(rows)[1].endswith("(p 1.00) (same data unverified: only one row records its dataset's sha256)")
     bc = {**r("", [1.0, 2.0, 3.0]), "algo": "bc", "label": "", "dataset_sha256": "c" * 64}
     assert cq.check_targets([rows[1], bc], 3.0)[0] == (
         "NO VERDICT e-medium: CQL (ALPHA CQL_ALPHA=5) 20.0 vs BC 2.0: different datasets (sha256 bbbbbbbbbbbb against "
         "cccccccccccc)")
-    assert cq.check_targets([rows[2], bc], 3.0)[0].startswith("PASS e-medium: CQL (ALPHA CQL_ALPHA=20) 20.0 vs BC 2.0")
+    line = cq.check_targets([rows[2], bc], 3.0)[0]
+    assert line.startswith("PASS e-medium: CQL (ALPHA CQL_ALPHA=20) 20.0 vs BC 2.0") and line.endswith(
+        "(same data unverified: only one row records its dataset's sha256)")
+    assert "unverified" not in cq.check_targets([{**rows[2], "dataset_sha256": "c" * 64}, bc], 3.0)[0]
 
 
 def test_classifier_shape_shows_a_gradient_penalty_flattening_the_reward(tmp_path):

@@ -44,6 +44,39 @@ def test_permutation_test_is_exact_for_small_groups_and_seeded_beyond():
     assert cs.permutation_test(np.ones(3), np.ones(4))["p"] == 1.0  # identical values: every split ties
 
 
+def test_stratified_permutation_test_permutes_within_strata_only():
+    x, y = np.array([5.0, 6.0, 7.0]), np.array([1.0, 2.0, 3.0])
+    one = cs.stratified_permutation_test([(x, y)])
+    assert one["p"] == pytest.approx(cs.permutation_test(x, y)["p"]) and one["splits"] == 20
+    # by brute force over every pair of within-stratum splits, strata of different scales
+    a, b = np.array([0.3, -1.2, 4.0]), np.array([1.0, 0.1, -0.5, 2.0])
+    c, d = np.array([100.0, 140.0]), np.array([90.0, 95.0, 150.0])
+
+    def diffs(u, v):
+        both = np.concatenate([u, v])
+        return [both[list(i)].mean() - np.delete(both, list(i)).mean()
+                for i in itertools.combinations(range(len(both)), len(u))]
+    obs = ((a.mean() - b.mean()) + (c.mean() - d.mean())) / 2
+    hits = [abs((e + f) / 2) >= abs(obs) - 1e-12 for e in diffs(a, b) for f in diffs(c, d)]
+    t = cs.stratified_permutation_test([(a, b), (c, d)])
+    assert t["kind"] == "exact" and t["splits"] == 35 * 10 and t["strata"] == 2
+    assert t["difference"] == pytest.approx(obs) and t["p"] == pytest.approx(np.mean(hits))
+    # two strata each at their most extreme split, the same way: 2 of 20 x 20 combinations
+    assert cs.stratified_permutation_test([(x, y), (x + 50.0, y + 50.0)])["p"] == pytest.approx(2 / 400)
+    # opposite ways: they cancel
+    assert cs.stratified_permutation_test([(x, y), (y, x)])["p"] == 1.0
+    # beyond max_splits: random draws, repeatable with the seed, close to the exact value
+    exact = cs.stratified_permutation_test([(a, b), (c, d), (x, y)])  # 350 x 20 = 7,000 combinations
+    mc = cs.stratified_permutation_test([(a, b), (c, d), (x, y)], max_splits=3_000, seed=2)
+    assert mc["kind"] == "monte-carlo" and mc == cs.stratified_permutation_test([(a, b), (c, d), (x, y)],
+                                                                               max_splits=3_000, seed=2)
+    assert mc["p"] == pytest.approx(exact["p"], abs=0.03)
+    with pytest.raises(ValueError, match="at least one stratum"):
+        cs.stratified_permutation_test([])
+    with pytest.raises(ValueError, match="every stratum"):
+        cs.stratified_permutation_test([(x, np.array([]))])
+
+
 def test_groups_pool_their_runs_and_average_the_last_evaluations(tmp_path, capsys):
     ref = _run(tmp_path / "ref", [[1, 2, 3], [10, 11, 12], [20, 21, 22]])
     ref2 = _run(tmp_path / "ref2", [[0, 0, 0], [13, 14, 15], [23, 24, 25]])
