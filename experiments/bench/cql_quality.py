@@ -282,7 +282,8 @@ def grid_lines(rows: list[dict]) -> list[str]:
                tuple(w.split("=", 1)[0] for w in values))
         groups.setdefault(key, []).append((setting, r))
     lines = []
-    # (algo, base, names, setting, reference setting) -> [(dataset name, x, y, last-3 pair or None)]
+    # one grid comparison (algo, label, axes, setting, reference setting, and their names) -> per dataset
+    # (its name, the setting's per-seed scores, the reference's, the pair of last-3 means or None)
     pooled: dict[tuple, list] = {}
     for (env, dataset, algo, base, names), members in groups.items():
         if len(members) < 2:
