@@ -142,6 +142,22 @@ def shared_seeds(label: str, runs: list[dict]) -> None:
               "seed_list), so shared seeds cannot be ruled out", flush=True)
 
 
+def _split_differences(x: np.ndarray, y: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """mean(group) - mean(rest) for each row of `idx`, the indices into concat(x, y) of one split's first group."""
+    both = np.concatenate([x, y])
+    sums = both[idx].sum(1)
+    return sums / len(x) - (both.sum() - sums) / len(y)
+
+
+def _all_splits(n: int, k: int) -> np.ndarray:
+    return np.array(list(itertools.combinations(range(n), k)), np.int64)
+
+
+def _two_sided_p(diffs: np.ndarray, observed: float) -> float:
+    # a tolerance so that splits tying the observed difference count despite rounding
+    return float(np.mean(np.abs(diffs) >= abs(observed) - 1e-9 * max(1.0, abs(observed))))
+
+
 def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, seed: int = 0) -> dict:
     """Two-sided permutation test of mean(x) - mean(y): the share of splits of the pooled values into
     groups of len(x) and len(y) whose difference of means is at least as large in magnitude. Exact when
@@ -149,25 +165,19 @@ def permutation_test(x: np.ndarray, y: np.ndarray, max_splits: int = 200_000, se
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if len(x) < 1 or len(y) < 1:
         raise ValueError("permutation_test needs at least one value in each group")
-    both = np.concatenate([x, y])
-    n, k = len(both), len(x)
+    n, k = len(x) + len(y), len(x)
     observed = x.mean() - y.mean()
-    total = both.sum()
     splits = math.comb(n, k)
     if splits <= max_splits:
-        idx = np.array(list(itertools.combinations(range(n), k)), np.int64)
-        sums = both[idx].sum(1)
+        diffs = _split_differences(x, y, _all_splits(n, k))
         kind = "exact"
     else:
         rng = np.random.default_rng(seed)
         idx = np.argsort(rng.random((max_splits, n)), axis=1)[:, :k]
-        sums = np.concatenate([both[idx].sum(1), [x.sum()]])
+        diffs = np.concatenate([_split_differences(x, y, idx), [observed]])
         kind = "monte-carlo"
         splits = max_splits + 1
-    diffs = sums / k - (total - sums) / (n - k)
-    # a tolerance so that splits tying the observed difference count despite rounding
-    p = float(np.mean(np.abs(diffs) >= abs(observed) - 1e-9 * max(1.0, abs(observed))))
-    return {"difference": float(observed), "p": p, "splits": int(splits), "kind": kind}
+    return {"difference": float(observed), "p": _two_sided_p(diffs, observed), "splits": int(splits), "kind": kind}
 
 
 def stratified_permutation_test(groups: list[tuple[np.ndarray, np.ndarray]], max_splits: int = 200_000,
@@ -183,11 +193,7 @@ def stratified_permutation_test(groups: list[tuple[np.ndarray, np.ndarray]], max
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
         if len(x) < 1 or len(y) < 1:
             raise ValueError("stratified_permutation_test needs at least one value in each group of every stratum")
-        both = np.concatenate([x, y])
-        n, k = len(both), len(x)
-        idx = np.array(list(itertools.combinations(range(n), k)), np.int64)
-        sums = both[idx].sum(1)
-        per.append((sums / k - (both.sum() - sums) / (n - k), x.mean() - y.mean()))
+        per.append((_split_differences(x, y, _all_splits(len(x) + len(y), len(x))), x.mean() - y.mean()))
     observed = float(np.mean([o for _, o in per]))
     splits = math.prod(len(d) for d, _ in per)
     if splits <= max_splits:
@@ -201,9 +207,8 @@ def stratified_permutation_test(groups: list[tuple[np.ndarray, np.ndarray]], max
         total = np.concatenate([total, [sum(o for _, o in per)]])
         kind = "monte-carlo"
         splits = max_splits + 1
-    diffs = total / len(per)
-    p = float(np.mean(np.abs(diffs) >= abs(observed) - 1e-9 * max(1.0, abs(observed))))
-    return {"difference": observed, "p": p, "splits": int(splits), "kind": kind, "strata": len(per)}
+    return {"difference": observed, "p": _two_sided_p(total / len(per), observed), "splits": int(splits),
+            "kind": kind, "strata": len(per)}
 
 
 def parse_group(text: str) -> list[tuple[str, list[str]]]:

@@ -282,8 +282,8 @@ def grid_lines(rows: list[dict]) -> list[str]:
                tuple(w.split("=", 1)[0] for w in values))
         groups.setdefault(key, []).append((setting, r))
     lines = []
-    # one grid comparison (algo, label, axes, setting, reference setting, and their names) -> per dataset
-    # (its name, the setting's per-seed scores, the reference's, the pair of last-3 means or None)
+    # one grid comparison (algo, label, setting's name, reference's name) -> per dataset (its name, the
+    # setting's per-seed scores, the reference's, the pair of last-3 means or None)
     pooled: dict[tuple, list] = {}
     for (env, dataset, algo, base, names), members in groups.items():
         if len(members) < 2:
@@ -291,7 +291,7 @@ def grid_lines(rows: list[dict]) -> list[str]:
         members.sort(key=lambda m: m[0])
         ref = members[0][1]
         ref_name = " ".join(w for w in ref["label"].split() if "=" in w)
-        for setting, r in members[1:]:
+        for _, r in members[1:]:
             name = " ".join(w for w in r["label"].split() if "=" in w)
             head = f"GRID {env}-{dataset} {_name({'algo': algo, 'label': base})}: {name} against {ref_name}: "
             if other_data(r, ref):
@@ -308,7 +308,7 @@ def grid_lines(rows: list[dict]) -> list[str]:
                          f"(p {last['p']:.2f})")
                 last3 = (a[0], b[0])
             lines.append(line + unverified(r, ref))
-            pooled.setdefault((algo, base, names, setting, members[0][0], name, ref_name), []).append(
+            pooled.setdefault((algo, base, name, ref_name), []).append(
                 (f"{env}-{dataset}", x, y, last3))
     return lines + pooled_lines(pooled)
 
@@ -319,7 +319,7 @@ def pooled_lines(pooled: dict) -> list[str]:
     permutation test's p (seeds permuted within each dataset only); the same over the last 3 evaluations
     where every dataset's rows keep their curves."""
     lines = []
-    for (algo, base, _, _, _, name, ref_name), sets in pooled.items():
+    for (algo, base, name, ref_name), sets in pooled.items():
         if len(sets) < 2:
             continue
         test = compare_seeds.stratified_permutation_test([(x, y) for _, x, y, _ in sets])
