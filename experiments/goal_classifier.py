@@ -180,6 +180,13 @@ def classifier_sac_reward(config: GoalConfig, clf: GoalClassifier, clf_state, ba
     return reward
 
 
+def query_schedule_end(config: GoalConfig) -> int:
+    """The iteration of VICE-RAQ's last query round: rounds run at iterations 0, query_every, ... while
+    budget is left, min(queries_per_round, num_envs) queries each (the schedule `make_goal_rl` compiles)."""
+    per_round = min(config.queries_per_round, config.num_envs)
+    return (-(-config.query_budget // per_round) - 1) * config.query_every
+
+
 def make_goal_rl(config: GoalConfig):
     """(init(key, sac_hp, clf_hp) -> carry, step(carry) -> (carry, metrics), env, task).
 
@@ -190,7 +197,8 @@ def make_goal_rl(config: GoalConfig):
     if config.mode not in MODES + (MIXED,):
         raise ValueError(f"mode must be one of {MODES} (or {MIXED!r}, every mode in one program), got {config.mode!r}")
     mixed = config.mode == MIXED
-    for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "buffer_rows"):
+    for f in ("num_envs", "num_success_examples", "classifier_every", "query_every", "queries_per_round",
+              "buffer_rows"):
         if getattr(config, f) <= 0:
             raise ValueError(f"{f} must be positive, got {getattr(config, f)}")
     if not (config.action_cost >= 0 and math.isfinite(config.action_cost)):
@@ -390,6 +398,8 @@ def main(argv=None) -> dict:
     p.add_argument("--classifier-steps", type=int, default=10)
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--chunk", type=int, default=500)
+    p.add_argument("--query-every", type=int, default=GoalConfig().query_every,
+                   help="raq mode: 4 true-success queries every this many iterations until the budget of 100 is spent")
     p.add_argument("--eval-envs", type=int, default=16,
                    help="fresh episodes of the deterministic policy after every chunk (0: no evaluation)")
     p.add_argument("--seed", type=int, default=0)
@@ -401,14 +411,14 @@ def main(argv=None) -> dict:
     driver.check_flags(p, args, at_least={
         "iterations": 1, "num_envs": 1, "negative_window": 0, "classifier_dropout": 0, "hidden": 1,
         "updates_per_step": 1, "classifier_every": 1, "classifier_steps": 1, "episode_length": 1, "chunk": 1,
-        "eval_envs": 0, "action_cost": 0})
+        "eval_envs": 0, "action_cost": 0, "query_every": 1})
     if not math.isfinite(args.action_cost):
         p.error(f"--action-cost must be a finite number, got {args.action_cost}")
     log_dir = args.log_dir or os.path.join("runs", f"goal-{args.task}-{args.mode}")
     config = GoalConfig(task=args.task, backend=args.backend, mode=args.mode, num_envs=args.num_envs,
                         balanced=not args.no_balance, classifier_reward=args.classifier_reward,
                         negative_window=args.negative_window, action_cost=args.action_cost,
-                        classifier_dropout=args.classifier_dropout,
+                        query_every=args.query_every, classifier_dropout=args.classifier_dropout,
                         classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task),
                         hidden_sizes=tuple(args.hidden),
                         classifier_hidden=tuple(args.hidden), buffer_rows=max(args.iterations, 1),

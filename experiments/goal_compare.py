@@ -61,7 +61,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.compare_seeds import permutation_test
 from experiments.goal_classifier import (MIXED, GoalConfig, goal_variant, ignore_arg, make_goal_eval_fn, make_goal_rl,
-                                         unregularised)
+                                         query_schedule_end, unregularised)
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -103,6 +103,9 @@ def _row(name: str, config: GoalConfig, seeds: int, run_history: list, wall: flo
             "curves": curves, "wall_s_incl_compile": wall, "wall_s_after_chunk": [float(t) for t in chunk_wall],
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
+            # of those, how many the true predicate called successes (each became a positive example)
+            **({"queried_successes": float(np.mean(run_history[-1]["positives_total"])) - config.num_success_examples}
+               if "positives_total" in run_history[-1] else {}),
             "device": jax.devices()[0].device_kind, "traces": traces, "partial": partial,
             "classifier_reward": config.classifier_reward, "negative_window": config.negative_window,
             "classifier_every": config.classifier_every, "classifier_steps": config.classifier_steps,
@@ -553,6 +556,8 @@ def write_report(rows: dict, out: str, task: str, chunks: int) -> str:
         unit = " (logit)" if r.get("classifier_reward") == "logit" else ""  # not comparable with log D rows
         # VICE-RAQ asks the true success function about some visited states; the others never do
         queried = "n/a" if "queries_used" not in r else f"{r['queries_used']:.0f}"
+        if r.get("queries_used") and "queried_successes" in r:  # the positives the queries added (mean over seeds)
+            queried += f" ({r['queried_successes']:.1f} successes)"
         lines.append(f"| {label} | {ev} | {fin} | {s[0]:.3f} ± {s[1]:.3f} | {c[0]:.2f} ± {c[1]:.2f}{unit} | "
                      f"{acc[0]:.2f} | {task_r} | {queried} | {r['seeds']} | {r['env_steps'][-1]} "
                      f"| {r['wall_s_incl_compile']:.0f} |")
@@ -595,6 +600,9 @@ def main(argv=None) -> dict:
     p.add_argument("--final-chunks", type=int, default=2)
     p.add_argument("--eval-envs", type=int, default=16,
                    help="fresh episodes of each run's deterministic policy after every chunk (0: none)")
+    p.add_argument("--query-every", type=int, default=GoalConfig().query_every,
+                   help="VICE-RAQ's rounds: 4 true-success queries every this many iterations until its budget of "
+                        "100 is spent (the default spends it in the first 1,250 iterations)")
     p.add_argument("--out", default="runs/goal_compare")
     p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2",
                    help="classifier hyperparameters to sweep (vmapped with the seeds), e.g. grad_penalty=0,1e-4,1e-3")
@@ -617,7 +625,7 @@ def main(argv=None) -> dict:
                         "separate processes) into --out and write the report")
     args = p.parse_args(argv)
     driver.check_flags(p, args, at_least={
-        "num_envs": 1, "updates_per_step": 1, "hidden": 1, "classifier_every": 1, "classifier_steps": 1,
+        "num_envs": 1, "updates_per_step": 1, "hidden": 1, "classifier_every": 1, "classifier_steps": 1, "query_every": 1,
         "negative_window": 0, "classifier_dropout": 0, "chunks": 1, "final_chunks": 1, "action_cost": 0})
     if not math.isfinite(args.action_cost):
         p.error(f"--action-cost must be a finite number, got {args.action_cost}")
@@ -651,8 +659,14 @@ def main(argv=None) -> dict:
                       updates_per_step=args.updates_per_step, classifier_every=args.classifier_every,
                       classifier_steps=args.classifier_steps, negative_window=args.negative_window,
                       classifier_dropout=args.classifier_dropout, episode_length=args.episode_length,
-                      action_cost=args.action_cost,
+                      action_cost=args.action_cost, query_every=args.query_every,
                       classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task))
+    if "raq" in args.variants:  # where the budget ends, against the run: queries late in a run see a better policy
+        last = query_schedule_end(base)
+        print(f"VICE-RAQ: {base.query_budget} queries, {min(base.queries_per_round, base.num_envs)} a round every "
+              f"{base.query_every} iterations: the last round at env step {last * base.num_envs:,} of "
+              f"{iterations * base.num_envs:,}" + ("" if last < iterations else " (after the run's end: part of the "
+                                                                               "budget is never spent)"))
     try:
         settings = parse_sweep(args.sweep)
     except ValueError as e:

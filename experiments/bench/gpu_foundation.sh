@@ -6,9 +6,7 @@ set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
 mkdir -p "$OUT"
-filter() { grep -v -i -E "warp|ncon|warn|it/s\]|it/s,"; }
-# at most 8 files come back from $OUT: a part that writes a tree packs it into one archive
-pack() { tar czf "$OUT/$1.tgz" -C "$OUT" "$1" && rm -rf "${OUT:?}/$1"; }
+source "$(dirname "${BASH_SOURCE[0]}")/gpu_lib.sh"  # filter, pack, unpack
 part=${1:-env}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 case $part in
@@ -26,6 +24,7 @@ case $part in
     wait
     for f in "$OUT"/env_*.raw.log; do filter < "$f"; rm -f "$f"; done | tee "$OUT/env_throughput.log" ;;
   envsolver)
+    unpack envsolver
     # hopper's and halfcheetah's MJX vector step three ways, one process each (XLA_FLAGS is per process),
     # at 30 envs (one evaluation of 3 seeds x 10 episodes, sequential steps) and 256: MJX as it is (hopper
     # 11.2 ms a step at 256 envs on an H200, 2026-12-14, against ant's 1.4 ms); MJX with its while loops
@@ -41,7 +40,7 @@ case $part in
     solver_run mjx_while_in_graphs mjx "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" &
     solver_run mjx-fast mjx-fast &
     wait
-    for f in "$OUT"/envsolver_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done | tee "$OUT/envsolver.log"
+    for f in "$OUT"/envsolver_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done | tee -a "$OUT/envsolver.log"
     pack envsolver ;;  # so that a call running envsolver then quality returns at most 8 files (fifty-ninth session lost quality's archive)
   speed)  # RLHF tokens/s and the goal-example loop's env steps/s, each next to its baseline
     for size in small large; do
@@ -117,6 +116,7 @@ case $part in
     # Variants joined by + run in one process as one vmapped program (--vmap-variants), e.g.
     # GOAL_VARIANTS="oracle+naive+adversarial+no-balance+no-regularisation+raq"
     task=${GOAL_TASK:-reacher}
+    unpack "goal_$task"
     for v in ${GOAL_VARIANTS:-oracle adversarial naive no-balance no-regularisation raq}; do
       vmap=""; [[ $v == *+* ]] && vmap="--vmap-variants"
       XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${GOAL_LIMIT:-520} python -m experiments.goal_compare --task $task \
@@ -124,7 +124,7 @@ case $part in
         --variants ${v//+/ } $vmap ${GOAL_SWEEP:+--sweep $GOAL_SWEEP} ${GOAL_FLAGS:-} --no-checkpoints --out "$OUT/goal_$task/$v" > "$OUT/goal_${task}_$v.raw.log" 2>&1 &
     done
     wait
-    for f in "$OUT"/goal_${task}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/goal_$task.log"
+    for f in "$OUT"/goal_${task}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done >> "$OUT/goal_$task.log"
     grep -E "^\[|^== " "$OUT/goal_$task.log"
     python -m experiments.goal_compare --task $task --out "$OUT/goal_$task" --merge "$OUT"/goal_$task/*/$task-results.json \
       2>&1 | filter | tee "$OUT/goal_$task.md"
@@ -143,6 +143,7 @@ case $part in
     # (the collection's time on the GPU is unmeasured: 200k SAC steps did not finish in 200 s on an H200,
     # fifty-seventh session); medium-expert, the largest, may be left out: it is rebuilt from medium and expert.
     env=${QUALITY_ENV:-hopper}
+    unpack "quality_$env"
     T0=$(date +%s)
     if [[ -n ${QUALITY_DATA:-} ]]; then
       mkdir -p data && cp "$QUALITY_DATA"/$env-*.h5 "$QUALITY_DATA"/$env-summary.json data/
@@ -192,7 +193,7 @@ case $part in
       [[ -s "$OUT/quality_$env/$tag.json" ]] || echo "entry $tag: no result (cut by the limit or failed: quality_$env.log)"
     done
     echo "all entries: $(( $(date +%s) - T0 )) s"
-    for f in "$OUT"/quality_${env}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/quality_$env.log"
+    for f in "$OUT"/quality_${env}_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done >> "$OUT/quality_$env.log"
     python -m experiments.bench.cql_quality --merge "$OUT"/quality_$env/*.json --results "$OUT/quality_$env/all.json" \
       2>&1 | filter | tee "$OUT/quality_$env.md"
     find "$OUT/quality_$env" -name checkpoints -type d -prune -exec rm -rf {} +  # ~20 MB an entry; the device keeps nothing
@@ -203,6 +204,7 @@ case $part in
     # PREF_RUNS="halfcheetah:budget=1000:--feedback-span=0.9 walker2d:true-reward" names each run (env:entry[:flags],
     # flags comma-separated) instead of every PREF_ENVS x PREF_ENTRIES pair; entries joined by + run in one process,
     # e.g. "hopper:teacher=stochastic+teacher=mistake:--vmap-ablations" (the synthetic teachers vmapped in one program)
+    unpack pref
     common="--steps ${PREF_STEPS:-500000} --seeds ${PREF_SEEDS:-2} --num-envs 128 --updates-per-step 32"
     runs=${PREF_RUNS:-$(for env in ${PREF_ENVS:-hopper halfcheetah}; do
       for e in ${PREF_ENTRIES:-true-reward budget=1000}; do echo "$env:$e"; done; done)}
@@ -213,7 +215,7 @@ case $part in
         --envs $env $common ${flags//,/ } --only ${e//+/ } --results "$OUT/pref/$tag.json" > "$OUT/pref_$tag.raw.log" 2>&1 &
     done
     wait
-    for f in "$OUT"/pref_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done > "$OUT/pref.log"
+    for f in "$OUT"/pref_*.raw.log; do echo "== $f"; filter < "$f"; rm -f "$f"; done >> "$OUT/pref.log"
     grep -E "^\[|^== " "$OUT/pref.log"
     python -m experiments.bench.preference_bench --merge "$OUT"/pref/*.json --results "$OUT/pref/all.json" \
       2>&1 | filter | tee "$OUT/pref.md"

@@ -453,3 +453,19 @@ def test_matmul_flops_counts_dots_inside_scans_conds_and_gradients_by_hand():
     assert matmul_flops(jax.grad(lambda w, x: (x @ w).sum()), w, x) == 240
     branchy = lambda p, x, w: jax.lax.cond(p, lambda: (x @ w).sum(), lambda: x.sum())
     assert matmul_flops(branchy, True, x, w) == 120
+
+
+def test_gpu_parts_run_twice_in_one_call_keep_both_runs_files(tmp_path):
+    """gpu_foundation.sh's archive helpers: a part's second run in the same device call unpacks the
+    first run's archive before writing, so the archive that comes back holds both runs' files."""
+    import os
+    import subprocess
+    import tarfile
+
+    lib = os.path.join(os.path.dirname(__file__), "..", "..", "experiments", "bench", "gpu_lib.sh")
+    run = ("set -eu; source {lib}; unpack pref; mkdir -p $OUT/pref; echo 1 > $OUT/pref/{name}.json; pack pref")
+    for name in ("walker2d", "halfcheetah"):  # the first finds no archive, the second the first's
+        subprocess.run(["bash", "-c", run.format(lib=lib, name=name)], check=True, env={**os.environ, "OUT": str(tmp_path)})
+    with tarfile.open(tmp_path / "pref.tgz") as t:
+        assert sorted(t.getnames()) == ["pref", "pref/halfcheetah.json", "pref/walker2d.json"]
+    assert sorted(os.listdir(tmp_path)) == ["pref.tgz"]  # the tree went into the archive

@@ -3,7 +3,7 @@ import pytest
 
 from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
-from experiments.goal_classifier import GoalConfig, make_goal_rl
+from experiments.goal_classifier import GoalConfig, make_goal_rl, query_schedule_end
 from rl_core import driver
 
 TINY = GoalConfig(task="point_mass", num_envs=4, buffer_rows=200, warmup_steps=5, sac_batch_size=32,
@@ -41,10 +41,12 @@ def test_without_balancing_the_positive_share_follows_every_visited_state():
     assert res.history[-1]["positive_fraction"] < 20 / (20 + config.classifier_batch_size) - 0.15
 
 
-def test_active_queries_respect_the_budget():
-    res = _run(TINY._replace(mode="raq"))
+def test_active_queries_respect_the_budget_and_the_schedule():
+    config = TINY._replace(mode="raq", query_every=30)  # rounds of 4 at iterations 0 and 30 (chunks of 20)
+    res = _run(config)
     used = [r["queries_used_total"] for r in res.history]
-    assert used[-1] == 5 and all(u <= 5 for u in used)
+    assert used == [4, 5, 5]
+    assert 20 <= query_schedule_end(config) < 40  # the round that spends the last query falls in the second chunk
     added = res.history[-1]["positives_total"] - TINY.num_success_examples
     assert 0 <= added <= used[-1]
 
@@ -58,6 +60,8 @@ def test_bad_configuration_fails_clearly():
         make_goal_rl(TINY._replace(task="maze"))
     with pytest.raises(ValueError, match="negative_window"):
         make_goal_rl(TINY._replace(negative_window=-1))
+    with pytest.raises(ValueError, match="queries_per_round"):
+        make_goal_rl(TINY._replace(queries_per_round=0))
     with pytest.raises(ValueError, match=r"dropout must be in \[0, 1\), got 1.0"):
         make_goal_rl(TINY._replace(classifier_dropout=1.0))
     with pytest.raises(ValueError, match="negative_window .* more than the buffer holds"):

@@ -297,7 +297,7 @@ def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_r
 
     common = ["--task", "point_mass", "--backend", "jax", "--seeds", "2", "--steps", "320", "--num-envs", "4",
               "--hidden", "16", "--updates-per-step", "2", "--classifier-every", "3", "--classifier-steps", "2",
-              "--chunks", "2", "--eval-envs", "0", "--no-checkpoints", "--action-cost", "0.1"]
+              "--chunks", "2", "--eval-envs", "0", "--no-checkpoints", "--action-cost", "0.1", "--query-every", "60"]
     mixed = gc.main(common + ["--out", str(tmp_path / "mixed"), "--vmap-variants"])  # the six
     assert list(mixed) == list(gc.DEFAULT_VARIANTS)
     for row in mixed.values():  # one program: 6 variants x 2 seeds, compiled once
@@ -319,8 +319,12 @@ def test_vmapped_variants_are_one_program_whose_rows_are_the_separate_programs_r
         for k in ("true_success_rate", "classifier_reward", "policy_state_accuracy", "positive_fraction"):
             np.testing.assert_allclose(mixed[name]["curves"][k]["per_run"], row["curves"][k]["per_run"], atol=1e-4,
                                        err_msg=f"{name} {k}")
-    # only the raq runs ask: 80 iterations hold the rounds at 0 and 50 (query_every), 4 queries each
+    # only the raq runs ask: 80 iterations hold the rounds at 0 and 60 (--query-every), 4 queries each
     assert mixed["raq"]["queries_used"] == 8 and mixed["adversarial"]["queries_used"] == 0
+    # how many of them the true predicate called successes: each became a positive, and the report says so
+    assert 0 <= mixed["raq"]["queried_successes"] <= 8 and mixed["adversarial"]["queried_successes"] == 0
+    report = (tmp_path / "mixed" / "point_mass-goal-compare.md").read_text()
+    assert f"| 8 ({mixed['raq']['queried_successes']:.1f} successes) |" in report
     # a variant with another static setting gets its own program; one that cannot share says why
     base = GoalConfig(task="point_mass")
     assert gc.group_variants(["oracle", "adversarial-logit", "adversarial", "naive"], base) == [
