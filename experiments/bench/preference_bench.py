@@ -168,7 +168,20 @@ def table(rows: list, top_budget: int) -> str:
                      f"| {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} | {ratio} "
                      f"| {vs_control(r, control.get((r['env'], r.get('program'))))} | {accuracies(r)} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
-    return "\n".join(lines + ["", target_line(rows, base, top_budget)])
+    return "\n".join(lines + cards_line(rows) + ["", target_line(rows, base, top_budget)])
+
+
+def cards_line(rows: list) -> list[str]:
+    """Where a merged table's rows ran on more than one card: which rows ran where (returns compare
+    across cards as learning outcomes; wall times do not). Nothing when every row names the same card."""
+    by_card = {}
+    for r in rows:
+        if "device" in r:
+            by_card.setdefault(r["device"], []).append(f"{r['env']} {label(r)}")
+    if len(by_card) < 2:
+        return []
+    return ["", "Rows from " + str(len(by_card)) + " cards (wall times compare only within one): "
+            + "; ".join(f"{card}: {', '.join(names)}" for card, names in sorted(by_card.items()))]
 
 
 def accuracies(r: dict) -> str:

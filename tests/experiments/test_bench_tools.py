@@ -105,6 +105,11 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
         "hopper (budget=1000) 0.80 passes, walker2d (budget=1000) 0.60 fails")
     two[-1]["true_return_mean"] = 400.0
     assert pb.table(two, 1000).splitlines()[-1].startswith("PASS")
+    assert "cards" not in pb.table(two, 1000)  # no row names a card: nothing to say
+    # rows of one merged table from two cards: the table says which ran where
+    carded = [{**r, "device": "NVIDIA H100" if r["env"] == "hopper" else "NVIDIA H200"} for r in two]
+    assert ("Rows from 2 cards (wall times compare only within one): NVIDIA H100: hopper true-reward=sac, "
+            "hopper budget=1000; NVIDIA H200: walker2d true-reward=sac, walker2d budget=1000") in pb.table(carded, 1000)
     other = {**entry("budget", 1000, 1.0), "reward_shift": 0.0, "reward_output": "linear", "reward_updates": 200}
     assert pb.label(other) == "budget=1000 output=linear rm-updates=200"
     assert pb.entry_key(other) != pb.entry_key(entry("budget", 1000, 1.0))
