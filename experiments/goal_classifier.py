@@ -399,7 +399,8 @@ def main(argv=None) -> dict:
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--chunk", type=int, default=500)
     p.add_argument("--query-every", type=int, default=GoalConfig().query_every,
-                   help="raq mode: 4 true-success queries every this many iterations until the budget of 100 is spent")
+                   help=f"raq mode: {GoalConfig().queries_per_round} true-success queries every this many iterations "
+                        f"until the budget of {GoalConfig().query_budget} is spent")
     p.add_argument("--eval-envs", type=int, default=16,
                    help="fresh episodes of the deterministic policy after every chunk (0: no evaluation)")
     p.add_argument("--seed", type=int, default=0)

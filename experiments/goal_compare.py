@@ -601,8 +601,9 @@ def main(argv=None) -> dict:
     p.add_argument("--eval-envs", type=int, default=16,
                    help="fresh episodes of each run's deterministic policy after every chunk (0: none)")
     p.add_argument("--query-every", type=int, default=GoalConfig().query_every,
-                   help="VICE-RAQ's rounds: 4 true-success queries every this many iterations until its budget of "
-                        "100 is spent (the default spends it in the first 1,250 iterations)")
+                   help=f"VICE-RAQ's rounds: {GoalConfig().queries_per_round} true-success queries every this many "
+                        f"iterations until its budget of {GoalConfig().query_budget} is spent (the default's last round "
+                        f"is at iteration {query_schedule_end(GoalConfig()):,})")
     p.add_argument("--out", default="runs/goal_compare")
     p.add_argument("--sweep", nargs="+", default=[], metavar="NAME=V1,V2",
                    help="classifier hyperparameters to sweep (vmapped with the seeds), e.g. grad_penalty=0,1e-4,1e-3")
