@@ -144,8 +144,10 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     assert "| raq |" in md and os.path.exists(tmp_path / "point_mass-goal-compare.png")
     asq = row["curves"]["action_sq"]["mean"]  # the acting policy's squared action norm, beside it
     assert len(asq) == 2 and all(0.0 <= v <= 2.0 for v in asq)  # point_mass: 2 actions in [-1, 1]
-    # then the true-success labels VICE-RAQ asked for
-    assert f"| {er[0]:.3f} -> {er[1]:.3f} (Σa² {asq[0]:.2f} -> {asq[1]:.2f}) | 5 | 2 |" in md
+    # then the true-success labels VICE-RAQ asked for, and how many of them were successes (each a new positive)
+    assert 0 <= row["queried_successes"] <= 5
+    assert (f"| {er[0]:.3f} -> {er[1]:.3f} (Σa² {asq[0]:.2f} -> {asq[1]:.2f}) | 5 ({row['queried_successes']:.1f} "
+            "successes) | 2 |") in md
     assert "| raq | 0." in md  # the eval column is filled
     swept = {"oracle": _row([0.5, 0.5], [0, 0]), "adversarial[grad_penalty=0]": _row([0.1, 0.4], [-1, -1])}
     assert "SWEEP adversarial[grad_penalty=0]: success 0.400 = 0.80 x oracle [true_success_rate]" in \
