@@ -180,11 +180,16 @@ def classifier_sac_reward(config: GoalConfig, clf: GoalClassifier, clf_state, ba
     return reward
 
 
-def query_schedule_end(config: GoalConfig) -> int:
-    """The iteration of VICE-RAQ's last query round: rounds run at iterations 0, query_every, ... while
-    budget is left, min(queries_per_round, num_envs) queries each (the schedule `make_goal_rl` compiles)."""
+def query_rounds(config: GoalConfig) -> tuple[int, int]:
+    """VICE-RAQ's schedule as `make_goal_rl` compiles it: (queries a round, number of rounds). Rounds run at
+    iterations 0, query_every, ... while budget is left; a round asks about at most one state per env."""
     per_round = min(config.queries_per_round, config.num_envs)
-    return (-(-config.query_budget // per_round) - 1) * config.query_every
+    return per_round, -(-config.query_budget // per_round)
+
+
+def query_schedule_end(config: GoalConfig) -> int:
+    """The iteration of VICE-RAQ's last query round."""
+    return (query_rounds(config)[1] - 1) * config.query_every
 
 
 def make_goal_rl(config: GoalConfig):
@@ -278,10 +283,11 @@ def make_goal_rl(config: GoalConfig):
                                                   lambda s: (s, clf_metrics), clf_state)
 
         if config.mode in ("raq", MIXED):  # VICE-RAQ: query the true predicate on the most rewarded visited states
+            per_round, rounds = query_rounds(config)
             def query(args):
                 positives, num_pos, used = args
                 r = clf.reward(clf_state, tr.next_obs)
-                _, idx = jax.lax.top_k(r, min(config.queries_per_round, config.num_envs))
+                _, idx = jax.lax.top_k(r, per_round)
                 cand = tr.next_obs[idx]
                 allowed = jnp.arange(idx.shape[0]) < (budget - used)
                 good = jnp.logical_and(allowed, task.success(cand))
@@ -289,9 +295,7 @@ def make_goal_rl(config: GoalConfig):
                 positives = positives.at[slot].set(cand, mode="drop")
                 return positives, num_pos + good.sum(), used + allowed.sum()
             # iteration-only schedule (shared by vmapped runs): each round spends min(per_round, budget left)
-            per_round = min(config.queries_per_round, config.num_envs)
-            do_q = jnp.logical_and(c.iteration % config.query_every == 0,
-                                   c.iteration // config.query_every < -(-config.query_budget // per_round))
+            do_q = jnp.logical_and(c.iteration % config.query_every == 0, c.iteration // config.query_every < rounds)
             positives, num_pos, used = jax.lax.cond(do_q, query, lambda a: a, (positives, num_pos, used))
 
         def learn(sac_state):

@@ -61,7 +61,7 @@ from agents.goal_classifier import ClassifierHparams
 from agents.sac import SACHparams
 from experiments.compare_seeds import permutation_test
 from experiments.goal_classifier import (MIXED, GoalConfig, goal_variant, ignore_arg, make_goal_eval_fn, make_goal_rl,
-                                         query_schedule_end, unregularised)
+                                         query_rounds, query_schedule_end, unregularised)
 from rl_core import driver, sweep
 from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
 
@@ -664,7 +664,7 @@ def main(argv=None) -> dict:
                       classifier_ignore=ignore_arg(p, args.classifier_ignore, args.task))
     if "raq" in args.variants:  # where the budget ends, against the run: queries late in a run see a better policy
         last = query_schedule_end(base)
-        print(f"VICE-RAQ: {base.query_budget} queries, {min(base.queries_per_round, base.num_envs)} a round every "
+        print(f"VICE-RAQ: {base.query_budget} queries, {query_rounds(base)[0]} a round every "
               f"{base.query_every} iterations: the last round at env step {last * base.num_envs:,} of "
               f"{iterations * base.num_envs:,}" + ("" if last < iterations else " (after the run's end: part of the "
                                                                                "budget is never spent)"))
