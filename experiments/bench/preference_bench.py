@@ -17,7 +17,8 @@ and skipped on a rerun. The table gives the final true return (mean ± std over 
 to the true-reward baseline, the reward model's held-out accuracy, queries used and wall-clock;
 the target line checks ≥ 70% of the baseline with 1000 oracle queries on at least two
 environments. Each entry records the wall
-clock and env steps/s of the whole loop (the speed target: 1M steps with 1000 queries < 10 min).
+clock and env steps/s of the whole loop; for rows of at least 1M env steps the SPEED line checks
+the speed target (1M steps with 1000 queries < 10 min) against the true-reward run's wall clock.
 With `--vmap-ablations` an environment's synthetic teachers run as one program (teachers x seeds
 vmapped, each run's TeacherParams in its carry), and its query selections as another (each run's
 selection index in its carry), instead of one program each; the rows are the same entries, with
@@ -91,6 +92,13 @@ def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> lis
                         "true_return_per_seed": ret.tolist(),  # for a permutation test against the control
                         "true_return_curve": [mean(r, "true_return") for r in run_history],
                         "heldout_accuracy": mean(last, "heldout_accuracy"),
+                        # the learned per-step reward against the true one on a buffer sample (as of the last
+                        # feedback round) and the learned reward's episode return: where a run with an
+                        # accurate ranking still trails the true-reward run, these say whether the reward's
+                        # shape (its scale, a bounded output) or the RL is behind it
+                        "reward_correlation": mean(last, "reward_correlation"),
+                        "reward_correlation_curve": [mean(r, "reward_correlation") for r in run_history],
+                        "learned_return_curve": [mean(r, "learned_return") for r in run_history],
                         "queries_used": mean(last, "queries_used_total"),
                         "labels_stored": mean(last, "labels_stored_total"), "wall_s": wall,
                         "labeller_agreement": mean(last, "labeller_agreement"), "ai_labeller": ai,
@@ -168,7 +176,7 @@ def table(rows: list, top_budget: int) -> str:
                      f"| {r['true_return_mean']:.1f} ± {r['true_return_std']:.1f} | {ratio} "
                      f"| {vs_control(r, control.get((r['env'], r.get('program'))))} | {accuracies(r)} | {queries(r)} "
                      f"| {r['env_steps']} | {r['wall_s']:.0f} |")
-    return "\n".join(lines + cards_line(rows) + ["", target_line(rows, base, top_budget)])
+    return "\n".join(lines + cards_line(rows) + speed_lines(rows) + ["", target_line(rows, base, top_budget)])
 
 
 def cards_line(rows: list) -> list[str]:
@@ -182,6 +190,37 @@ def cards_line(rows: list) -> list[str]:
         return []
     return ["", "Rows from " + str(len(by_card)) + " cards (wall times compare only within one): "
             + "; ".join(f"{card}: {', '.join(names)}" for card, names in sorted(by_card.items()))]
+
+
+SPEED_STEPS, SPEED_QUERIES, SPEED_LIMIT_S = 1_000_000, 1000, 600.0  # issue #5: 1M env steps, 1000 queries, < 10 min
+
+
+def speed_lines(rows: list) -> list[str]:
+    """Issue #5's speed target (1M env steps with 1000 queries in under 10 minutes on one H100), for each
+    finished learned-reward row of its own program (not a vmapped ablation's shared one) with at least 1M env
+    steps a seed and 1000 queries: its recorded wall clock (compilation included; a process that shared the
+    card records more), the card, and the ratio to the true-reward run of the same environment, steps, seeds
+    and card in the same results (the baseline: SAC alone in the same loop). Nothing when no row is that long."""
+    long = [r for r in rows if not r.get("partial") and r["env_steps"] >= SPEED_STEPS]
+    timed = [r for r in long if r["kind"] != "true-reward" and "program" not in r
+             and r.get("queries_used", 0) >= SPEED_QUERIES]
+    if not long:
+        return []
+    what = f"{SPEED_STEPS:,} env steps with {SPEED_QUERIES} queries in under {SPEED_LIMIT_S:.0f} s"
+    if not timed:
+        return ["", f"SPEED NOT CHECKED ({what}): no finished learned-reward row of its own program has that many "
+                    "env steps and queries"]
+    out = [""]
+    for r in timed:
+        card = r.get("device", "an unnamed card")
+        base = [b for b in rows if b["kind"] == "true-reward" and not b.get("partial") and b["env"] == r["env"]
+                and b["env_steps"] == r["env_steps"] and b.get("seeds") == r.get("seeds") and b.get("device") == card]
+        vs = f"; {r['wall_s'] / base[0]['wall_s']:.2f}x the true-reward run's {base[0]['wall_s']:.0f} s" if base else ""
+        h100 = "" if "H100" in card else " (the target names one H100)"
+        out.append(f"SPEED {'PASS' if r['wall_s'] < SPEED_LIMIT_S else 'FAIL'} ({what}) on {card}{h100}: "
+                   f"{r['env']} {label(r)}, {r['env_steps']:,} env steps x {r.get('seeds', 1)} seed(s), "
+                   f"{r['queries_used']:.0f} queries, {r['wall_s']:.0f} s{vs}")
+    return out
 
 
 def accuracies(r: dict) -> str:
@@ -322,8 +361,9 @@ def main(argv=None):
         def save_partial(new):
             save(new)
             for row in new:
+                corr = "" if kind == "true-reward" else f", reward correlation {row['reward_correlation']:.2f}"
                 print(f"  {env} {kind}={row['value']}: {row['env_steps']} steps, true return "
-                      f"{row['true_return_mean']:.1f}, {row['wall_s']:.0f}s", flush=True)
+                      f"{row['true_return_mean']:.1f}{corr}, {row['wall_s']:.0f}s", flush=True)
 
         new = run_entries(env, kind, values, args, on_partial=save_partial)
         save(new)

@@ -110,6 +110,22 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
     carded = [{**r, "device": "NVIDIA H100" if r["env"] == "hopper" else "NVIDIA H200"} for r in two]
     assert ("Rows from 2 cards (wall times compare only within one): NVIDIA H100: hopper true-reward=sac, "
             "hopper budget=1000; NVIDIA H200: walker2d true-reward=sac, walker2d budget=1000") in pb.table(carded, 1000)
+    assert "SPEED" not in pb.table(carded, 1000)  # no row of 1M env steps: no speed line
+    # issue #5's speed target: a learned-reward row of its own program with 1M env steps and 1000 queries is
+    # timed against 600 s, beside the true-reward run of the same steps, seeds and card
+    fast = [{**entry(k, v, 900.0), "env_steps": 1_000_960, "seeds": 1, "device": "NVIDIA H200", "wall_s": w}
+            for k, v, w in [("true-reward", "sac", 186.0), ("budget", 1000, 190.0)]]
+    speed = pb.table(fast, 1000).splitlines()
+    assert ("SPEED PASS (1,000,000 env steps with 1000 queries in under 600 s) on NVIDIA H200 (the target names one "
+            "H100): hopper budget=1000, 1,000,960 env steps x 1 seed(s), 1000 queries, 190 s; 1.02x the true-reward "
+            "run's 186 s") in speed
+    assert speed[-1].startswith("NOT CHECKED >= 70%")  # the target line stays last
+    slow = [{**r, "wall_s": 700.0, "device": "NVIDIA H100 80GB HBM3"} for r in fast[1:]]  # no baseline on this card
+    assert ("SPEED FAIL (1,000,000 env steps with 1000 queries in under 600 s) on NVIDIA H100 80GB HBM3: hopper "
+            "budget=1000, 1,000,960 env steps x 1 seed(s), 1000 queries, 700 s") in pb.table(slow, 1000).splitlines()
+    shared = [{**r, "program": "teacher=oracle+mistake"} for r in slow]  # a vmapped program's wall is not one run's
+    assert ("SPEED NOT CHECKED (1,000,000 env steps with 1000 queries in under 600 s): no finished learned-reward "
+            "row of its own program has that many env steps and queries") in pb.table(shared, 1000)
     other = {**entry("budget", 1000, 1.0), "reward_shift": 0.0, "reward_output": "linear", "reward_updates": 200}
     assert pb.label(other) == "budget=1000 output=linear rm-updates=200"
     assert pb.entry_key(other) != pb.entry_key(entry("budget", 1000, 1.0))
@@ -366,7 +382,8 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
 
         def step(c):
             m = {"true_return": 100 * c.eps + 10 * c.sel + c.seed, "heldout_accuracy": c.eps,
-                 "queries_used_total": c.seed, "labels_stored_total": c.seed, "labeller_agreement": 1 - c.eps}
+                 "queries_used_total": c.seed, "labels_stored_total": c.seed, "labeller_agreement": 1 - c.eps,
+                 "reward_correlation": 0.5 - c.eps, "learned_return": c.seed + c.iteration}
             return c.replace(iteration=c.iteration + 1), m
         return init, step, None, None
     monkeypatch.setattr(pb, "make_preference_rl", fake_loop)
@@ -385,6 +402,11 @@ def test_preference_bench_vmaps_synthetic_teachers_in_one_program_and_gives_each
             np.std([0, 1, 2]))
         assert r["heldout_accuracy"] == pytest.approx(eps) and r["labeller_agreement"] == pytest.approx(1 - eps)
         assert r["program"] == "teacher=oracle+mistake+skip+equal" and r["seeds"] == 3 and not r["partial"]
+        # the reward's diagnostics, per chunk: this teacher's correlation, and its seeds' mean learned return
+        # (1 + the 0-based iteration, averaged over a chunk's two iterations, as the driver logs metrics)
+        assert r["reward_correlation"] == pytest.approx(0.5 - eps)
+        assert r["reward_correlation_curve"] == pytest.approx([0.5 - eps] * 10)
+        assert r["learned_return_curve"] == pytest.approx([1.0 + 2 * i + 0.5 for i in range(10)])
     # the table sets each teacher against the oracle teacher of its own program: (100 eps + 11) / 11
     lines = {line.split(" | ")[1]: line.split(" | ") for line in pb.table(rows, 20).splitlines() if "teacher=" in line}
     # and the permutation test over their seeds: 20, 21, 22 against 10, 11, 12 is the most extreme of 20 splits
