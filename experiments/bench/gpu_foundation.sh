@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|cqlxla|sac|goal|quality|pref|scaling
+#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|cqlxla|sac|goal|quality|pref|determinism|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -220,5 +220,19 @@ case $part in
     python -m experiments.bench.preference_bench --merge "$OUT"/pref/*.json --results "$OUT/pref/all.json" \
       2>&1 | filter | tee "$OUT/pref.md"
     pack pref ;;
+  determinism)
+    # does a rerun of the same seeds repeat? one preference-loop entry twice in one process
+    # (experiments/bench/gpu_determinism.py), with XLA's defaults and then with deterministic ops, one
+    # process at a time so that their wall clocks compare; each process's second run reads the first's
+    # compiled program from a persistent cache (the flags are part of its key)
+    mkdir -p "$OUT/determinism"
+    for mode in default deterministic; do
+      flags=""; [[ $mode == deterministic ]] && flags="--xla_gpu_deterministic_ops=true"
+      XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_FLAGS="$flags" JAX_COMPILATION_CACHE_DIR=/tmp/jax_det_cache \
+        timeout ${DET_LIMIT:-280} python -m experiments.bench.gpu_determinism --env ${DET_ENV:-walker2d} \
+        --entry ${DET_ENTRY:-true-reward} --steps ${DET_STEPS:-200000} --seeds ${DET_SEEDS:-2} \
+        --results "$OUT/determinism/$mode.json" 2>&1 | filter | tee -a "$OUT/determinism.log"
+    done
+    pack determinism ;;
 esac
 true

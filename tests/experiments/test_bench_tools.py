@@ -496,3 +496,30 @@ def test_gpu_parts_run_twice_in_one_call_keep_both_runs_files(tmp_path):
     with tarfile.open(tmp_path / "pref.tgz") as t:
         assert sorted(t.getnames()) == ["pref", "pref/halfcheetah.json", "pref/walker2d.json"]
     assert sorted(os.listdir(tmp_path)) == ["pref.tgz"]  # the tree went into the archive
+
+
+def test_gpu_determinism_finds_a_cpu_rerun_identical_and_says_where_two_runs_part(tmp_path):
+    # the same entry twice with the same keys: on the CPU XLA repeats to the bit (SAC updates from
+    # iteration 157 of 200, so the runs learn before they are compared)
+    import json
+
+    from experiments.bench import gpu_determinism as gd
+    row = gd.main(["--env", "point_mass", "--backend", "jax", "--steps", "6400", "--num-envs", "32", "--seeds", "2",
+                   "--updates-per-step", "1", "--results", str(tmp_path / "det.json")])
+    assert row["identical"] and row["first_differing_chunk"] is None and row["max_curve_gap"] == 0.0
+    assert row["final_per_seed"][0] == row["final_per_seed"][1] and len(row["final_per_seed"][0]) == 2
+    assert json.loads((tmp_path / "det.json").read_text()) == row and row["device"] == "cpu"
+    # two runs that part: the first chunk where they differ, the largest and the final gap, the seeds' spread
+    a = {"true_return_curve": [1.0, 2.0, 3.0, 4.0], "true_return_per_seed": [3.0, 5.0], "true_return_mean": 4.0,
+         "true_return_std": 1.0, "wall_s": 10.0}
+    b = {**a, "true_return_curve": [1.0, 2.0, 5.0, 3.5], "true_return_per_seed": [2.0, 5.0], "true_return_mean": 3.5,
+         "true_return_std": 1.5, "wall_s": 8.0}
+    got = gd.compare(a, b)
+    assert not got["identical"] and got["first_differing_chunk"] == 2
+    assert got["max_curve_gap"] == 2.0 and got["final_gap"] == 0.5 and got["seed_std"] == 1.25
+    assert not gd.compare(a, {**a, "true_return_per_seed": [3.0, 5.5]})["identical"]  # same means, not the same runs
+    with pytest.raises(ValueError, match="logged 4 and 3 chunks"):
+        gd.compare(a, {**a, "true_return_curve": [1.0, 2.0, 3.0]})
+    for bad in (["--entry", "budget=0"], ["--entry", "teacher=mistake"], ["--seeds", "1"]):
+        with pytest.raises(SystemExit):
+            gd.main(bad + ["--results", str(tmp_path / "bad.json")])
