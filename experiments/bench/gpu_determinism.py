@@ -65,8 +65,9 @@ def main(argv=None):
         p.error(f"--entry must be true-reward or budget=N with N > 0, got {args.entry!r}")
     if args.seeds < 2:
         p.error(f"--seeds must be at least 2, so that the gap can be set against the seeds' spread; got {args.seeds}")
-    bench = SimpleNamespace(**vars(args), budgets=[value] if kind == "budget" else [1000], reward_shift=None,
-                            feedback_span=0.5, reward_output="tanh", reward_updates=50, ai_labels=0)
+    # preference_bench's learned-reward settings at their defaults (the shift: each environment's own)
+    knobs = {**preference_bench.KNOBS, "reward_shift": None}
+    bench = SimpleNamespace(**vars(args), **knobs, budgets=[value] if kind == "budget" else [1000], ai_labels=0)
     runs = [preference_bench.run_entries(args.env, kind, [value], bench)[0] for _ in range(2)]
     row = {"env": args.env, "entry": args.entry, "env_steps": runs[0]["env_steps"], "seeds": args.seeds,
            "device": jax.devices()[0].device_kind, "xla_flags": os.environ.get("XLA_FLAGS", ""),
