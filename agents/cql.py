@@ -129,6 +129,7 @@ class CQLConfig(NamedTuple):
     fused_update: bool = True  # one backward pass for critic, actor and temperature (see the module doc)
     flat_optimizer: bool = False  # sac.SACConfig.flat_optimizer: Adam over one vector per parameter tree
     merged_actor_pass: bool = False  # fused update only: the actor's Q(s, π(s)) rides in the critic loss's pass
+    critic_weight_grad_split: int = 1  # sac.SACConfig.critic_weight_grad_split (speed; the same update up to rounding)
 
 
 @struct.dataclass
@@ -150,7 +151,8 @@ def sac_config(config: CQLConfig) -> sac.SACConfig:
     return sac.SACConfig(hidden_sizes=tuple(config.hidden_sizes), num_critics=config.num_critics,
                          layer_norm=config.layer_norm, orthogonal=config.orthogonal,
                          backup_entropy=config.backup_entropy, autotune_alpha=config.autotune_alpha,
-                         critic_dtype=config.critic_dtype, flat_optimizer=config.flat_optimizer)
+                         critic_dtype=config.critic_dtype, flat_optimizer=config.flat_optimizer,
+                         critic_weight_grad_split=config.critic_weight_grad_split)
 
 
 def _sample_n(key, mean, log_std, n, spec):
@@ -166,6 +168,8 @@ def make_cql(config: CQLConfig = CQLConfig()) -> Agent:
         raise ValueError(f"next_action_scoring must be 'current' or 'next', got {config.next_action_scoring!r}")
     if config.num_sampled_actions <= 0:
         raise ValueError(f"num_sampled_actions must be positive, got {config.num_sampled_actions}")
+    if config.critic_weight_grad_split < 1:
+        raise ValueError(f"critic_weight_grad_split must be at least 1, got {config.critic_weight_grad_split}")
     if config.merged_actor_pass and not config.fused_update:
         raise ValueError("merged_actor_pass needs fused_update=True (the actor must see the pre-update critic)")
     if config.merged_actor_pass and config.layer_norm:

@@ -52,6 +52,9 @@ class SACConfig(NamedTuple):
     # Adam on one concatenated vector per parameter tree (optax.flatten): the same arithmetic in a
     # few large kernels instead of one small one per leaf. A speed option for the GPU (cql_speed).
     flat_optimizer: bool = False
+    # > 1: each critic layer's weight gradient as that many partial GEMMs and a sum
+    # (rl_core.networks.weight_grad): a GPU speed knob, the same function up to rounding
+    critic_weight_grad_split: int = 1
 
 
 @struct.dataclass
@@ -79,7 +82,8 @@ def make_networks(config: SACConfig, action_size: int) -> Networks:
     return Networks(
         actor=TanhGaussianPolicy(tuple(config.hidden_sizes), action_size, config.layer_norm, config.orthogonal),
         critic=CriticEnsemble(tuple(config.hidden_sizes), config.num_critics, config.layer_norm, config.orthogonal,
-                              dtype=jnp.dtype(config.critic_dtype) if config.critic_dtype else None),
+                              dtype=jnp.dtype(config.critic_dtype) if config.critic_dtype else None,
+                              weight_grad_split=config.critic_weight_grad_split),
         tx=optax.flatten(optim.adam()) if config.flat_optimizer else optim.adam())
 
 

@@ -30,7 +30,7 @@ def _sum_to(x: jax.Array, shape: tuple) -> jax.Array:
     return jnp.sum(x, axis=axes, keepdims=True) if axes else x
 
 
-def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array, out_dtype: Any = None) -> jax.Array:
+def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array, out_dtype: Any = None, weight_grad_split: int = 1) -> jax.Array:
     """`x @ w` whose gradient w.r.t. `w` counts only the output rows where `gate` is 1.
 
     The gradient w.r.t. `x` is the ordinary one. The output's rows are `x`'s rows broadcast against
@@ -39,32 +39,79 @@ def gated_matmul(x: jax.Array, w: jax.Array, gate: jax.Array, out_dtype: Any = N
     one that needs only the input gradient, through weights it treats as constants (the actor's
     loss through the critic, `CQLConfig.merged_actor_pass`). `out_dtype` (e.g. float32 for bf16
     operands) is the accumulation and output dtype; the gradients are computed in the operands' dtype.
+    `weight_grad_split`: see `weight_grad`.
     """
-    return _gated_matmul(x, w, gate, None if out_dtype is None else jnp.dtype(out_dtype))
+    return _gated_matmul(x, w, gate, None if out_dtype is None else jnp.dtype(out_dtype), weight_grad_split)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _gated_matmul(x, w, gate, out_dtype):
-    return _gated_fwd(x, w, gate, out_dtype)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _gated_matmul(x, w, gate, out_dtype, split):
+    return _gated_fwd(x, w, gate, out_dtype, split)[0]
 
 
-def _gated_fwd(x, w, gate, out_dtype):
+def _gated_fwd(x, w, gate, out_dtype, split):
     rows = jnp.broadcast_shapes(x.shape[:-1], gate.shape)
     return jnp.broadcast_to(_plain_matmul(x, w, out_dtype), rows + w.shape[-1:]), (x, w, gate)
 
 
-def _gated_bwd(out_dtype, res, g):
+def _gated_bwd(out_dtype, split, res, g):
     x, w, gate = res
     if out_dtype is not None:  # the cotangent back in the operands' dtype, as for an ordinary matmul
         g = g.astype(jnp.result_type(x, w))
     out_shape = x.shape[:-1] + w.shape[-1:]
     dx = (_sum_to(g, out_shape) @ w.T.astype(g.dtype)).astype(x.dtype)
     gg = _sum_to(g * gate[..., None].astype(g.dtype), out_shape)
-    dw = jnp.einsum("...i,...j->ij", x.astype(gg.dtype), gg)
-    return dx, dw.astype(w.dtype), jnp.zeros_like(gate)
+    return dx, weight_grad(x.astype(gg.dtype), gg, split).astype(w.dtype), jnp.zeros_like(gate)
 
 
 _gated_matmul.defvjp(_gated_fwd, _gated_bwd)
+
+
+def weight_grad(x: jax.Array, g: jax.Array, split: int = 1) -> jax.Array:
+    """`x^T g` over every leading axis: the weight gradient of `x @ w` for the output cotangent `g`.
+
+    A critic scoring 1 + 3N actions for each of B states has K = B (1 + 3N) rows (7,936 at B 256,
+    N 10) and a [256, 256] weight: one GEMM with a long contraction and an output of few tiles,
+    which leaves most of a GPU's multiprocessors idle unless the compiler splits the contraction.
+    `split` > 1 splits it by hand: the rows become `split` groups, one batched GEMM gives `split`
+    partial products (in the operands' dtype, as the unsplit product is: XLA's CPU backend has no
+    batched bf16 x bf16 = f32 dot) and a float32 sum adds them. The same function up to rounding;
+    used only where K divides by `split` and each group keeps at least 64 rows, else the plain product.
+    Measured (`experiments/bench/cql_speed.py --weight-grad-split`, H200, 2026-12-25): no gain worth the
+    name (3,333 updates/s unsplit, 3,369 / 3,419 / 3,481 at 4 / 8 / 16, one seed; 11,321 and 11,459 at
+    32 seeds, split 8), because XLA's GPU compiler already splits these products 16 ways (the compiled
+    HLO's gemm fusions contract [2, 16, 496, 256] operands). Kept as an option, off by default.
+    """
+    k = math.prod(x.shape[:-1])
+    if split <= 1 or k % split or k // split < 64:
+        return jnp.einsum("...i,...j->ij", x, g)
+    xs, gs = x.reshape(split, k // split, x.shape[-1]), g.reshape(split, k // split, g.shape[-1])
+    partial = jnp.einsum("cki,ckj->cij", xs, gs)
+    return jnp.sum(partial.astype(jnp.float32), axis=0).astype(jnp.result_type(x, g))
+
+
+def split_grad_matmul(x: jax.Array, w: jax.Array, out_dtype: Any = None, weight_grad_split: int = 1) -> jax.Array:
+    """`x @ w` (as `_plain_matmul`) whose weight gradient is `weight_grad(x, g, weight_grad_split)`."""
+    return _split_matmul(x, w, None if out_dtype is None else jnp.dtype(out_dtype), weight_grad_split)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _split_matmul(x, w, out_dtype, split):
+    return _plain_matmul(x, w, out_dtype)
+
+
+def _split_fwd(x, w, out_dtype, split):
+    return _plain_matmul(x, w, out_dtype), (x, w)
+
+
+def _split_bwd(out_dtype, split, res, g):
+    x, w = res
+    g = g.astype(jnp.result_type(x, w))  # the cotangent in the operands' dtype, as for an ordinary matmul
+    dx = (g @ w.T.astype(g.dtype)).astype(x.dtype)
+    return dx, weight_grad(x.astype(g.dtype), g, split).astype(w.dtype)
+
+
+_split_matmul.defvjp(_split_fwd, _split_bwd)
 
 
 def _plain_matmul(x: jax.Array, w: jax.Array, out_dtype: Any = None) -> jax.Array:
@@ -72,9 +119,12 @@ def _plain_matmul(x: jax.Array, w: jax.Array, out_dtype: Any = None) -> jax.Arra
     return x @ w if out_dtype is None else jnp.matmul(x, w, preferred_element_type=out_dtype)
 
 
-def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None, out_dtype: Any = None) -> jax.Array:
-    """`x @ w`, gated (see `gated_matmul`) unless `gate` is None; `out_dtype`: accumulate and return in it."""
-    return _plain_matmul(x, w, out_dtype) if gate is None else gated_matmul(x, w, gate, out_dtype)
+def _matmul(x: jax.Array, w: jax.Array, gate: jax.Array | None, out_dtype: Any = None, split: int = 1) -> jax.Array:
+    """`x @ w`, gated (see `gated_matmul`) unless `gate` is None; `out_dtype`: accumulate and return in it;
+    `split` > 1: the weight gradient split as in `weight_grad`."""
+    if gate is not None:
+        return gated_matmul(x, w, gate, out_dtype, split)
+    return _plain_matmul(x, w, out_dtype) if split <= 1 else split_grad_matmul(x, w, out_dtype, split)
 
 
 @jax.custom_vjp
@@ -110,13 +160,14 @@ class GatedDense(nn.Module):
     kernel_init: Callable = nn.initializers.lecun_normal()
     dtype: Any = None
     out_dtype: Any = None
+    weight_grad_split: int = 1  # see `weight_grad`
 
     @nn.compact
     def __call__(self, x: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         dtype = self.dtype or jnp.result_type(x, jnp.float32)
-        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate, self.out_dtype)
+        y = _matmul(x.astype(dtype), kernel.astype(dtype), param_grad_gate, self.out_dtype, self.weight_grad_split)
         return _add_bias(y, bias.astype(self.out_dtype or dtype), param_grad_gate)
 
 
@@ -134,6 +185,7 @@ class ConcatDense(nn.Module):
     kernel_init: Callable = nn.initializers.lecun_normal()
     dtype: Any = None
     out_dtype: Any = None  # as in `GatedDense`
+    weight_grad_split: int = 1  # as in `GatedDense`
 
     @nn.compact
     def __call__(self, parts: Sequence[jax.Array], param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -145,7 +197,7 @@ class ConcatDense(nn.Module):
         out, start = (bias.astype(out_dtype) if param_grad_gate is None else None), 0
         for part, size in zip(parts, sizes):
             term = _matmul(part.astype(dtype), kernel[start:start + size].astype(dtype), param_grad_gate,
-                           self.out_dtype)
+                           self.out_dtype, self.weight_grad_split)
             out = term if out is None else out + term
             start += size
         return out if param_grad_gate is None else _add_bias(out, bias.astype(out_dtype), param_grad_gate)
@@ -169,6 +221,7 @@ class MLP(nn.Module):
     # output would round a Q value near 240 to a whole number (bf16 keeps 8 significant bits), an
     # error of up to 0.5 in every TD target (sixtieth session; see agents/cql.py)
     dtype: Any = None
+    weight_grad_split: int = 1  # split each layer's weight-gradient contraction (`weight_grad`; a GPU speed knob)
 
     @nn.compact
     def __call__(self, x, param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -183,12 +236,13 @@ class MLP(nn.Module):
             if output_layer:
                 kinit = orthogonal_init(self.final_scale) if self.orthogonal else nn.initializers.lecun_normal()
             out_dtype = jnp.float32 if output_layer and self.dtype is not None else None  # see `dtype`
+            split = self.weight_grad_split
             if isinstance(x, (tuple, list)):
                 x = ConcatDense(size, kernel_init=kinit, dtype=self.dtype, out_dtype=out_dtype,
-                                name=f"Dense_{i}")(x, param_grad_gate)
-            elif param_grad_gate is not None or out_dtype is not None:  # same parameters as nn.Dense
+                                weight_grad_split=split, name=f"Dense_{i}")(x, param_grad_gate)
+            elif param_grad_gate is not None or out_dtype is not None or split > 1:  # same parameters as nn.Dense
                 x = GatedDense(size, kernel_init=kinit, dtype=self.dtype, out_dtype=out_dtype,
-                               name=f"Dense_{i}")(x, param_grad_gate)
+                               weight_grad_split=split, name=f"Dense_{i}")(x, param_grad_gate)
             else:
                 x = nn.Dense(size, kernel_init=kinit, dtype=self.dtype, name=f"Dense_{i}")(x)
             if i < len(self.hidden_sizes):
@@ -209,6 +263,7 @@ class QNetwork(nn.Module):
     layer_norm: bool = False
     orthogonal: bool = False
     dtype: Any = None
+    weight_grad_split: int = 1  # see `MLP`
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -216,7 +271,8 @@ class QNetwork(nn.Module):
         # layer broadcasts s·W_s instead of copying the state per action. Same function and parameters.
         x = (obs, action) if obs.shape[:-1] != action.shape[:-1] else jnp.concatenate([obs, action], axis=-1)
         return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, orthogonal=self.orthogonal,
-                   final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype)(x, param_grad_gate)[..., 0]
+                   final_scale=1e-2 if self.orthogonal else 1.0, dtype=self.dtype,
+                   weight_grad_split=self.weight_grad_split)(x, param_grad_gate)[..., 0]
 
 
 class CriticEnsemble(nn.Module):
@@ -231,6 +287,7 @@ class CriticEnsemble(nn.Module):
     layer_norm: bool = False
     orthogonal: bool = False
     dtype: Any = None  # compute dtype of the critics' matmuls; None = float32
+    weight_grad_split: int = 1  # see `MLP`
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, param_grad_gate: jax.Array | None = None) -> jax.Array:
@@ -243,7 +300,8 @@ class CriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal, self.dtype)(obs, action, param_grad_gate)
+        return ensemble(self.hidden_sizes, self.layer_norm, self.orthogonal, self.dtype,
+                        self.weight_grad_split)(obs, action, param_grad_gate)
 
 
 class DiscreteQNetwork(nn.Module):

@@ -16,6 +16,12 @@ networks, obs 17 / action 6 (halfcheetah-sized), a 1M-transition dataset residen
   critic loss's pass (`CQLConfig.merged_actor_pass`), one critic call fewer per update.
 - `--profile DIR` traces one more call of each loop and prints kernels per update, kernel time and
   how busy the GPU was (`experiments/bench/gpu_profile.py`).
+- `--weight-grad-split 1 8 16` times each critic layer's weight gradient computed as that many partial
+  GEMMs and a sum (`CQLConfig.critic_weight_grad_split`, `rl_core.networks.weight_grad`): the one-seed
+  update's weight gradients contract over 7,936 rows into a [256, 256] output of few tiles.
+- `--hlo-dir DIR` writes each compiled loop's optimised HLO there (gzipped) and, with `--profile`, prints
+  which dot (shapes, contracting dimensions), source op (forward or backward) and tiling each of the
+  profile's busiest GEMM kernels is (`experiments.bench.gpu_profile.gemm_table`).
 - `--barrier DIR --barrier-count K` lets K processes (e.g. one per precision or per `XLA_FLAGS`)
   compile side by side and then time one at a time.
 Also prints FLOPs per update (the matrix products counted from the jaxpr, the TFLOP/s basis, and XLA's cost
@@ -118,10 +124,11 @@ def report(r: dict, device: str, out: str | None, rows: list[dict]) -> None:
         write_json(out, rows)
 
 
-def _agent(precision: str, variant: str):
+def _agent(precision: str, variant: str, split: int = 1):
     critic_dtype = "bfloat16" if precision == "bf16-critic" else None
     return make_cql(CQLConfig(critic_dtype=critic_dtype, fused_update=variant.startswith("fused"),
-                              flat_optimizer=variant == "fused-flat", merged_actor_pass=variant == "fused-merged"))
+                              flat_optimizer=variant == "fused-flat", merged_actor_pass=variant == "fused-merged",
+                              critic_weight_grad_split=split))
 
 
 def update_flops(precision: str, variant: str, batch: int, data: Transition) -> tuple[float, float]:
@@ -163,13 +170,13 @@ def host_loop(precision: str, variant: str, updates: int, batch: int,
 
 
 def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates: int, batch: int, data: Transition,
-                 sample_packed):
+                 sample_packed, split: int = 1):
     """AOT-compile `updates` scanned updates for `seeds` vmapped seeds; returns (compiled, carry, compile_s).
 
     "fused" (and "fused-flat") samples its batches with one packed gather; "sequential" with one
     gather per field, as the implementation measured on 2026-12-12/13 did."""
     spec = EnvSpec("synthetic", OBS, ACT)
-    agent = _agent(precision, variant)
+    agent = _agent(precision, variant, split)
     sample = sample_packed if variant.startswith("fused") else (lambda k, b: sample_from_arrays(data, k, b))
 
     def run(carry):
@@ -190,6 +197,18 @@ def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates:
         fn = jax.jit(run if seeds == 1 else jax.vmap(run), donate_argnums=0)
         compiled = fn.lower(carry).compile()
     return compiled, carry, time.perf_counter() - t
+
+
+def write_hlo(compiled, path: str) -> str:
+    """Write the compiled program's optimised HLO text, gzipped (atomically), and return the text."""
+    import gzip
+    text = compiled.as_text()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with gzip.open(tmp, "wt") as f:
+        f.write(text)
+    os.replace(tmp, path)
+    return text
 
 
 def time_loop(compiled, carry, seeds: int, updates: int, profile_dir: str | None = None):
@@ -229,6 +248,12 @@ def main(argv=None):
     p.add_argument("--host-loop", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the host-loop baseline for each precision and variant")
     p.add_argument("--profile", default=None, help="directory: trace one more call of each loop and print its kernels")
+    p.add_argument("--weight-grad-split", type=int, nargs="+", default=[1],
+                   help="CQLConfig.critic_weight_grad_split value(s): each critic layer's weight gradient as that many "
+                        "partial GEMMs and a sum (1: one GEMM, the default)")
+    p.add_argument("--hlo-dir", default=None,
+                   help="directory: write each compiled loop's optimised HLO (gzipped) and, with --profile, print "
+                        "which dot, source op and tiling each of the profile's busiest GEMM kernels is")
     p.add_argument("--prng", default="threefry2x32", choices=["threefry2x32", "rbg", "unsafe_rbg"],
                    help="jax's default PRNG implementation for the whole run (jax_default_prng_impl): the update "
                         "draws 3N+1 action samples per state, and rbg/unsafe_rbg generate them with XLA's "
@@ -240,7 +265,7 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     from experiments.bench.env_throughput import barrier_then_lock
-    from experiments.bench.gpu_profile import print_summary
+    from experiments.bench.gpu_profile import gemm_table, print_gemms, print_summary
     from rl_core.buffer import make_packed_sampler
 
     jax.config.update("jax_default_prng_impl", args.prng)
@@ -253,11 +278,13 @@ def main(argv=None):
     for prec in args.precision:
         for variant in args.variant:
             for unroll in args.unroll:
-                for seeds in args.seeds:
-                    compiled, carry, c_s = compile_loop(prec, variant, seeds, unroll, args.updates, args.batch_size,
-                                                        data, sample_packed)
-                    print(f"compiled {prec} {variant} seeds={seeds} unroll={unroll} in {c_s:.1f}s", flush=True)
-                    programs.append((prec, variant, unroll, seeds, compiled, carry, c_s))
+                for split in args.weight_grad_split:
+                    for seeds in args.seeds:
+                        compiled, carry, c_s = compile_loop(prec, variant, seeds, unroll, args.updates, args.batch_size,
+                                                            data, sample_packed, split)
+                        print(f"compiled {prec} {variant} seeds={seeds} unroll={unroll} split={split} in {c_s:.1f}s",
+                              flush=True)
+                        programs.append((prec, variant, unroll, split, seeds, compiled, carry, c_s))
     flops = {}
     with barrier_then_lock(args.barrier, args.barrier_count, args.barrier_timeout):
         for prec in args.precision:
@@ -268,19 +295,29 @@ def main(argv=None):
                     report({"mode": "host loop", "precision": prec, "variant": variant, "seeds": 1, "updates_per_s": ups,
                             "flops_per_update": fl, "xla_flops_per_update": xla_fl, "tflops": ups * fl / 1e12, **extra},
                            device, args.out, rows)
-        for prec, variant, unroll, seeds, compiled, carry, c_s in programs:
-            if (prec, variant) not in flops:  # XLA counts a loop body once, so count one update on its own
+        for prec, variant, unroll, split, seeds, compiled, carry, c_s in programs:
+            # XLA counts a loop body once, so count one update on its own. A split weight gradient is the same
+            # products, so its rows take the unsplit count (the jaxpr of a custom_vjp also holds the weight
+            # gradients of the actor's pass through the critic, which XLA then drops as unused)
+            if (prec, variant) not in flops:
                 flops[prec, variant] = update_flops(prec, variant, args.batch_size, data)
             fl, xla_fl = flops[prec, variant]
-            pdir = os.path.join(args.profile, f"{prec}_{variant}_{seeds}_{unroll}") if args.profile else None
+            tag = f"{prec}_{variant}_{seeds}_{unroll}" + (f"_split{split}" if split > 1 else "")
+            pdir = os.path.join(args.profile, tag) if args.profile else None
             ups, finite, summary = time_loop(compiled, carry, seeds, args.updates, pdir)
-            mode = ("compiled" if seeds == 1 else f"vmap-{seeds}") + (f"/unroll{unroll}" if unroll > 1 else "")
+            mode = (("compiled" if seeds == 1 else f"vmap-{seeds}") + (f"/unroll{unroll}" if unroll > 1 else "")
+                    + (f"/split{split}" if split > 1 else ""))
             report({"mode": mode, "precision": prec, "variant": variant, "seeds": seeds, "unroll": unroll,
+                    "weight_grad_split": split,
                     "updates_per_s": ups, "compile_s": c_s, "flops_per_update": fl, "xla_flops_per_update": xla_fl,
                     "tflops": ups * fl / 1e12,
                     "finite": finite, "profile": summary, **extra}, device, args.out, rows)
             if summary is not None:
                 print_summary(f"{prec} {variant} {mode}", summary)
+            if args.hlo_dir:
+                hlo = write_hlo(compiled, os.path.join(args.hlo_dir, tag + ".hlo.txt.gz"))
+                if summary is not None and "error" not in summary:
+                    print_gemms(f"{prec} {variant} {mode}", summary, gemm_table(hlo))
     for r in rows:
         base = [b["updates_per_s"] for b in rows if b["mode"] == "host loop" and b["precision"] == r["precision"]
                 and b["variant"] == r["variant"]]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU benchmark parts, one device call each (<= 10 min); logs and JSON go to $OUT.
 # Usage on the device, after installing the wheels (README, "GPU"):
-#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|cqlxla|sac|goal|quality|pref|determinism|scaling
+#   bash experiments/bench/gpu_foundation.sh env|envsolver|speed|cql|cqlxla|cqlsplit|sac|goal|quality|pref|determinism|scaling
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/gpu}
@@ -92,6 +92,23 @@ case $part in
     wait
     for f in "$OUT"/cqlxla_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
     grep -h "updates/s\|Unknown\|rror" "$OUT"/cqlxla_*.log ;;
+  cqlsplit)
+    # the bf16 fused update with each critic layer's weight gradient split into CQLSPLIT partial GEMMs and a sum
+    # (CQLConfig.critic_weight_grad_split; 1 = XLA's own GEMM), one seed and 32 in two processes compiling side
+    # by side, timing one at a time; the one-seed profiles name each busy GEMM kernel's dot and tiling, read from
+    # the optimised HLO, which is kept (gzipped) in $OUT/cql_hlo
+    rm -rf /tmp/cql_barrier
+    common="--updates 1000 --unroll 4 --precision bf16-critic --variant fused --no-host-loop --barrier /tmp/cql_barrier --barrier-count 2 --barrier-timeout 300"
+    L=${CQL_LIMIT:-540}
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common --seeds 1 \
+      --weight-grad-split ${CQLSPLIT:-1 4 8 16} --profile /tmp/cql_prof_split --hlo-dir "$OUT/cql_hlo" \
+      --out "$OUT/cql_speed_split_1seed.json" > "$OUT/cqlsplit_1.raw.log" 2>&1 &
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 timeout $L python -m experiments.bench.cql_speed $common --seeds 32 \
+      --weight-grad-split ${CQLSPLIT32:-1 8} --out "$OUT/cql_speed_split_32seeds.json" > "$OUT/cqlsplit_32.raw.log" 2>&1 &
+    wait
+    for f in "$OUT"/cqlsplit_*.raw.log; do filter < "$f" > "${f%.raw.log}.log"; rm -f "$f"; done
+    grep -h "updates/s\|kernels\|\[gemm\]\|rror" "$OUT"/cqlsplit_*.log
+    pack cql_hlo ;;
   sac)  # hopper and halfcheetah side by side on the one GPU (each wall-clock is with the other running)
     for env in hopper halfcheetah; do
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout ${SAC_LIMIT:-540} python -m experiments.bench.sac_learning --envs $env \

@@ -208,6 +208,18 @@ def test_flat_optimizer_takes_the_same_steps_and_vmaps():
     assert_vmap_matches_separate_runs(train, keys, hp, rtol=5e-5, atol=5e-5)
 
 
+def test_split_critic_weight_gradients_take_the_same_steps():
+    # 32 states x 13 actions = 416 rows a critic layer: split 4 gives groups of 104 (the next-state
+    # target's 32 rows stay one GEMM); the update must be the same function up to rounding
+    batch = _batch(jax.random.PRNGKey(9))
+    (s0, m0), (s1, m1) = _three_updates([SMALL, SMALL._replace(critic_weight_grad_split=4)], batch)
+    _assert_same_leaves((s0.actor_params, s0.critic_params, s0.log_alpha),
+                        (s1.actor_params, s1.critic_params, s1.log_alpha), rtol=1e-4)
+    np.testing.assert_allclose(float(m0["critic_loss"]), float(m1["critic_loss"]), rtol=1e-5)
+    with pytest.raises(ValueError, match="critic_weight_grad_split"):
+        make_cql(SMALL._replace(critic_weight_grad_split=0))
+
+
 def test_merged_actor_pass_takes_the_same_steps_as_a_separate_actor_call():
     # The actor's Q(s, π(s)) rides in the critic loss's pass with its rows gated out of the critics'
     # gradients: every parameter must move exactly as with the actor's own critic call.

@@ -523,3 +523,56 @@ def test_gpu_determinism_finds_a_cpu_rerun_identical_and_says_where_two_runs_par
     for bad in (["--entry", "budget=0"], ["--entry", "teacher=mistake"], ["--seeds", "1"]):
         with pytest.raises(SystemExit):
             gd.main(bad + ["--results", str(tmp_path / "bad.json")])
+
+
+GPU_HLO = """HloModule jit_run, is_scheduled=true
+
+%gemm_fusion_dot.231_computation (parameter_0: bf16[2,256,7936], parameter_1: bf16[2,7936,256]) -> bf16[2,256,256] {
+  %parameter_0 = bf16[2,256,7936]{2,1,0} parameter(0)
+  %parameter_1 = bf16[2,7936,256]{2,1,0} parameter(1)
+  ROOT %dot.12 = bf16[2,256,256]{2,1,0} dot(%parameter_0, %parameter_1), lhs_batch_dims={0}, lhs_contracting_dims={2}, rhs_batch_dims={0}, rhs_contracting_dims={1}, metadata={op_name="jit(run)/while/body/transpose(jvp(CriticEnsemble))/dot_general" source_file="n.py" source_line=50}
+}
+
+%fused_relu (p0: bf16[2,7936,256]) -> bf16[2,7936,256] {
+  %p0 = bf16[2,7936,256]{2,1,0} parameter(0)
+  ROOT %m = bf16[2,7936,256]{2,1,0} maximum(%p0, %p0)
+}
+
+ENTRY %main.9 (a: bf16[2,256,7936], b: bf16[2,7936,256], c: f32[256,64], d: f32[64,32]) -> bf16[2,256,256] {
+  %a = bf16[2,256,7936]{2,1,0} parameter(0)
+  %b = bf16[2,7936,256]{2,1,0} parameter(1)
+  %c = f32[256,64]{1,0} parameter(2)
+  %d = f32[64,32]{1,0} parameter(3)
+  %loop_maximum_fusion.3 = bf16[2,7936,256]{2,1,0} fusion(%b), kind=kLoop, calls=%fused_relu
+  %cublas-gemm.1 = (f32[256,32]{1,0}, s8[0]{0}) custom-call(%c, %d), custom_call_target="__cublas$lt$matmul", metadata={op_name="jit(run)/dot_general"}, backend_config={"gemm_backend_config":{"alpha_real":1,"beta":0}}
+  ROOT %gemm_fusion_dot.231 = bf16[2,256,256]{2,1,0} fusion(%a, %loop_maximum_fusion.3), kind=kCustom, calls=%gemm_fusion_dot.231_computation, backend_config={"operation_queue_id":"0","fusion_backend_config":{"kind":"__triton_gemm","triton_gemm_config":{"block_m":"64","block_n":"128","block_k":"64","split_k":"1","num_stages":"4","num_warps":"4","num_ctas":"1"}}}
+}
+"""
+
+
+def test_gemm_table_names_each_gemm_kernels_dot_source_and_tiling_and_joins_the_profile(capsys, tmp_path):
+    table = gpu_profile.gemm_table(GPU_HLO)
+    assert set(table) == {"gemm_fusion_dot_231", "cublas_gemm_1"}  # the relu fusion is not a GEMM
+    g = table["gemm_fusion_dot_231"]
+    assert g["dot"].startswith("bf16[2,256,7936] x bf16[2,7936,256] -> bf16[2,256,256]")
+    assert "lhs_contracting_dims={2}" in g["dot"] and "transpose(jvp(" in g["op_name"]
+    assert gpu_profile.short_tiling(g["tiling"]) == "bm64 bn128 bk64 split_k1 stages4 nw4 ctas1"
+    # newer XLA's generic Triton emitter prints a block-level config, with keys naming warps that must not print
+    block_level = ('{"group_size":0,"is_tma_allowed":true,"is_warp_specialization_allowed":false,"num_ctas":1,'
+                   '"num_stages":3,"num_warps":"4","output_tiles":[{"sizes":["1","128","128"]}],"waves_per_eu":0}')
+    assert gpu_profile.short_tiling(block_level) == "ctas1 stages3 nw4 tiles 1x128x128"
+    assert table["cublas_gemm_1"]["dot"].startswith("f32[256,64] x f32[64,32] -> (f32[256,32], s8[0])")
+    summary = {"top": [{"name": "gemm_fusion_dot_231", "us_per_unit": 15.3, "calls_per_unit": 2.0},
+                       {"name": "loop_maximum_fusion_3", "us_per_unit": 4.0, "calls_per_unit": 1.0}]}
+    gpu_profile.print_gemms("bf16 fused", summary, table)
+    out = capsys.readouterr().out
+    assert "2 GEMM kernels in the module, 1 among the profile's busiest" in out
+    assert "gemm_fusion_dot_231: bf16[2,256,7936] x" in out and "from backward" in out and "bm64" in out
+    assert "warp" not in out  # the GPU scripts' log filter drops such lines
+    # cql_speed writes a compiled program's HLO gzipped, atomically, and returns the text
+    import gzip
+    from experiments.bench.cql_speed import write_hlo
+    compiled = jax.jit(lambda a: a @ a.T).lower(np.ones((4, 3), np.float32)).compile()
+    text = write_hlo(compiled, str(tmp_path / "h" / "x.hlo.txt.gz"))
+    assert "dot" in text and gzip.open(tmp_path / "h" / "x.hlo.txt.gz", "rt").read() == text
+    assert not list((tmp_path / "h").glob("*.tmp"))

@@ -127,3 +127,29 @@ def test_gated_matmul_weight_gradient_counts_only_gated_rows_and_input_gradient_
     np.testing.assert_allclose(dx, (cn.sum(1, keepdims=True)) @ wn.T, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(dw, np.einsum("bi,bj->ij", xn[:, 0], (cn * gn[None, :, None]).sum(1)),
                                rtol=1e-5, atol=1e-6)
+
+
+def test_split_weight_gradient_is_the_single_gemm_and_falls_back_where_rows_do_not_divide():
+    from rl_core.networks import gated_matmul, split_grad_matmul, weight_grad
+    kx, kw, kc = jax.random.split(jax.random.PRNGKey(1), 3)
+    x = jax.random.normal(kx, (16, 13, 3))  # 208 rows: split 2 keeps 104 a group, split 4 only 52 (< 64)
+    w = jax.random.normal(kw, (3, 2))
+    c = jax.random.normal(kc, (16, 13, 2))
+    by_hand = np.einsum("bni,bnj->ij", np.asarray(x), np.asarray(c))
+    for split in (1, 2, 4, 5):  # 5 does not divide 208
+        np.testing.assert_allclose(weight_grad(x, c, split), by_hand, rtol=1e-5, atol=1e-5)
+    # the split product is two partial GEMMs and a sum in the jaxpr; 4 and 5 fall back to one GEMM
+    def dots(split):
+        return str(jax.make_jaxpr(lambda a, b: weight_grad(a, b, split))(x, c)).count("dot_general")
+    assert "reduce_sum" in str(jax.make_jaxpr(lambda a, b: weight_grad(a, b, 2))(x, c))
+    assert dots(2) == dots(4) == dots(5) == 1
+    # both custom-gradient matmuls: the same value and gradients as the plain product
+    f_plain = lambda x, w: jnp.sum((x @ w) * c)
+    for f in (lambda x, w: jnp.sum(split_grad_matmul(x, w, None, 2) * c),
+              lambda x, w: jnp.sum(gated_matmul(x, w, jnp.ones(13), None, 2) * c)):
+        np.testing.assert_allclose(f(x, w), f_plain(x, w), rtol=1e-5)
+        for g, g_plain in zip(jax.grad(f, argnums=(0, 1))(x, w), jax.grad(f_plain, argnums=(0, 1))(x, w)):
+            np.testing.assert_allclose(g, g_plain, rtol=1e-5, atol=1e-5)
+    # in bf16 (operands) the split gradient stays close to the single product's
+    xb, cb = x.astype(jnp.bfloat16), c.astype(jnp.bfloat16)
+    np.testing.assert_allclose(np.asarray(weight_grad(xb, cb, 2), np.float32), by_hand, rtol=0.05, atol=0.3)
