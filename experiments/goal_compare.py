@@ -100,7 +100,7 @@ def _row(name: str, config: GoalConfig, seeds: int, run_history: list, wall: flo
               for k in CURVES if k in run_history[-1]}
     steps = [int(r["iteration"]) * config.num_envs for r in run_history]
     return {"variant": name, "task": config.task, "seeds": seeds, "num_envs": config.num_envs, "env_steps": steps,
-            "curves": curves, "wall_s_incl_compile": wall, "wall_s_after_chunk": [float(t) for t in chunk_wall],
+            "curves": curves, "wall_s_incl_compile": wall, "wall_s_after_chunk": [None if t is None else float(t) for t in chunk_wall],
             "env_steps_per_s": steps[-1] * runs_in_program / wall, "runs_in_program": runs_in_program,
             "queries_used": float(np.mean(run_history[-1]["queries_used_total"])),
             # of those, how many the true predicate called successes (each became a positive example)
@@ -267,6 +267,19 @@ def build_program(names: list[str], base: GoalConfig, seeds: int, settings: list
     return config, groups, start, step
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux's /proc; None elsewhere): the interpreter's start-up,
+    imports and set-up before a loop's clock starts, which #4's "solved in 5 min" target also counts."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))  # field 22: start time in ticks
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,
                 on_partial=None, settings: list[dict] | None = None, eval_envs: int = 16,
                 log_dir: str | None = None, checkpoint_every_s: float | None = None,
@@ -289,6 +302,7 @@ def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int,
     names = [name] if isinstance(name, str) else list(name)
     config, groups, start, step = build_program(names, base, seeds, settings, seed0)
     hps = [g[3] for g in groups]
+    startup_s = process_age_s()  # before the clock: interpreter, imports, tasks and success examples
     t0 = time.perf_counter()
     carry = start()
 
@@ -317,6 +331,7 @@ def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int,
                        chunk_wall[:len(part)], traces, partial, len(groups) * seeds)
             row["classifier_hparams"] = dataclasses.asdict(hp)
             row["eval_envs"] = eval_envs
+            row["startup_s"] = startup_s  # this process's (a resumed row's walls hold the killed one's too)
             if len(names) > 1:
                 row["program"] = "+".join(names)
             if resumed["chunks"]:
@@ -433,12 +448,17 @@ def solved_in_time(row: dict) -> str:
     """The speed target's line for one row: the first chunk whose success (mean over seeds) reaches
     SOLVED_SUCCESS, and the wall clock from the start to the end of that chunk, or the best chunk when
     none does. The wall clock is the whole program's, so with several seeds vmapped in it the time
-    is an upper bound on one seed's."""
+    is an upper bound on one seed's. It counts from the process's start where the row records its
+    start-up before the loop's clock (`startup_s`, since the sixty-ninth session), else from the
+    loop's clock (compilation included, the start-up not)."""
     k = success_key(row)
     success = row["curves"][k]["mean"]
-    walls = row.get("wall_s_after_chunk") or []
+    startup = row.get("startup_s")
+    walls = [None if t is None else t + (startup or 0.0) for t in row.get("wall_s_after_chunk") or []]
     where = (f"({row['seeds']} seed(s) in one program, {row.get('num_envs', '?')} envs, "
-             f"{row.get('device', 'unknown device')}) [{k}]")
+             f"{row.get('device', 'unknown device')}"
+             + (f"; the times include the process's {startup:.0f} s of start-up before the loop's clock"
+                if startup is not None else "") + f") [{k}]")
     timed = len(walls) == len(success) and all(t is not None for t in walls)
     first = next((i for i, v in enumerate(success) if v >= SOLVED_SUCCESS), None)
     if first is None:

@@ -85,6 +85,19 @@ def test_the_speed_target_takes_the_first_chunk_at_80_percent_and_its_wall_clock
                                              "steps; best chunk 0.700 at 2 env steps (")
     adv["curves"]["true_success_rate"]["mean"] = [0.3, 0.8, 0.5]
     assert gc.solved_in_time(adv).startswith("NO VERDICT solved in 300 s: success 0.800 >= 0.80 first at 2 env steps")
+    # a row that records its process's start-up before the loop's clock counts it too
+    adv["curves"]["true_success_rate"]["mean"] = [0.3, 0.85, 0.9]
+    adv.update(wall_s_after_chunk=[100.0, 250.0, 400.0], startup_s=60.0)
+    assert gc.solved_in_time(adv) == ("FAIL solved in 300 s: adversarial success 0.850 >= 0.80 first at 2 env steps, "
+                                      "310 s from the start, compilation included (2 seed(s) in one program, 8 envs, "
+                                      "cpu; the times include the process's 60 s of start-up before the loop's clock) "
+                                      "[true_success_rate]")
+    age = gc.process_age_s()  # this test process's age: on Linux, more than its own imports took
+    assert age is None or 0.0 < age < 7 * 24 * 3600
+    del adv["startup_s"]
+    adv["curves"]["true_success_rate"]["mean"] = [0.3, 0.8, 0.5]
+    adv["wall_s_after_chunk"] = [100.0, None, 400.0]  # a resumed run that lacks a chunk's time
+    assert gc.solved_in_time(adv).startswith("NO VERDICT solved in 300 s")
     # it follows the oracle and naive checks (swept rows, when there are any, come after it)
     assert gc.check_targets({"oracle": _row([0.1, 0.9, 0.9], [0, 0, 0]), "adversarial": adv}, 1)[-1].startswith(
         "NO VERDICT solved in 300 s")
@@ -103,6 +116,7 @@ def test_one_variant_with_a_classifier_sweep_is_one_program_and_writes_a_report(
     row, other = rows.values()
     assert row["traces"] == 1 and len(row["env_steps"]) == 2 and not row["partial"]
     assert row["runs_in_program"] == 4  # 2 settings x 2 seeds, vmapped together
+    assert row["startup_s"] is None or row["startup_s"] > 0  # the process's age when the loop's clock started
     # the loop settings that are not classifier hyperparameters are recorded with the row
     assert (row["classifier_every"], row["classifier_steps"], row["negative_window"]) == (3, 2, 0)
     assert row["classifier_dropout"] == 0.1
@@ -193,6 +207,11 @@ def _a_killed_run_resumes_from_its_checkpoint_to_the_same_rows(whole, base, sett
     for name, row in gc.run_variant("raq", base, log_dir=log_dir, earlier=resumed, **kw).items():
         assert row["curves"] == whole[name]["curves"] and row["traces"] == 0 and row["resumed_at_env_steps"] == 160
         assert row["wall_s_after_chunk"] == resumed[name]["wall_s_after_chunk"]
+    # and without the killed process's rows (none saved): the same curves, the chunks' times unknown (before the
+    # sixty-ninth session this raised a TypeError)
+    for name, row in gc.run_variant("raq", base, log_dir=log_dir, **kw).items():
+        assert row["curves"] == whole[name]["curves"] and row["wall_s_after_chunk"] == [None, None]
+        assert gc.solved_in_time(row).startswith(("NO VERDICT", "FAIL"))
     # nor does a checkpoint continue under other settings
     with pytest.raises(ValueError, match="started with other settings .*eval_envs was 16, now 8"):
         gc.run_variant("raq", base, log_dir=log_dir, eval_envs=8, **kw)
