@@ -63,7 +63,7 @@ from experiments.compare_seeds import permutation_test
 from experiments.goal_classifier import (MIXED, GoalConfig, goal_variant, ignore_arg, make_goal_eval_fn, make_goal_rl,
                                          query_rounds, query_schedule_end, unregularised)
 from rl_core import driver, sweep
-from rl_core.logging import merge_results, read_json, save_figure, write_json, write_text
+from rl_core.logging import merge_results, process_age_s, read_json, save_figure, write_json, write_text
 
 VARIANTS = {
     "oracle": dict(mode="oracle", action_cost=0.0),  # its environment reward has its own control cost
@@ -265,19 +265,6 @@ def build_program(names: list[str], base: GoalConfig, seeds: int, settings: list
         return sweep.share(jax.jit(jax.vmap(lambda k, h, v: init(k, SACHparams(), h, variant=v)))(keys, clf_hp,
                                                                                                    variants))
     return config, groups, start, step
-
-
-def process_age_s() -> float | None:
-    """Seconds since this process started (Linux's /proc; None elsewhere): the interpreter's start-up,
-    imports and set-up before a loop's clock starts, which #4's "solved in 5 min" target also counts."""
-    try:
-        with open("/proc/self/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
-        with open("/proc/uptime") as f:
-            uptime = float(f.read().split()[0])
-        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))  # field 22: start time in ticks
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
 
 
 def run_variant(name, base: GoalConfig, seeds: int, iterations: int, chunk: int, seed0: int = 0,

@@ -201,3 +201,17 @@ def merge_results(keyed_rows) -> dict:
         if k not in out or out[k].get("partial", False) and not r.get("partial", False):
             out[k] = r
     return out
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux's /proc; None elsewhere): the interpreter's start-up,
+    imports and set-up before a benchmark's clock starts, which a "solved in N minutes" target also counts
+    (`experiments.goal_compare`, `experiments.bench.preference_bench`)."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))  # field 22: start time in ticks
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None

@@ -39,14 +39,15 @@ from experiments.compare_seeds import permutation_test
 from experiments.preferences import (PrefLoopConfig, default_reward_shift, make_preference_rl, make_teacher,
                                      train_ai_labeller)
 from rl_core import driver, sweep
-from rl_core.logging import merge_results, read_json, write_json
+from rl_core.logging import merge_results, process_age_s, read_json, write_json
 
 
-def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> list[dict]:
+def run_entries(env: str, kind: str, values: list, args, on_partial=None, startup_s: float | None = None) -> list[dict]:
     """Entries of one kind that differ only in traced values, vmapped together in one program (values
     x seeds runs): synthetic teachers (their TeacherParams ride in each run's carry), query selections
     (their index likewise), or one entry of any kind. One row per value; `on_partial(rows)` after
-    every chunk."""
+    every chunk. `startup_s`: the process's start-up before this entry's clock, kept in its rows (the
+    first entry of a process only: a later one's process age holds the entries before it)."""
     if len(values) > 1 and not (kind == "selection" or kind == "teacher" and "ai" not in values):
         raise ValueError(f"only synthetic teachers or query selections vmap together in one program, not "
                          f"{kind}={values}")
@@ -100,7 +101,7 @@ def run_entries(env: str, kind: str, values: list, args, on_partial=None) -> lis
                         "reward_correlation_curve": [mean(r, "reward_correlation") for r in run_history],
                         "learned_return_curve": [mean(r, "learned_return") for r in run_history],
                         "queries_used": mean(last, "queries_used_total"),
-                        "labels_stored": mean(last, "labels_stored_total"), "wall_s": wall,
+                        "labels_stored": mean(last, "labels_stored_total"), "wall_s": wall, "startup_s": startup_s,
                         "labeller_agreement": mean(last, "labeller_agreement"), "ai_labeller": ai,
                         # the whole program's throughput; `program` names the entries it ran together
                         "env_steps_per_s": steps * seeds * n / wall, "device": jax.devices()[0].device_kind,
@@ -199,7 +200,7 @@ def speed_lines(rows: list) -> list[str]:
     """Issue #5's speed target (1M env steps with 1000 queries in under 10 minutes on one H100), for each
     finished learned-reward row of its own program (not a vmapped ablation's shared one) with at least 1M env
     steps a seed and 1000 queries: its recorded wall clock (compilation included; a process that shared the
-    card records more), the card, and the ratio to the true-reward run of the same environment, steps, seeds
+    card records more; plus the process's start-up before the entry's clock where the row records it), the card, and the ratio to the true-reward run of the same environment, steps, seeds
     and card in the same results (the baseline: SAC alone in the same loop). Nothing when no row is that long."""
     long = [r for r in rows if not r.get("partial") and r["env_steps"] >= SPEED_STEPS]
     timed = [r for r in long if r["kind"] != "true-reward" and "program" not in r
@@ -217,9 +218,13 @@ def speed_lines(rows: list) -> list[str]:
                 and b["env_steps"] == r["env_steps"] and b.get("seeds") == r.get("seeds") and b.get("device") == card]
         vs = f"; {r['wall_s'] / base[0]['wall_s']:.2f}x the true-reward run's {base[0]['wall_s']:.0f} s" if base else ""
         h100 = "" if "H100" in card else " (the target names one H100)"
-        out.append(f"SPEED {'PASS' if r['wall_s'] < SPEED_LIMIT_S else 'FAIL'} ({what}) on {card}{h100}: "
+        startup = r.get("startup_s")  # the process's start-up before the entry's clock (rows since 2026-12-25)
+        total = r["wall_s"] + (startup or 0.0)
+        with_startup = (f" ({total:.0f} s with the process's {startup:.0f} s of start-up before the entry's clock)"
+                        if startup is not None else "")
+        out.append(f"SPEED {'PASS' if total < SPEED_LIMIT_S else 'FAIL'} ({what}) on {card}{h100}: "
                    f"{r['env']} {label(r)}, {r['env_steps']:,} env steps x {r.get('seeds', 1)} seed(s), "
-                   f"{r['queries_used']:.0f} queries, {r['wall_s']:.0f} s{vs}")
+                   f"{r['queries_used']:.0f} queries, {r['wall_s']:.0f} s{with_startup}{vs}")
     return out
 
 
@@ -352,7 +357,7 @@ def main(argv=None):
             jobs[-1][2].append(value)
         else:
             jobs.append((env, kind, [value], together))
-    for env, kind, values, _ in jobs:
+    for i, (env, kind, values, _) in enumerate(jobs):
         def save(new):
             keys = {entry_key(r) for r in new}
             rows[:] = [r for r in rows if entry_key(r) not in keys] + list(new)
@@ -365,7 +370,8 @@ def main(argv=None):
                 print(f"  {env} {kind}={row['value']}: {row['env_steps']} steps, true return "
                       f"{row['true_return_mean']:.1f}{corr}, {row['wall_s']:.0f}s", flush=True)
 
-        new = run_entries(env, kind, values, args, on_partial=save_partial)
+        new = run_entries(env, kind, values, args, on_partial=save_partial,
+                          startup_s=process_age_s() if i == 0 else None)
         save(new)
         for row in new:
             print(f"[{row['device']}] {env} {kind}={row['value']}: true return {row['true_return_mean']:.1f} ± "

@@ -120,6 +120,12 @@ def test_preference_bench_merges_result_files_and_names_unknown_entries(tmp_path
             "H100): hopper budget=1000, 1,000,960 env steps x 1 seed(s), 1000 queries, 190 s; 1.02x the true-reward "
             "run's 186 s") in speed
     assert speed[-1].startswith("NOT CHECKED >= 70%")  # the target line stays last
+    # a row that records its process's start-up before the entry's clock counts it in the verdict
+    late = [fast[0], {**fast[1], "startup_s": 420.0}]
+    assert ("SPEED FAIL (1,000,000 env steps with 1000 queries in under 600 s) on NVIDIA H200 (the target names one "
+            "H100): hopper budget=1000, 1,000,960 env steps x 1 seed(s), 1000 queries, 190 s (610 s with the "
+            "process's 420 s of start-up before the entry's clock); 1.02x the true-reward run's 186 s"
+            ) in pb.table(late, 1000).splitlines()
     slow = [{**r, "wall_s": 700.0, "device": "NVIDIA H100 80GB HBM3"} for r in fast[1:]]  # no baseline on this card
     assert ("SPEED FAIL (1,000,000 env steps with 1000 queries in under 600 s) on NVIDIA H100 80GB HBM3: hopper "
             "budget=1000, 1,000,960 env steps x 1 seed(s), 1000 queries, 700 s") in pb.table(slow, 1000).splitlines()
