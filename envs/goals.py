@@ -125,11 +125,15 @@ GOAL_TASKS = ("point_mass", "reacher", "pusher")
 
 
 def make_goal_task(name: str, backend: str = "mjx") -> GoalTask:
-    """The goal task `name` (one of GOAL_TASKS)."""
+    """The goal task `name` (one of GOAL_TASKS). Its `sample_success_examples` is jitted (n static): run
+    op by op, the MJX samplers took 42 s (reacher) and 65 s (pusher) for 200 examples on the 2-core CPU,
+    against 4 s and 18 s compiled, and the loop's held-out examples are drawn before its clock starts."""
     if name == "point_mass":
-        return _point_mass_task()
-    if name == "reacher":
-        return _reacher_task(backend)
-    if name == "pusher":
-        return _pusher_task(backend)
-    raise ValueError(f"unknown goal task {name!r}; available: {', '.join(GOAL_TASKS)}")
+        task = _point_mass_task()
+    elif name == "reacher":
+        task = _reacher_task(backend)
+    elif name == "pusher":
+        task = _pusher_task(backend)
+    else:
+        raise ValueError(f"unknown goal task {name!r}; available: {', '.join(GOAL_TASKS)}")
+    return task._replace(sample_success_examples=jax.jit(task.sample_success_examples, static_argnums=1))

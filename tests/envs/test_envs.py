@@ -133,7 +133,8 @@ def test_observation_normalisation_tracks_running_statistics():
 @pytest.mark.parametrize("task_name", GOAL_TASKS)
 def test_goal_task_success_examples_are_successes_and_resets_are_not(task_name):
     task = make_goal_task(task_name, backend="generalized")
-    ex = jax.jit(task.sample_success_examples, static_argnums=1)(jax.random.PRNGKey(0), 32)
+    assert hasattr(task.sample_success_examples, "lower")  # jitted: op by op, MJX's samplers take a minute
+    ex = task.sample_success_examples(jax.random.PRNGKey(0), 32)
     env = envs.make(task.env_name, 32, backend="generalized")
     assert ex.shape == (32, env.spec.observation_size)
     assert bool(task.success(ex).all())
