@@ -202,12 +202,10 @@ def compile_loop(precision: str, variant: str, seeds: int, unroll: int, updates:
 def write_hlo(compiled, path: str) -> str:
     """Write the compiled program's optimised HLO text, gzipped (atomically), and return the text."""
     import gzip
+    from rl_core.logging import atomic_path
     text = compiled.as_text()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path + ".tmp"
-    with gzip.open(tmp, "wt") as f:
+    with atomic_path(path) as tmp, gzip.open(tmp, "wt") as f:
         f.write(text)
-    os.replace(tmp, path)
     return text
 
 

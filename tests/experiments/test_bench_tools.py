@@ -1,4 +1,6 @@
 """The benchmark helpers that carry results between machines: saved policies and profile summaries."""
+import os
+
 import jax
 import numpy as np
 import pytest
@@ -581,4 +583,4 @@ def test_gemm_table_names_each_gemm_kernels_dot_source_and_tiling_and_joins_the_
     compiled = jax.jit(lambda a: a @ a.T).lower(np.ones((4, 3), np.float32)).compile()
     text = write_hlo(compiled, str(tmp_path / "h" / "x.hlo.txt.gz"))
     assert "dot" in text and gzip.open(tmp_path / "h" / "x.hlo.txt.gz", "rt").read() == text
-    assert not list((tmp_path / "h").glob("*.tmp"))
+    assert os.listdir(tmp_path / "h") == ["x.hlo.txt.gz"]  # no temporary file left beside it
